@@ -365,6 +365,7 @@ def run_cmd(
     mpc_replan_dwell: Annotated[bool, typer.Option("--mpc-replan-dwell", help="With --mpc: the MPC's planned dwells [s] replace the remaining plan's expected dwell.")] = False,
     online_model: Annotated[bool, typer.Option("--online-model", help="With --mpc: update the conductance model G(A) [W/K] from every measured layer (RLS); the window's power gain is corrected to the heating model's steady-state gain [K/W].")] = False,
     mpc_model_gain: Annotated[bool, typer.Option("--mpc-model-gain", help="With --online-model: plan with the planning model's own power gain (no correction to the heating model's).")] = False,
+    mpc_solver: Annotated[str, typer.Option("--mpc-solver", help="With --mpc: 'newton' (an active-set Newton method from the last layer's solution, IPOPT when it does not converge) or 'ipopt' (IPOPT every layer).")] = "newton",
 ):
     """Build on the virtual (or an external) machine, layer by layer; journal in WORK/runs/<id>/."""
     from planner.runtime.stage import RunOptions, resume_run, start_run
@@ -397,6 +398,8 @@ def run_cmd(
                 raise PlannerError("--online-model and --mpc-replan-dwell act through the MPC: give --mpc with them")
             if mpc_model_gain and not online_model:
                 raise PlannerError("--mpc-model-gain turns off the online model's gain correction: give --online-model with it")
+            if mpc_solver not in ("newton", "ipopt"):
+                raise PlannerError(f"--mpc-solver {mpc_solver!r}: expected 'newton' or 'ipopt'")
             if not mpc_budget > 0:
                 raise PlannerError(f"--mpc-budget {mpc_budget}: must be > 0 seconds")
             if mpc_horizon < 0 or mpc_horizon == 1:
@@ -405,7 +408,8 @@ def run_cmd(
                               t_ref_k=_t_ref_map(t_ref, cfg.optimize.t_ref_k), buffer_layers=buffer_layers,
                               machine=machine, run_id=run_id, mpc=mpc, mpc_horizon=mpc_horizon or None,
                               online_model=online_model, mpc_budget_s=mpc_budget,
-                              mpc_replan_dwell=mpc_replan_dwell, mpc_model_gain=mpc_model_gain)
+                              mpc_replan_dwell=mpc_replan_dwell, mpc_model_gain=mpc_model_gain,
+                              mpc_solver=mpc_solver)
             summary = start_run(ws, cfg, source, opts, progress, notify)
     if not as_json:
         _print_run(console, summary)

@@ -65,6 +65,10 @@ def test_mpc_end_to_end_tracks_like_the_switched_controller(pyramid):
         assert m["status"].startswith("Solve_Succeeded") and not m["fallback"] and m["solve_ms"] > 0
         assert m["total_ms"] >= m["solve_ms"]
     assert not pl["fallback"][heating].any()
+    # after the first (cold, IPOPT) solve of a run of heating layers, Newton from the last
+    # layer's solution does the work
+    solvers = [records[k]["mpc"]["solver"] for k in pl["layer"][heating].astype(int)]
+    assert solvers.count("newton") >= 0.7 * len(solvers), solvers
     # the MPC's powers are its own, not the law's, yet it tracks about as well
     assert not np.allclose(pl["power_w"], ref.part_layers()["power_w"])
     assert s["layers_within_1pct"] >= 0.95 * ref_m["layers_within_1pct"]
@@ -262,8 +266,7 @@ def test_the_online_models_window_has_the_heating_models_steady_state_gain(pyram
         assert (t_hi - t_lo) / 10.0 == pytest.approx(y, rel=1e-6)
         # the estimator's and bias's power: the planning model's map at it is the corrected one
         j = layer - 1
-        p_model = ctl._model_power(float(ctl.plate.area_m2[0, j]), float(ctl.plate.exposure_s[0, j]),
-                                   float(ctl.plate.other_laser_s[0, j]), 180.0, ff)
+        p_model = ctl._model_power(0, j, 180.0, ff)
         assert next_ilt(base, 900.0, p_model, 3.0) == pytest.approx(next_ilt(cell, 900.0, 180.0, 3.0), abs=1e-6)
         # cells without a layer keep the plate's coefficients
         np.testing.assert_array_equal(np.asarray(coef.gain_k_per_w)[0, ~act], np.asarray(own.gain_k_per_w)[0, ~act])
@@ -294,4 +297,18 @@ def test_mpc_model_gain_turns_the_correction_off(pyramid):
     ctl.bias = {p: 0.0 for p in ctl.parts}
     data, coef = ctl._window(150, np.array([900.0]))
     np.testing.assert_allclose(coef.gain_k_per_w, data.coefficients(ctl.constants()).gain_k_per_w, rtol=1e-12)
-    assert ctl._model_power(1e-4, 2.0, 0.0, 180.0, 150.0) == 180.0
+    assert ctl._model_power(0, 149, 180.0, 150.0) == 180.0
+
+
+def test_mpc_solver_ipopt_solves_every_layer_with_ipopt(pyramid):
+    import json
+
+    res = run("run", "--closed-loop", "--mpc", "--mpc-solver", "ipopt", "--mpc-horizon", "120", "--t-ref", T_REF,
+              "--work", pyramid, "--id", "mpc-ipopt", "--seed", "3", "--json")
+    assert res.exit_code == 0, res.output
+    with _journal(pyramid, "mpc-ipopt") as j:
+        assert j.meta()["mpc"]["mpc_solver"] == "ipopt"
+        solved = [r["mpc"] for r in j.policy_layers().values() if "mpc" in r]
+    assert solved and all(m["solver"] == "ipopt" for m in solved)
+    bad = run("run", "--closed-loop", "--mpc", "--mpc-solver", "sqp", "--work", pyramid)
+    assert bad.exit_code != 0 and "--mpc-solver 'sqp'" in bad.output and "Traceback" not in bad.output

@@ -140,6 +140,7 @@ class Solution:
     x: np.ndarray
     lam_x: np.ndarray
     lam_g: np.ndarray
+    solver: str = "ipopt"  # or "newton" (planner.ocp.newton, warm starts of the MPC)
 
 
 # Cells per SX block. The cell derivatives are SX over a block of this many cells, mapped over
@@ -386,11 +387,31 @@ class PlateProblem:
         }
         self._nlp = {"x": xv, "p": pv, "f": objective, "g": gcon}
         self._solvers: dict[tuple, _Call] = {}
+        self._newton = None  # planner.ocp.newton.ActiveSetNewton, built on first use
         self.n_x = n_x
         self.n_g = n_s
         self._n_par = pv.numel()
         self._solver(False, None)  # build the default solver now, so build_s is honest
         self.build_s = time.perf_counter() - t0
+
+    def derivative_functions(self) -> dict:
+        """The NLP's derivatives as CasADi functions of (x, p) (hess_lag also of sigma and
+        lam_g): ``grad_f`` -> (f, grad f), ``jac_g`` -> (g, dg/dx), ``hess_lag`` -> the upper
+        triangle of sigma grad^2 f + sum lam_g grad^2 g; what IPOPT is given."""
+        return {k: self._opts_base[k] for k in ("grad_f", "jac_g", "hess_lag")}
+
+    def stages(self) -> tuple[np.ndarray, np.ndarray]:
+        """The layer (stage) and the place within it of every variable and then every
+        constraint, both (n_x + n_g,): layer k holds its powers u[:, k], its dwell d[k], its
+        defects (ILT of layer k+1 predicted minus state) and the states x[:, k+1]. Sorted so,
+        the KKT matrix is a band of width ~3 P + 1 (planner.ocp.newton)."""
+        n_p, n_l = self.n_parts, self.n_layers
+        m = n_l - 1
+        p_u, k_u = np.divmod(np.arange(n_p * n_l), n_l)
+        p_s, k_s = np.divmod(np.arange(n_p * m), m)
+        stage = np.concatenate([k_u, np.arange(n_l), k_s, k_s])
+        place = np.concatenate([p_u, np.full(n_l, n_p), 2 * n_p + 1 + p_s, n_p + 1 + p_s])
+        return stage, place
 
     def _solver(self, warm: bool, time_limit_s: float | None, profile: str = "plan") -> _Call:
         import casadi as ca
@@ -477,12 +498,13 @@ class PlateProblem:
     def solve(self, data: PlateData, bounds: Bounds, weights: Weights, x0: np.ndarray | None = None,
               lam_x0: np.ndarray | None = None, lam_g0: np.ndarray | None = None,
               time_limit_s: float | None = None, profile: str = "plan",
-              coefficients: LayerCoefficients | None = None) -> Solution:
+              coefficients: LayerCoefficients | None = None, newton: bool = False) -> Solution:
         """Solve for one plate's data; x0, lam_x0, lam_g0 a warm start (all three: IPOPT's warm
         start; x0 alone: a primal start); time_limit_s IPOPT's wall-clock limit [s]; profile
         "plan" or "mpc" (the warm solver's settings for a receding window); coefficients
         ``data.coefficients(mat)`` when the caller has them already (an MPC window's are a
-        slice of the plate's)."""
+        slice of the plate's). ``newton``: with a warm start, try the active-set Newton method
+        (:mod:`planner.ocp.newton`) first and call IPOPT only if it does not converge."""
         n_p, n_l = self.n_parts, self.n_layers
         if data.shape != (n_p, n_l):
             raise ValueError(f"data shape {data.shape} != problem shape {(n_p, n_l)}")
@@ -494,15 +516,31 @@ class PlateProblem:
             x0 = self.initial_guess(data, bounds, u_nom, c)
         x0 = np.clip(np.asarray(x0, float), lbx, ubx)
         warm = lam_x0 is not None and lam_g0 is not None
-        call = self._solver(warm, time_limit_s, profile)
-        args = dict(x0=x0, p=self._parameters(data, weights, smooth, c), lbx=lbx, ubx=ubx)
-        if warm:
-            args.update(lam_x0=lam_x0, lam_g0=lam_g0)
+        params = self._parameters(data, weights, smooth, c)
         t0 = time.perf_counter()
-        try:
-            res, stats = call(**args)
-        except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN in the model)
-            raise PlannerError(f"optimize: the solver failed ({str(exc).splitlines()[0][:120]})") from None
+        solver, newton_its = "ipopt", 0
+        if newton and warm:
+            if self._newton is None:
+                from planner.ocp.newton import ActiveSetNewton
+
+                self._newton = ActiveSetNewton(self)
+            nr = self._newton.solve(x0, lam_g0, params, lbx, ubx)
+            newton_its = nr.iterations
+            if nr.success:
+                res = {"x": nr.x, "f": np.array([nr.f]), "lam_x": nr.lam_x, "lam_g": nr.lam_g}
+                stats = {"return_status": nr.status, "success": True, "iter_count": nr.iterations}
+                solver = "newton"
+        if solver == "ipopt":
+            call = self._solver(warm, time_limit_s, profile)
+            args = dict(x0=x0, p=params, lbx=lbx, ubx=ubx)
+            if warm:
+                args.update(lam_x0=lam_x0, lam_g0=lam_g0)
+            try:
+                res, stats = call(**args)
+            except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN in the model)
+                raise PlannerError(f"optimize: the solver failed ({str(exc).splitlines()[0][:120]})") from None
+            if newton_its:
+                solver = "ipopt (newton did not converge)"
         solve_s = time.perf_counter() - t0
         xs = res["x"]
         n_cells = n_p * n_l
@@ -514,8 +552,8 @@ class PlateProblem:
         return Solution(
             power_w=power, idt_s=np.maximum(idt, 0.0), ilt_k=ilt, objective=float(res["f"][0]),
             status=str(stats.get("return_status", "unknown")), success=bool(stats.get("success", False)),
-            iterations=int(stats.get("iter_count", -1)), solve_s=solve_s, build_s=self.build_s,
-            x=xs, lam_x=res["lam_x"], lam_g=res["lam_g"],
+            iterations=int(stats.get("iter_count", -1)) + (newton_its if solver != "newton" else 0),
+            solve_s=solve_s, build_s=self.build_s, x=xs, lam_x=res["lam_x"], lam_g=res["lam_g"], solver=solver,
         )
 
     def initial_guess(self, data: PlateData, bounds: Bounds, u_nom: float,

@@ -184,8 +184,7 @@ class ConductanceEstimator:
         else:
             mat = self.constants()
             g_now = max(float(phi @ self.theta[: self.n_g]), 0.0)
-            t_hat = float(layer_map(ilt_k, area_m2, power_w, exposure_s, off, g_now, mat))
-            dtdg = self._dtdg(ilt_k, area_m2, power_w, exposure_s, off, g_now, mat)
+            t_hat, dtdg = self._map_and_slope(ilt_k, area_m2, power_w, exposure_s, off, g_now, mat)
             # y = ILT_next - T_hat + h . theta_now  =  h . theta  (linearised about theta_now)
             h = dtdg * phi
             if self.estimates_eta:
@@ -214,11 +213,17 @@ class ConductanceEstimator:
         return True
 
     def _dtdg(self, ilt_k, area_m2, power_w, exposure_s, off_s, g, mat: ThermalConstants) -> float:
+        return self._map_and_slope(ilt_k, area_m2, power_w, exposure_s, off_s, g, mat)[1]
+
+    @staticmethod
+    def _map_and_slope(ilt_k, area_m2, power_w, exposure_s, off_s, g, mat: ThermalConstants) -> tuple[float, float]:
+        """The layer map's ILT_k+1 [K] at G = g [W/K] and its slope in G [K/(W/K)] (a central
+        difference), from one evaluation of the map over the three conductances."""
         dg = max(abs(g) * _DG_REL, 1e-8)
         lo = max(g - dg, 0.0)
         hi = lo + 2 * dg
-        f = layer_map(ilt_k, area_m2, power_w, exposure_s, off_s, np.array([lo, hi]), mat)
-        return float((f[1] - f[0]) / (hi - lo))
+        f = layer_map(ilt_k, area_m2, power_w, exposure_s, off_s, np.array([g, lo, hi]), mat)
+        return float(f[0]), float((f[2] - f[1]) / (hi - lo))
 
     # -- resume ----------------------------------------------------------------------------
 

@@ -45,6 +45,7 @@ the online model its parameters. A fallback is also a warning of the layer.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -81,6 +82,8 @@ class MpcParams:
     # A plan at P_low for its first layer only (next layer above P_low, no dwell planned) keeps
     # heating mode just above P_low instead of switching Algorithm 1 to cooling.
     keep_heating: bool = False
+    # Warm-started layers try the active-set Newton method (planner.ocp.newton) before IPOPT.
+    newton: bool = True
 
 
 @dataclass(frozen=True)
@@ -120,7 +123,8 @@ class MpcController(SwitchedController):
                 planned[: min(n_l, len(self.plan_idt))] = self.plan_idt[:n_l]
             self.plan_idt = planned
         self._warm = None  # (layer, x, lam_x, lam_g) of the last successful solve
-        self._padded = None  # (model parameters, padded plate data, its coefficients)
+        self._padded = None  # the padded plate data (_geometry)
+        self._coef = None  # (model key, first, stop, G, coefficients) of padded layers [first, stop) (_block)
         self._solved_layer = -1
         self._power: dict[str, float] = {}
         self._stays_low: dict[str, bool] = {}
@@ -156,76 +160,94 @@ class MpcController(SwitchedController):
             t0, t1 = prev_ilt.get(part), ilt_k.get(part)
             if not pl.active[i, j] or t0 is None or t1 is None:
                 continue
-            area, te, other = float(pl.area_m2[i, j]), float(pl.exposure_s[i, j]), float(pl.other_laser_s[i, j])
             power = float(prev_power[part])
             # The estimator and the bias see the power at which the planning model responds as
             # the gain-corrected window does (the applied power without a correction): all three
             # read the same map; otherwise the estimator turns the gain's error into G.
             p_ref = float(self.ff[part][min(j, len(self.ff[part]) - 1)])
             if self.estimator is not None:
-                self.estimator.update(t0, t1, area, self._model_power(area, te, other, power, p_ref), te, other,
-                                      self._idt)
+                area, te, other = float(pl.area_m2[i, j]), float(pl.exposure_s[i, j]), float(pl.other_laser_s[i, j])
+                self.estimator.update(t0, t1, area, self._model_power(i, j, power, p_ref), te, other, self._idt)
             if self.mp.bias_gain > 0:  # with the updated model
-                pred = self._one_step(t0, area, te, other, self._model_power(area, te, other, power, p_ref), self._idt)
+                pred = self._one_step(i, j, t0, self._model_power(i, j, power, p_ref), self._idt)
                 self.bias[part] += self.mp.bias_gain * ((t1 - pred) - self.bias[part])
 
-    def _model_power(self, area_m2: float, exposure_s: float, other_s: float, power_w: float, p_ref_w: float) -> float:
-        """The power [W] at which the planning model's map equals the gain-corrected map
-        (:meth:`_scaled`) at power_w [W]: p_ref + (gain' / gain) (power - p_ref), p_ref [W] the
-        feed-forward. The map is affine in power, so this is exact; power_w itself when there
-        is no correction."""
+    def _cell(self, i: int, j: int) -> LayerCoefficients:
+        """The layer map's coefficients (no bias) of part i's plate layer index j, current model."""
+        c = self._block(j, j + 1)[1]
+        return LayerCoefficients(*(float(v[i, 0]) for v in (c.slope, c.offset_k, c.gain_k_per_w, c.t_inf_k, c.tau_s)))
+
+    def _model_power(self, i: int, j: int, power_w: float, p_ref_w: float) -> float:
+        """The power [W] at which the planning model's map of part i's layer index j equals the
+        gain-corrected map (:meth:`_scaled`) at power_w [W]: p_ref + (gain' / gain) (power -
+        p_ref), p_ref [W] the feed-forward. The map is affine in power, so this is exact;
+        power_w itself when there is no correction."""
         if self.mp.dc_gain_k_per_w is None:
             return power_w
-        g = effective_g(self.conductance_model(), area_m2)
-        c = layer_coefficients(area_m2, exposure_s, other_s, g, self.constants())
+        c = self._cell(i, j)
         new, _ = self._scaled(c.gain_k_per_w, c.offset_k, c.slope, p_ref_w)
-        return float(p_ref_w + float(new) / float(c.gain_k_per_w) * (power_w - p_ref_w))
+        return float(p_ref_w + float(new) / c.gain_k_per_w * (power_w - p_ref_w))
 
-    def _one_step(self, ilt_k: float, area_m2: float, exposure_s: float, other_s: float, power_w: float,
-                  idt_s: float) -> float:
-        """The planning model's map without bias: ILT_k+1 [K] from ILT_k [K] of one layer at
-        power_w [W] (give :meth:`_model_power`'s power for the gain-corrected map)."""
-        mat = self.constants()
-        g = effective_g(self.conductance_model(), area_m2)
-        return float(next_ilt(layer_coefficients(area_m2, exposure_s, other_s, g, mat), ilt_k, power_w, idt_s))
+    def _one_step(self, i: int, j: int, ilt_k: float, power_w: float, idt_s: float) -> float:
+        """The planning model's map without bias: ILT_k+1 [K] of part i's layer index j from
+        ILT_k [K] at power_w [W] (give :meth:`_model_power`'s power for the gain-corrected map)."""
+        return float(next_ilt(self._cell(i, j), ilt_k, power_w, idt_s))
 
     # -- the window ------------------------------------------------------------------------
 
-    def _plate_padded(self):
-        """The plate's data and layer coefficients without bias, padded with H inactive layers,
-        for the current model: computed again only when the model changed."""
-        model, mat = self.conductance_model(), self.constants()
-        key = (*model.params.values(), mat.absorptivity)
-        if self._padded is None or self._padded[0] != key:
+    def _geometry(self) -> PlateData:
+        """The plate's data padded with H layers without a layer (no model in it yet)."""
+        if self._padded is None:
             pl, n_p = self.plate, self.plate.area_m2.shape[0]
             pad = np.zeros((n_p, self.h))
 
-            def ext(v, fill=0.0):
-                return np.concatenate([v, pad + fill], axis=1)
+            def ext(v):
+                return np.concatenate([v, pad], axis=1)
 
-            active = ext(pl.active.astype(float)).astype(bool)
-            area = ext(pl.area_m2)
-            g = effective_g(model, np.where(active, area, 1e-6))
-            full = PlateData(area_m2=area, exposure_s=ext(pl.exposure_s), other_laser_s=ext(pl.other_laser_s),
-                             g_w_per_k=g, active=active, t_ref_k=np.array([self.t_ref[p] for p in self.parts], float),
-                             ilt0_k=np.zeros(n_p), buffer_layers=0)
-            self._padded = (key, full, full.coefficients(mat))
-        return self._padded[1], self._padded[2]
+            self._padded = PlateData(
+                area_m2=ext(pl.area_m2), exposure_s=ext(pl.exposure_s), other_laser_s=ext(pl.other_laser_s),
+                g_w_per_k=ext(np.zeros_like(pl.area_m2)), active=ext(pl.active.astype(float)).astype(bool),
+                t_ref_k=np.array([self.t_ref[p] for p in self.parts], float), ilt0_k=np.zeros(n_p),
+                buffer_layers=0)
+        return self._padded
+
+    def _block(self, start: int, stop: int) -> tuple[np.ndarray, LayerCoefficients]:
+        """G [W/K] and the layer map's coefficients (no bias) of the padded plate layer indices
+        [start, stop), for the current model. Computed for the whole plate once while the model
+        stays as it is; with the online model (new parameters every layer) for H + 1 layers
+        from ``start``, which covers the next layer's one-step prediction and window too."""
+        model, mat = self.conductance_model(), self.constants()
+        key = (*model.params.values(), mat.absorptivity)
+        b = self._coef
+        if b is None or b[0] != key or not (b[1] <= start and stop <= b[2]):
+            geo = self._geometry()
+            lo, hi = (0, geo.shape[1]) if self.estimator is None else (start, min(start + self.h + 1, geo.shape[1]))
+            cols = slice(lo, max(hi, stop))
+            part = PlateData(area_m2=geo.area_m2[:, cols], exposure_s=geo.exposure_s[:, cols],
+                             other_laser_s=geo.other_laser_s[:, cols], g_w_per_k=geo.g_w_per_k[:, cols],
+                             active=geo.active[:, cols], t_ref_k=geo.t_ref_k, ilt0_k=geo.ilt0_k, buffer_layers=0)
+            g = effective_g(model, np.where(part.active, part.area_m2, 1e-6))
+            part = dataclasses.replace(part, g_w_per_k=g)
+            b = self._coef = (key, cols.start, cols.stop, g, part.coefficients(mat))
+        _, first, _, g, c = b
+        w = slice(start - first, stop - first)
+        return g[:, w], LayerCoefficients(*(v[:, w] for v in (c.slope, c.offset_k, c.gain_k_per_w, c.t_inf_k,
+                                                                c.tau_s)))
 
     def _window(self, layer: int, ilt0: np.ndarray) -> tuple[PlateData, LayerCoefficients]:
         """The NLP's data for the H plate layers from ``layer`` on, started from ilt0 [K]
         (n_parts,), and its layer coefficients (the plate's, sliced, with the bias added)."""
-        full, c = self._plate_padded()
+        geo = self._geometry()
         w = slice(layer - 1, layer - 1 + self.h)
+        g, c = self._block(w.start, w.stop)
         bias = np.array([self.bias[p] for p in self.parts], float)
-        data = PlateData(area_m2=full.area_m2[:, w], exposure_s=full.exposure_s[:, w],
-                         other_laser_s=full.other_laser_s[:, w], g_w_per_k=full.g_w_per_k[:, w],
-                         active=full.active[:, w], t_ref_k=full.t_ref_k, ilt0_k=ilt0, buffer_layers=0, bias_k=bias)
+        data = PlateData(area_m2=geo.area_m2[:, w], exposure_s=geo.exposure_s[:, w],
+                         other_laser_s=geo.other_laser_s[:, w], g_w_per_k=g,
+                         active=geo.active[:, w], t_ref_k=geo.t_ref_k, ilt0_k=ilt0, buffer_layers=0, bias_k=bias)
         act = data.active
         p_ref = np.stack([self._ff_window(p, layer) for p in self.parts])
-        gain, offset = self._scaled(c.gain_k_per_w[:, w], c.offset_k[:, w], c.slope[:, w], p_ref, act)
-        coef = LayerCoefficients(c.slope[:, w], np.where(act, offset + bias[:, None], 0.0),
-                                 gain, c.t_inf_k[:, w], c.tau_s[:, w])
+        gain, offset = self._scaled(c.gain_k_per_w, c.offset_k, c.slope, p_ref, act)
+        coef = LayerCoefficients(c.slope, np.where(act, offset + bias[:, None], 0.0), gain, c.t_inf_k, c.tau_s)
         return data, coef
 
     def _ff_window(self, part: str, layer: int) -> np.ndarray:
@@ -276,11 +298,12 @@ class MpcController(SwitchedController):
         ilt0 = np.array([self.s[p].history[-1] if self.s[p].history else self.t_ref[p] for p in self.parts], float)
         data, coef = self._window(layer, ilt0)
         x0, lam_x, lam_g = self._shifted(layer)
-        status, solve_s, iters, cold_retry = "exception", 0.0, -1, False
+        status, solve_s, iters, cold_retry, solver = "exception", 0.0, -1, False, "ipopt"
         try:
             sol = self.problem.solve(data, self.bounds, self.mp.weights, x0=x0, lam_x0=lam_x, lam_g0=lam_g,
-                                     time_limit_s=self.mp.budget_s, profile="mpc", coefficients=coef)
-            solve_s, iters = sol.solve_s, sol.iterations
+                                     time_limit_s=self.mp.budget_s, profile="mpc", coefficients=coef,
+                                     newton=self.mp.newton)
+            solve_s, iters, solver = sol.solve_s, sol.iterations, sol.solver
             left = self.mp.budget_s - (time.perf_counter() - t0)
             if x0 is not None and not (sol.success or sol.status in _OK) and left > 0:
                 # An interior-point warm start can stall when the data moved (a new bias, a
@@ -311,8 +334,8 @@ class MpcController(SwitchedController):
             status = f"exception: {str(exc).splitlines()[0][:100]}"
         total = time.perf_counter() - t0
         self.last_timing = {"solve_s": solve_s, "total_s": total, "iterations": iters, "status": status,
-                            "warm": x0 is not None}
-        self._record["mpc"] = {"status": status, "solve_ms": round(1000 * solve_s, 3),
+                            "warm": x0 is not None, "solver": solver}
+        self._record["mpc"] = {"status": status, "solver": solver, "solve_ms": round(1000 * solve_s, 3),
                                "total_ms": round(1000 * total, 3), "iterations": iters,
                                "fallback": self._fell_back, "warm": x0 is not None, "cold_retry": cold_retry}
 
@@ -411,7 +434,8 @@ def mpc_policy(opts, cfg, ctx, plan, workspace, table, base: SwitchedController)
     corrected = bool(opts.online_model) and not opts.mpc_model_gain
     dc = base.model.dc_gain_k_per_w if corrected else None
     params = MpcParams(horizon=opts.mpc_horizon or None, weights=weights, budget_s=opts.mpc_budget_s,
-                       replan_dwell=opts.mpc_replan_dwell, dc_gain_k_per_w=dc)
+                       replan_dwell=opts.mpc_replan_dwell, dc_gain_k_per_w=dc,
+                       newton=opts.mpc_solver == "newton")
     est = ConductanceEstimator(mf.model, mf.constants) if opts.online_model else None
     return MpcController(base.parts, base.t_ref, base.ff, base.plan_idt, base.model, base.p, base.lo, base.hi,
                          plate=grid, mat=mf.constants, model=mf.model, mpc=params,
