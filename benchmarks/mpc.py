@@ -1,7 +1,8 @@
-"""Time the MPC's per-layer step (`planner run --closed-loop --mpc`) on the totem.
+"""Time the MPC's per-layer step (`planner run --closed-loop --mpc`) on the totem, against do-mpc.
 
-    .venv/bin/python benchmarks/mpc.py                 # ~1 min on a 2-core machine
-    .venv/bin/python benchmarks/mpc.py --horizons 200 --layers 300
+    .venv/bin/python benchmarks/mpc.py                 # ~3 min on a 2-core machine
+    .venv/bin/python benchmarks/mpc.py --horizons 200 --layers 300 --online-model
+    .venv/bin/python benchmarks/mpc.py --solver ipopt --no-peer   # IPOPT every layer, as before Newton
 
 In one process (imports, slicing and the problem's build not timed). The totem
 (``examples/stl/totem.stl``, 1000 layers) is sliced into a temporary workspace by planner's own
@@ -15,12 +16,17 @@ is the planning model itself with 1.5 K of camera noise (domain.md, "Camera"), c
 T_ref after the recoat wherever the model's pre-dwell temperature is above it (what the
 cooling mode's snapshots do). Per layer:
 
-- solver = the IPOPT call inside ``PlateProblem.solve`` (``Solution.solve_s``: the buffered
-  CasADi call, argument copies included);
+- solver = the solver call inside ``PlateProblem.solve`` (``Solution.solve_s``): the
+  active-set Newton method of :mod:`planner.ocp.newton` from the shifted solution, IPOPT when
+  it does not converge or there is no warm start (``--solver ipopt``: IPOPT every layer);
 - overhead = the rest of the step: the one-step bias and (``--online-model``) the RLS update
   (``_innovate``), the window's data, the warm start's shift, the parameter vector and bounds
   (``MpcController._solve``'s wall time less the solver's, plus ``_innovate``);
 - step = both.
+
+The peer, do-mpc (``pip install -e .[bench]``; skipped if absent or ``--no-peer``), runs the
+same steps on the same window data and machine (:func:`dompc_peer`) for ``--peer-layers``
+layers, and the ratio of the median steps is printed.
 
 A benchmark prints numbers; it asserts nothing about seconds.
 """
@@ -41,13 +47,14 @@ T_REF_K = 923.15
 NOISE_K = 1.5
 
 
-def _controller(ws, cfg, horizon: int, online: bool):
+def _controller(ws, cfg, horizon: int, online: bool, solver: str = "newton"):
     from planner.runtime import stage as st
     from planner.slicing.table import LayerTable
 
     table = LayerTable.from_csv(ws.path("layers.csv"))
     ctx = st._context(table, cfg, {p: T_REF_K for p in table.parts}, st._loops(ws, cfg))
-    opts = st.RunOptions("closed-loop", t_ref_k={"": T_REF_K}, mpc=True, mpc_horizon=horizon, online_model=online)
+    opts = st.RunOptions("closed-loop", t_ref_k={"": T_REF_K}, mpc=True, mpc_horizon=horizon, online_model=online,
+                         mpc_solver=solver)
     return st._policy(opts, cfg, ws, table, ctx)
 
 
@@ -67,7 +74,7 @@ def bench(ctl, first: int, last: int, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     part = ctl.parts[0]
     ilt = T_REF_K + 5.0
-    rows = {"solver_ms": [], "overhead_ms": [], "step_ms": [], "iterations": [], "status": []}
+    rows = {"solver_ms": [], "overhead_ms": [], "step_ms": [], "iterations": [], "status": [], "solver": []}
     for layer in range(first, last + 1):
         t0 = time.perf_counter()
         ctl._innovate(layer, {part: ilt})
@@ -82,9 +89,125 @@ def bench(ctl, first: int, last: int, seed: int = 0) -> dict:
         rows["step_ms"].append(1e3 * total)
         rows["iterations"].append(t["iterations"])
         rows["status"].append(t["status"])
+        rows["solver"].append(t["solver"])
         power = ctl._power.get(part, ctl.hi) if not ctl._fell_back else 150.0
         ctl._prev = (layer, {part: ilt}, {part: power})
         ilt, ctl._idt = _machine_step(ctl, layer - 1, ilt, power, rng)
+    return rows
+
+
+def dompc_peer(ctl, first: int, last: int, seed: int = 0) -> dict | None:
+    """The same receding-horizon step with do-mpc (the issue's peer), or None if it is not
+    installed (``pip install -e .[bench]``).
+
+    The same window (H layers from the controller's ``_window``: its layer coefficients, bias
+    and gain included), the same scaled variables, bounds and objective terms as
+    PlateProblem's: a discrete-time do-mpc model with the ILT as state, power and dwell as
+    inputs and the coefficients and weights as time-varying parameters; do-mpc's rterm is the
+    power-step term (it also weighs the step from the last applied power, ours does not);
+    IPOPT with MUMPS through do-mpc's own CasADi NLP, warm-started by do-mpc from its last
+    solution. The same "machine" and noise as :func:`bench`. step = ``make_step`` (do-mpc's
+    time-varying-parameter callback included), wall clock.
+    """
+    try:
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            import do_mpc
+    except ImportError:
+        return None
+    import casadi
+
+    casadi.GlobalOptions.setNumpyMode(-1)  # do-mpc calls numpy on CasADi values: keep the legacy result, quietly
+    from planner.ocp.problem import (DPOWER_UNIT_W, ENERGY_UNIT_J, IDT_SCALE_S, T_SCALE_K, TRACK_UNIT,
+                                     _scaled_coefficients)
+    from planner.thermal.affine import next_ilt
+
+    h, w = ctl.h, ctl.mp.weights
+    span = ctl.hi - ctl.lo
+    model = do_mpc.model.Model("discrete", "SX")
+    x = model.set_variable("_x", "x")
+    u = model.set_variable("_u", "u")
+    d = model.set_variable("_u", "d")
+    names = ("slope", "offset", "gain", "t_inf", "tau", "track_a", "track_w", "energy_w")
+    tv = {n: model.set_variable("_tvp", n) for n in names}
+    model.set_rhs("x", next_ilt(tuple(tv[n] for n in names[:5]), x, u, d))
+    model.setup()
+    mpc = do_mpc.controller.MPC(model)
+    mpc.settings.n_horizon = h
+    mpc.settings.t_step = 1.0
+    mpc.settings.store_full_solution = False
+    mpc.settings.supress_ipopt_output()
+    err = tv["track_a"] * x - 1.0 / TRACK_UNIT
+    mpc.set_objective(lterm=tv["track_w"] * err ** 2 + w.idt * IDT_SCALE_S * d + tv["energy_w"] * u,
+                      mterm=tv["track_w"] * err ** 2)
+    mpc.set_rterm(u=w.dpower * (span / DPOWER_UNIT_W) ** 2, d=0.0)
+    mpc.bounds["lower", "_u", "u"], mpc.bounds["upper", "_u", "u"] = 0.0, 1.0
+    mpc.bounds["lower", "_u", "d"], mpc.bounds["upper", "_u", "d"] = 0.0, ctl.bounds.max_idt_s / IDT_SCALE_S
+    template = mpc.get_tvp_template()
+    window = {}
+
+    # The parameters' places in the template's flat vector, found once: writing them per
+    # element through the structure (template["_tvp", k, name] = v, as do-mpc's examples do)
+    # took 63 ms of an 90 ms step at 200 layers; through the flat vector it is noise.
+    stages = np.minimum(np.arange(h + 1), h - 1)
+    index = {n: [int(np.ravel(template.f["_tvp", k, n])[0]) for k in range(h + 1)] for n in names}
+
+    def tvp(t_now):
+        t0 = time.perf_counter()
+        values = dict(zip(names[:5], (np.asarray(v, float)[stages] for v in window["coef"])))
+        values["track_a"] = np.full(h + 1, window["a"])
+        values["track_w"] = np.r_[0.0, np.full(h, w.track)]
+        values["energy_w"] = np.asarray(window["energy"], float)[stages]
+        flat = np.array(template.master).ravel()
+        for n in names:
+            flat[index[n]] = values[n]
+        template.master = casadi.DM(flat)
+        window["tvp_s"] = time.perf_counter() - t0
+        return template
+
+    def fill(layer, ilt):
+        data, coef = ctl._window(layer, np.array([ilt]))
+        window["coef"] = [np.asarray(v)[0] for v in _scaled_coefficients(coef, ctl.lo, span)]
+        window["a"] = T_SCALE_K / (T_REF_K * TRACK_UNIT)
+        window["energy"] = w.energy * span / ENERGY_UNIT_J * np.where(data.active[0], data.exposure_s[0], 0.0)
+
+    ilt = T_REF_K + 5.0
+    fill(first, ilt)
+    mpc.set_tvp_fun(tvp)
+    mpc.setup()
+
+    class Timed:  # do-mpc's nlpsol, timed: how much of make_step is IPOPT
+        def __init__(self, solver):
+            self.solver, self.last_s = solver, 0.0
+
+        def __call__(self, *a, **k):
+            t = time.perf_counter()
+            out = self.solver(*a, **k)
+            self.last_s = time.perf_counter() - t
+            return out
+
+        def __getattr__(self, name):
+            return getattr(self.solver, name)
+
+    timed = mpc.S = Timed(mpc.S)
+    rng = np.random.default_rng(seed)
+    rows = {"step_ms": [], "status": [], "iterations": [], "solver_ms": [], "tvp_ms": []}
+    for layer in range(first, last + 1):
+        t0 = time.perf_counter()
+        fill(layer, ilt)
+        if layer == first:
+            mpc.x0 = np.array([ilt / T_SCALE_K])
+            mpc.set_initial_guess()
+        u0 = mpc.make_step(np.array([ilt / T_SCALE_K]))
+        rows["step_ms"].append(1e3 * (time.perf_counter() - t0))
+        rows["status"].append(mpc.solver_stats["return_status"])
+        rows["iterations"].append(mpc.solver_stats["iter_count"])
+        rows["solver_ms"].append(1e3 * timed.last_s)
+        rows["tvp_ms"].append(1e3 * window["tvp_s"])
+        power = ctl.lo + span * float(u0[0, 0])
+        ilt, _ = _machine_step(ctl, layer - 1, ilt, power, rng)
     return rows
 
 
@@ -98,6 +221,10 @@ def main() -> None:
     ap.add_argument("--horizons", default="200,0", help="window lengths [layers], 0 = the full remaining horizon")
     ap.add_argument("--layers", type=int, default=900, help="MPC steps per case (after the 100 buffer layers)")
     ap.add_argument("--online-model", action="store_true", help="also update the RLS estimate every step")
+    ap.add_argument("--solver", choices=("newton", "ipopt"), default="newton",
+                    help="the MPC's solver for warm-started layers (planner run --mpc-solver)")
+    ap.add_argument("--no-peer", dest="peer", action="store_false", help="skip do-mpc")
+    ap.add_argument("--peer-layers", type=int, default=100, help="do-mpc steps per case")
     args = ap.parse_args()
 
     import casadi
@@ -115,7 +242,7 @@ def main() -> None:
         print(f"{'case':28s} {'':9s} {'median':>7s} {'p95':>7s} {'max':>7s}  [ms]")
         for h in (int(x) for x in args.horizons.split(",")):
             t0 = time.perf_counter()
-            ctl = _controller(ws, cfg, h, args.online_model)
+            ctl = _controller(ws, cfg, h, args.online_model, args.solver)
             build = time.perf_counter() - t0
             first = ctl.p.buffer_layers + 1
             last = min(first + args.layers - 1, ctl.plate.area_m2.shape[1])
@@ -127,6 +254,21 @@ def main() -> None:
             it = np.asarray(rows["iterations"])
             print(f"{'':28s} {len(it)} steps, {ok} solved, iterations median {statistics.median(it):g}, max "
                   f"{it.max()}; controller + problem built in {build:.2f} s")
+            used = {k: sum(1 for v in rows["solver"] if v == k) for k in sorted(set(rows["solver"]))}
+            print(f"{'':28s} solved by: " + ", ".join(f"{k} {n}" for k, n in used.items()))
+            if args.peer:
+                ctl_p = _controller(ws, cfg, h, args.online_model)
+                peer = dompc_peer(ctl_p, first, min(first + args.peer_layers - 1, last))
+                if peer is None:
+                    print(f"{'':28s} do-mpc not installed (pip install -e .[bench]): no peer")
+                else:
+                    ok_p = sum(st == "Solve_Succeeded" for st in peer["status"])
+                    ratio = np.median(peer["step_ms"]) / np.median(rows["step_ms"])
+                    print(f"{name:28s} {'do-mpc':9s} {_stats(peer['step_ms'])}")
+                    print(f"{name:28s} {'its IPOPT':9s} {_stats(peer['solver_ms'])}")
+                    print(f"{name:28s} {'its tvp':9s} {_stats(peer['tvp_ms'])}")
+                    print(f"{'':28s} {len(peer['status'])} steps, {ok_p} solved, IPOPT iterations median "
+                          f"{statistics.median(peer['iterations']):g}; do-mpc median / planner median step = x{ratio:.1f}")
             cold = [s for s in rows["status"] if "cold" in s]
             if cold or ok < len(it):
                 print(f"{'':28s} cold retries {len(cold)}; others: "

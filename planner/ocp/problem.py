@@ -449,15 +449,24 @@ class PlateProblem:
         te = np.where(act, data.exposure_s, 0.0)
         constant = (weights.energy * self.power_min_w * te.sum() / ENERGY_UNIT_J
                     + np.sum(track[:, 0] * (a[:, 0] * x0 - 1.0 / TRACK_UNIT) ** 2))
-        pad = np.ones(self._n_pad - n_p * (n_l - 1))  # harmless coefficients for the padding cells
-        return np.concatenate([
-            *(np.r_[np.broadcast_to(v, (n_p, n_l))[:, :-1].ravel(), pad]
-              for v in _scaled_coefficients(c, self.power_min_w, span)),
-            a[:, 1:].ravel(), track[:, 1:].ravel(),
-            (weights.dpower * (span / DPOWER_UNIT_W) ** 2 * smooth[:, 1:]).ravel(),
-            (weights.energy * span / ENERGY_UNIT_J * te).ravel(),
-            x0, [constant, weights.idt * IDT_SCALE_S],
-        ])
+        # Written piece by piece into one new vector (np.r_ / concatenate of eleven pieces cost
+        # a quarter of a millisecond per MPC step); the padding cells get harmless coefficients.
+        n_s, n_pad = n_p * (n_l - 1), self._n_pad
+        out = np.empty(self._n_par)
+        at = 0
+        for v in _scaled_coefficients(c, self.power_min_w, span):
+            block = out[at: at + n_pad]
+            block[:n_s].reshape(n_p, n_l - 1)[...] = np.broadcast_to(v, (n_p, n_l))[:, :-1]
+            block[n_s:] = 1.0
+            at += n_pad
+        for v in (a[:, 1:], track[:, 1:], weights.dpower * (span / DPOWER_UNIT_W) ** 2 * smooth[:, 1:]):
+            out[at: at + n_s].reshape(n_p, n_l - 1)[...] = v
+            at += n_s
+        out[at: at + n_p * n_l] = (weights.energy * span / ENERGY_UNIT_J * te).ravel()
+        at += n_p * n_l
+        out[at: at + n_p] = x0
+        out[at + n_p:] = (constant, weights.idt * IDT_SCALE_S)
+        return out
 
     def decision_space(self, data: PlateData, bounds: Bounds,
                        coefficients: LayerCoefficients | None = None) -> "DecisionSpace":
