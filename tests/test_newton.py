@@ -127,7 +127,7 @@ def test_a_start_it_cannot_converge_from_is_reported_and_ipopt_takes_over(solved
     assert not res.success and res.status == "max_iter"
     ref = prob.solve(data, BOUNDS, Weights())
     sol = prob.solve(data, BOUNDS, Weights(), x0=start.x, lam_x0=start.lam_x, lam_g0=start.lam_g, newton=True)
-    assert sol.success and sol.solver in ("newton", "ipopt (newton did not converge)")
+    assert sol.success and (sol.solver == "newton" or sol.solver.startswith("ipopt (newton: "))
     assert sol.objective == pytest.approx(ref.objective, rel=1e-6)
     # the problem's own Newton (12 iterations) converges here; with one it cannot, and IPOPT solves
     prob._newton, kept = nw, prob._newton
@@ -135,7 +135,7 @@ def test_a_start_it_cannot_converge_from_is_reported_and_ipopt_takes_over(solved
         sol = prob.solve(data, BOUNDS, Weights(), x0=start.x, lam_x0=start.lam_x, lam_g0=start.lam_g, newton=True)
     finally:
         prob._newton = kept
-    assert sol.success and sol.solver == "ipopt (newton did not converge)"
+    assert sol.success and sol.solver == "ipopt (newton: max_iter)"
     assert sol.objective == pytest.approx(ref.objective, rel=1e-6)
 
 

@@ -140,7 +140,7 @@ class Solution:
     x: np.ndarray
     lam_x: np.ndarray
     lam_g: np.ndarray
-    solver: str = "ipopt"  # or "newton" (planner.ocp.newton, warm starts of the MPC)
+    solver: str = "ipopt"  # or "newton" (planner.ocp.newton, warm starts of the MPC), or "ipopt (newton: why it failed)"
 
 
 # Cells per SX block. The cell derivatives are SX over a block of this many cells, mapped over
@@ -527,14 +527,14 @@ class PlateProblem:
         warm = lam_x0 is not None and lam_g0 is not None
         params = self._parameters(data, weights, smooth, c)
         t0 = time.perf_counter()
-        solver, newton_its = "ipopt", 0
+        solver, newton_its, newton_status = "ipopt", 0, ""
         if newton and warm:
             if self._newton is None:
                 from planner.ocp.newton import ActiveSetNewton
 
                 self._newton = ActiveSetNewton(self)
             nr = self._newton.solve(x0, lam_g0, params, lbx, ubx)
-            newton_its = nr.iterations
+            newton_its, newton_status = nr.iterations, nr.status
             if nr.success:
                 res = {"x": nr.x, "f": np.array([nr.f]), "lam_x": nr.lam_x, "lam_g": nr.lam_g}
                 stats = {"return_status": nr.status, "success": True, "iter_count": nr.iterations}
@@ -548,8 +548,8 @@ class PlateProblem:
                 res, stats = call(**args)
             except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN in the model)
                 raise PlannerError(f"optimize: the solver failed ({str(exc).splitlines()[0][:120]})") from None
-            if newton_its:
-                solver = "ipopt (newton did not converge)"
+            if newton_its or newton_status:
+                solver = f"ipopt (newton: {newton_status})"
         solve_s = time.perf_counter() - t0
         xs = res["x"]
         n_cells = n_p * n_l
