@@ -11,7 +11,8 @@ In one process (imports, slicing and the problem's build not timed). The totem
 buffer 100 layers), for a 200-layer window and for the full remaining horizon (900 layers).
 
 Every layer after the buffer is one step of the receding horizon, warm-started from the
-previous layer's solution shifted by one (what a run of heating layers does): the "machine"
+previous layer's solution shifted by one (what a run of heating layers does; the statistics
+are over these, and the first step, which has nothing to start from, is printed apart): the "machine"
 is the planning model itself with 1.5 K of camera noise (domain.md, "Camera"), cooling to
 T_ref after the recoat wherever the model's pre-dwell temperature is above it (what the
 cooling mode's snapshots do). Per layer:
@@ -74,7 +75,8 @@ def bench(ctl, first: int, last: int, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     part = ctl.parts[0]
     ilt = T_REF_K + 5.0
-    rows = {"solver_ms": [], "overhead_ms": [], "step_ms": [], "iterations": [], "status": [], "solver": []}
+    rows = {"solver_ms": [], "overhead_ms": [], "step_ms": [], "iterations": [], "status": [], "solver": [],
+            "warm": []}
     for layer in range(first, last + 1):
         t0 = time.perf_counter()
         ctl._innovate(layer, {part: ilt})
@@ -90,6 +92,7 @@ def bench(ctl, first: int, last: int, seed: int = 0) -> dict:
         rows["iterations"].append(t["iterations"])
         rows["status"].append(t["status"])
         rows["solver"].append(t["solver"])
+        rows["warm"].append(bool(t["warm"]))
         power = ctl._power.get(part, ctl.hi) if not ctl._fell_back else 150.0
         ctl._prev = (layer, {part: ilt}, {part: power})
         ilt, ctl._idt = _machine_step(ctl, layer - 1, ilt, power, rng)
@@ -249,8 +252,12 @@ def main() -> None:
             rows = bench(ctl, first, last)
             name = f"window {ctl.h} layers" + (" (full)" if h == 0 else "")
             ok = sum(s.startswith("Solve_Succeeded") for s in rows["status"])
+            warm = np.asarray(rows["warm"])
             for key in ("step_ms", "solver_ms", "overhead_ms"):
-                print(f"{name:28s} {key[:-3]:9s} {_stats(rows[key])}")
+                print(f"{name:28s} {key[:-3]:9s} {_stats(np.asarray(rows[key])[warm])}")
+            cold_ms = np.asarray(rows["step_ms"])[~warm]
+            print(f"{'':28s} {warm.sum()} warm-started steps above; {len(cold_ms)} cold (the first: no solution "
+                  f"to start from) took {', '.join(f'{v:.2f}' for v in cold_ms)} ms")
             it = np.asarray(rows["iterations"])
             print(f"{'':28s} {len(it)} steps, {ok} solved, iterations median {statistics.median(it):g}, max "
                   f"{it.max()}; controller + problem built in {build:.2f} s")
@@ -263,10 +270,12 @@ def main() -> None:
                     print(f"{'':28s} do-mpc not installed (pip install -e .[bench]): no peer")
                 else:
                     ok_p = sum(st == "Solve_Succeeded" for st in peer["status"])
-                    ratio = np.median(peer["step_ms"]) / np.median(rows["step_ms"])
-                    print(f"{name:28s} {'do-mpc':9s} {_stats(peer['step_ms'])}")
-                    print(f"{name:28s} {'its IPOPT':9s} {_stats(peer['solver_ms'])}")
-                    print(f"{name:28s} {'its tvp':9s} {_stats(peer['tvp_ms'])}")
+                    # its first step starts from do-mpc's initial guess, not a solution: apart, like ours
+                    ratio = np.median(peer["step_ms"][1:]) / np.median(np.asarray(rows["step_ms"])[warm])
+                    print(f"{name:28s} {'do-mpc':9s} {_stats(peer['step_ms'][1:])}")
+                    print(f"{name:28s} {'its IPOPT':9s} {_stats(peer['solver_ms'][1:])}")
+                    print(f"{name:28s} {'its tvp':9s} {_stats(peer['tvp_ms'][1:])}")
+                    print(f"{'':28s} do-mpc's first step {peer['step_ms'][0]:.2f} ms")
                     print(f"{'':28s} {len(peer['status'])} steps, {ok_p} solved, IPOPT iterations median "
                           f"{statistics.median(peer['iterations']):g}; do-mpc median / planner median step = x{ratio:.1f}")
             cold = [s for s in rows["status"] if "cold" in s]

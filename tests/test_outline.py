@@ -30,7 +30,9 @@ def _assert_same(outline, sections, spacing_mm=0.1):
     angles = hatch_angles_rad(n, CFG)
     h_o, c_o = hatch_totals(*outline.edges(), angles, spacing_mm, n)
     h_s, c_s = hatch_totals(*sections.edges(), angles, spacing_mm, n)
-    np.testing.assert_allclose(h_o, h_s, rtol=1e-6, atol=1e-6)
+    # 10 nm of scan length: a sliver layer at the top of a tilted box (0.3 mm of hatch) differed
+    # by 1.7 nm between the two, from manifold3d's rounding of the section's vertices.
+    np.testing.assert_allclose(h_o, h_s, rtol=1e-6, atol=1e-5)
     assert c_o.tolist() == c_s.tolist()
 
 

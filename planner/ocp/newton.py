@@ -2,28 +2,35 @@
 
 The MPC (:mod:`planner.runtime.mpc`) solves nearly the same NLP at every layer: the window
 moved by one layer and the measured ILT changed a little. From the previous solution, shifted,
-an interior point (IPOPT) still needs 5 to 8 iterations, because it has to leave and re-enter
-the central path; each costs ~0.75 ms at 200 layers, mostly MUMPS' work on a KKT system that
-is only a band. This solver instead does what an active-set method does near a solution:
+an interior point (IPOPT) still needs 5 to 8 iterations, because it has to leave the bounds and
+come back along the central path; each costs ~0.75 ms at 200 layers, mostly MUMPS' work on a
+KKT system that is only a band. This solver does what an active-set method does near a
+solution:
 
 * **Semismooth Newton on the KKT conditions** (the primal-dual active-set method). With
-  r = grad f + J^T lambda, a bounded variable i is taken as held at its lower bound when
-  z_i - lb_i < r_i / C, at its upper bound when ub_i - z_i < -r_i / C (C = 10), else free; one Newton step
-  solves the linearised conditions for that guess: free rows H dz + J^T lambda' = -grad f,
-  held rows dz_i = bound_i - z_i, dynamics rows J dz = -g. When the guess is the solution's
-  active set, this is Newton's method on a smooth system (quadratic convergence); near a
-  solution the guess is right after one step.
+  r = grad f + J^T lambda, a power or dwell is taken as held at its lower bound when
+  z_i - lb_i < r_i / C, at its upper bound when ub_i - z_i < -r_i / C, else free (the states
+  are always free: their bounds only keep them positive). One Newton step solves the
+  linearised conditions of that guess: free rows H dz + J^T lambda' = -grad f, held rows
+  dz_i = bound_i - z_i, dynamics rows J dz = -g. With the solution's active set this is
+  Newton's method on a smooth system; from a shifted solution the guess is right after a
+  step or two.
 * **A banded solve.** The KKT matrix [[H, J^T], [J, 0]] of the multiple-shooting NLP couples
   only neighbouring layers, so with the unknowns sorted layer by layer
-  (:meth:`~planner.ocp.problem.PlateProblem.stages`) it is a band 3 P + 1 entries wide for P
-  parts; replacing a held variable's row by a unit row keeps that band. LAPACK's banded LU (scipy.linalg.solve_banded)
-  solves it in tens of microseconds.
+  (:meth:`~planner.ocp.problem.PlateProblem.stages`) it is a band of half-width 3 P + 1 for P
+  parts; a held variable's row replaced by a unit row keeps the band. LAPACK's banded LU
+  (``scipy.linalg.lapack.dgbsv``) solves it in ~90 us at 200 layers.
 * **The problem's own derivatives.** The gradient, constraint Jacobian and Lagrangian Hessian
-  are PlateProblem's CasADi functions (the ones IPOPT calls), evaluated through bound buffers.
+  are PlateProblem's CasADi functions (the ones IPOPT is given), evaluated in one CasADi call
+  per iteration that also forms the residuals, the next guess and the band's entries.
+* **Safeguards.** A step that does not lower the l1 merit f + nu |g|_1 is halved; the LU's
+  determinant sign is checked against the inertia of a minimum, and the Hessian of the free
+  variables shifted (as IPOPT does) when it is wrong; a free power or dwell that steps past a
+  bound is put on it.
 
-It is a local method with no globalisation: it accepts a solution only when the KKT
-conditions hold to the tolerances below, the multipliers of held bounds have the right sign
-and the guess no longer changes; otherwise it says it failed and the caller solves with IPOPT.
+A solution is accepted only when the KKT conditions hold to the tolerances below with the
+guess unchanged and the states inside their bounds; otherwise the result says it failed and
+why, and the caller solves with IPOPT (:meth:`PlateProblem.solve` with ``newton=True``).
 """
 
 from __future__ import annotations
@@ -33,14 +40,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# Converged when the dynamics' defects are below this (scaled ILT: 1e-9 of 1000 K = 1 uK)...
+# Converged when the dynamics' defects are below this (scaled ILT: 1e-8 of 1000 K = 10 uK)...
 PRIMAL_TOL = 1e-8
 # ... and the stationarity residual of the free variables below this (objective units per unit
 # of a scaled variable; the objective is ~1 per layer at 1 % tracking error). IPOPT's own tol
 # for the MPC is 1e-6 on the same quantity, scaled.
 DUAL_TOL = 1e-6
 _DELTAS = (0.0, 1e-4, 1e-2, 1.0)  # Hessian shifts tried until the KKT matrix's inertia fits a minimum
-_HALVINGS = 6
+_HALVINGS = 6  # of a step that does not lower the merit function, before taking what is left of it
 # The guess weighs a bound's distance against the multiplier estimate r / _C. With _C = 1 a
 # power at P_high (1 from P_low in scaled units) pushed down by r > 1 was taken as held at
 # P_low; with _C = 100 a power a hair above P_low with a small push was set free, overshot and
@@ -84,6 +91,7 @@ class ActiveSetNewton:
 
     def __init__(self, problem, max_iter: int = 12):
         import casadi as ca
+
         fns = problem.derivative_functions()
         self.max_iter = max_iter
         n_x, n_g, n_p = problem.n_x, problem.n_g, problem._n_par
