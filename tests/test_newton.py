@@ -71,7 +71,9 @@ def _numpy_objective(prob, data, x):
 def _check_same_optimum(prob, data, res, ref):
     """res (Newton) is IPOPT's optimum ref, feasible, within bounds, with consistent multipliers."""
     assert res.f == pytest.approx(ref.objective, rel=1e-6, abs=1e-6)
-    assert _numpy_objective(prob, data, res.x) == pytest.approx(res.f, rel=1e-7, abs=1e-7)
+    # the defects are up to 1e-7 of 1000 K per layer (newton.PRIMAL_TOL): the re-simulated
+    # objective agreed to 1.6e-7 (relative) in the worst example seen
+    assert _numpy_objective(prob, data, res.x) == pytest.approx(res.f, rel=1e-6, abs=1e-6)
     n_p = data.shape[0]
     np.testing.assert_allclose(res.x[: n_p * N + N], ref.x[: n_p * N + N], atol=2e-3)
     space = prob.decision_space(data, BOUNDS)

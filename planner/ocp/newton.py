@@ -40,8 +40,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# Converged when the dynamics' defects are below this (scaled ILT: 1e-8 of 1000 K = 10 uK)...
-PRIMAL_TOL = 1e-8
+# Converged when the dynamics' defects are below this (scaled ILT: 1e-7 of 1000 K = 0.1 mK)...
+PRIMAL_TOL = 1e-7
 # ... and the stationarity residual of the free variables below this (objective units per unit
 # of a scaled variable; the objective is ~1 per layer at 1 % tracking error). IPOPT's own tol
 # for the MPC is 1e-6 on the same quantity, scaled.
@@ -65,6 +65,8 @@ class NewtonResult:
     iterations: int
     status: str
     solve_s: float
+    factorizations: int = 0  # banded LUs (more than the steps when the Hessian was shifted)
+    halvings: int = 0  # steps halved by the merit backtracking
 
 
 class _Buffered:
@@ -183,6 +185,7 @@ class ActiveSetNewton:
         # passes and the method is Newton's.
         last = None  # (z, lambda, dz, new lambda, f, |g|_1) of the step being tried
         alpha, nu = 1.0, 2.0 * max(1.0, float(np.max(np.abs(lam_g0), initial=0.0)))
+        factorizations = halvings = 0
         with np.errstate(all="ignore"):
             for it in range(self.max_iter + 1):
                 try:
@@ -194,6 +197,7 @@ class ActiveSetNewton:
                 if last is not None and alpha > 0.5 ** _HALVINGS and (
                         not finite or f + nu * g1 > last[4] + nu * last[5] + 1e-9 * abs(last[4])):
                     alpha *= 0.5
+                    halvings += 1
                     np.clip(last[0] + alpha * last[2], self._clip_lo, self._clip_hi, out=self.z)
                     self.lam[:] = last[1] + alpha * (last[3] - last[1])
                     continue
@@ -222,6 +226,7 @@ class ActiveSetNewton:
                     flat[self._pos] = vals
                     flat[self._diag_pos] += lo + hi + delta * (1.0 - lo - hi)
                     lu, piv, step, info = dgbsv(self.lower, self.upper, ab, rhs, overwrite_ab=1, overwrite_b=0)
+                    factorizations += 1
                     flips = np.count_nonzero(lu[self.lower + self.upper] < 0) + np.count_nonzero(piv != self._piv_id)
                     minimum = info == 0 and flips % 2 == self.n_g % 2
                     if minimum:
@@ -240,4 +245,5 @@ class ActiveSetNewton:
                 self.lam[:] = lam_new
         x = np.clip(self.z, lbx, ubx)
         lam_x = np.where(lo + hi > 0, -r, 0.0) if ok else np.zeros(self.n_x)
-        return NewtonResult(x, self.lam.copy(), lam_x, float(f), ok, it, status, time.perf_counter() - t0)
+        return NewtonResult(x, self.lam.copy(), lam_x, float(f), ok, it, status, time.perf_counter() - t0,
+                            factorizations, halvings)

@@ -64,6 +64,11 @@ _PLAN_DWELL_S = 0.1  # a planned dwell above this counts as one [s] (IPOPT leave
 _OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
 
+def _fields(c: LayerCoefficients) -> tuple:
+    """The coefficient arrays in LayerCoefficients' order (dataclasses.astuple deep-copies them)."""
+    return c.slope, c.offset_k, c.gain_k_per_w, c.t_inf_k, c.tau_s
+
+
 @dataclass(frozen=True)
 class MpcParams:
     horizon: int | None = DEFAULT_HORIZON  # window [layers]; None: the full remaining horizon
@@ -125,6 +130,7 @@ class MpcController(SwitchedController):
         self._warm = None  # (layer, x, lam_x, lam_g) of the last successful solve
         self._padded = None  # the padded plate data (_geometry)
         self._coef = None  # (model key, first, stop, G, coefficients) of padded layers [first, stop) (_block)
+        self._pad_coef = None  # G and coefficients of a padding column (_padding)
         self._solved_layer = -1
         self._power: dict[str, float] = {}
         self._stays_low: dict[str, bool] = {}
@@ -175,7 +181,7 @@ class MpcController(SwitchedController):
     def _cell(self, i: int, j: int) -> LayerCoefficients:
         """The layer map's coefficients (no bias) of part i's plate layer index j, current model."""
         c = self._block(j, j + 1)[1]
-        return LayerCoefficients(*(float(v[i, 0]) for v in (c.slope, c.offset_k, c.gain_k_per_w, c.t_inf_k, c.tau_s)))
+        return LayerCoefficients(*(float(v[i, 0]) for v in _fields(c)))
 
     def _model_power(self, i: int, j: int, power_w: float, p_ref_w: float) -> float:
         """The power [W] at which the planning model's map of part i's layer index j equals the
@@ -211,6 +217,18 @@ class MpcController(SwitchedController):
                 buffer_layers=0)
         return self._padded
 
+    def _padding(self) -> tuple[np.ndarray, LayerCoefficients]:
+        """G and the coefficients of one padding column (no layer), (n_parts, 1), computed once."""
+        if self._pad_coef is None:
+            geo = self._geometry()
+            last = slice(geo.shape[1] - 1, geo.shape[1])
+            one = PlateData(area_m2=geo.area_m2[:, last], exposure_s=geo.exposure_s[:, last],
+                            other_laser_s=geo.other_laser_s[:, last], g_w_per_k=geo.g_w_per_k[:, last],
+                            active=geo.active[:, last], t_ref_k=geo.t_ref_k, ilt0_k=geo.ilt0_k, buffer_layers=0)
+            g = np.zeros_like(one.area_m2)  # what effective_g gives a cell without a layer does not matter
+            self._pad_coef = (g, dataclasses.replace(one, g_w_per_k=g).coefficients(self.mat))
+        return self._pad_coef
+
     def _block(self, start: int, stop: int) -> tuple[np.ndarray, LayerCoefficients]:
         """G [W/K] and the layer map's coefficients (no bias) of the padded plate layer indices
         [start, stop), for the current model. Computed for the whole plate once while the model
@@ -222,17 +240,29 @@ class MpcController(SwitchedController):
         if b is None or b[0] != key or not (b[1] <= start and stop <= b[2]):
             geo = self._geometry()
             lo, hi = (0, geo.shape[1]) if self.estimator is None else (start, min(start + self.h + 1, geo.shape[1]))
-            cols = slice(lo, max(hi, stop))
-            part = PlateData(area_m2=geo.area_m2[:, cols], exposure_s=geo.exposure_s[:, cols],
-                             other_laser_s=geo.other_laser_s[:, cols], g_w_per_k=geo.g_w_per_k[:, cols],
-                             active=geo.active[:, cols], t_ref_k=geo.t_ref_k, ilt0_k=geo.ilt0_k, buffer_layers=0)
+            hi = max(hi, stop)
+            # Past the plate's last layer every cell is padding, whose coefficients do not
+            # depend on the model: only the plate's own layers are computed.
+            real = slice(lo, max(min(hi, self.plate.area_m2.shape[1]), lo))
+
+            def cut(v):
+                return v[:, real]
+
+            part = PlateData(area_m2=cut(geo.area_m2), exposure_s=cut(geo.exposure_s),
+                             other_laser_s=cut(geo.other_laser_s), g_w_per_k=cut(geo.g_w_per_k),
+                             active=cut(geo.active), t_ref_k=geo.t_ref_k, ilt0_k=geo.ilt0_k, buffer_layers=0)
             g = effective_g(model, np.where(part.active, part.area_m2, 1e-6))
-            part = dataclasses.replace(part, g_w_per_k=g)
-            b = self._coef = (key, cols.start, cols.stop, g, part.coefficients(mat))
+            c = dataclasses.replace(part, g_w_per_k=g).coefficients(mat)
+            n_pad = hi - real.stop
+            if n_pad:
+                g_pad, c_pad = self._padding()
+                g = np.concatenate([g, np.repeat(g_pad, n_pad, axis=1)], axis=1)
+                c = LayerCoefficients(*(np.concatenate([v, np.repeat(w, n_pad, axis=1)], axis=1)
+                                        for v, w in zip(_fields(c), _fields(c_pad))))
+            b = self._coef = (key, lo, hi, g, c)
         _, first, _, g, c = b
         w = slice(start - first, stop - first)
-        return g[:, w], LayerCoefficients(*(v[:, w] for v in (c.slope, c.offset_k, c.gain_k_per_w, c.t_inf_k,
-                                                                c.tau_s)))
+        return g[:, w], LayerCoefficients(*(v[:, w] for v in _fields(c)))
 
     def _window(self, layer: int, ilt0: np.ndarray) -> tuple[PlateData, LayerCoefficients]:
         """The NLP's data for the H plate layers from ``layer`` on, started from ilt0 [K]
