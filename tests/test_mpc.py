@@ -301,8 +301,6 @@ def test_mpc_model_gain_turns_the_correction_off(pyramid):
 
 
 def test_mpc_solver_ipopt_solves_every_layer_with_ipopt(pyramid):
-    import json
-
     res = run("run", "--closed-loop", "--mpc", "--mpc-solver", "ipopt", "--mpc-horizon", "120", "--t-ref", T_REF,
               "--work", pyramid, "--id", "mpc-ipopt", "--seed", "3", "--json")
     assert res.exit_code == 0, res.output

@@ -634,7 +634,7 @@ class PlateProblem:
         start: were it to drift from the rule, a solve would take more iterations, no other
         plan (benchmarks/optimize.py compares the two).
         """
-        n_p, n_l = self.n_parts, self.n_layers
+        n_p = self.n_parts
         b = data.buffer_layers
         lo, hi, nominal = self.power_min_w, self.power_max_w, bounds.power_nominal_w
         max_idt = 0.0 if bounds.no_dwell else bounds.max_idt_s

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 
 import numpy as np
 
@@ -13,7 +12,7 @@ from planner.ocp.plan import COLUMNS, Plan
 from planner.ocp.problem import Bounds, PlateData, Solution, Weights, cached_problem
 from planner.ocp.rule import switched_rule
 from planner.slicing.table import LayerTable
-from planner.thermal.affine import next_ilt, pre_dwell
+from planner.thermal.affine import next_ilt
 from planner.thermal.model import ThermalConstants, effective_g
 from planner.thermal.modelfile import ModelFile
 from planner.workspace import Workspace, read_sidecar, sidecar, write_artefact

@@ -23,7 +23,6 @@ Heating law (Kavas et al. 2023), with the model xi+ = A xi + B u, y = C xi::
 from __future__ import annotations
 
 import json
-from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 

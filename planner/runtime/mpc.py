@@ -53,7 +53,7 @@ import numpy as np
 
 from planner.ocp.problem import Bounds, PlateData, Weights, cached_problem
 from planner.ocp.stage import WINDOW_TOL_W
-from planner.thermal.affine import LayerCoefficients, layer_coefficients, next_ilt
+from planner.thermal.affine import LayerCoefficients, next_ilt
 from planner.runtime.controller import HEATING, SwitchedController
 from planner.runtime.estimator import ConductanceEstimator
 from planner.thermal.model import ConductanceModel, ThermalConstants, effective_g

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 import signal
-import time as _time
 from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
@@ -25,7 +24,7 @@ import numpy as np
 from planner.errors import PlannerError
 from planner.runtime import camera as cam
 from planner.runtime.journal import Journal, LayerRecord
-from planner.runtime.machines.base import MachineError, Snapshot
+from planner.runtime.machines.base import Snapshot
 
 MAX_READ_RETRIES = 3
 

@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
-import json
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import numpy as np
 
@@ -18,7 +16,7 @@ from planner.runtime.machines.base import MachineError
 from planner.runtime.metrics import run_metrics
 from planner.runtime.run import GracefulStop, Reader, RunContext, StopRequested, run_layers
 from planner.slicing.table import LayerTable
-from planner.workspace import Workspace, read_sidecar, sha256_file
+from planner.workspace import Workspace, sha256_file
 
 MODES = ("uncontrolled", "static-idt", "open-loop", "excite", "closed-loop", "heating-only")
 

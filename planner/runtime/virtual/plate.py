@@ -24,7 +24,6 @@ T^3 by ~20 %); refreezing often enough costs more eigen-decompositions than TR-B
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import math
 from dataclasses import dataclass
