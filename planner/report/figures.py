@@ -682,12 +682,20 @@ def model_figure(run: str, records: dict[int, dict], path: Path) -> FigureInfo |
         k = np.array([s[0] for s in solved])
         ms = np.array([s[1]["total_ms"] for s in solved], float)
         fb = np.array([bool(s[1]["fallback"]) for s in solved])
-        a.plot(k, ms, ".", color="#2166ac", markersize=2.5,
-               label=f"MPC solve + overhead per heating layer\nmedian {np.median(ms):.1f} ms, max {np.max(ms):.1f} ms")
+        # Which solver solved the layer (journals before the Newton method have no "solver": IPOPT)
+        newton = np.array([s[1].get("solver", "ipopt") == "newton" for s in solved])
+        for sel, color, what in ((newton, "#2166ac", "Newton"), (~newton, "#e08214", "IPOPT")):
+            if sel.any():
+                a.plot(k[sel], ms[sel], ".", color=color, markersize=2.5,
+                       label=f"{what}: {sel.sum()} layers, median\n{np.median(ms[sel]):.1f} ms, "
+                             f"max {np.max(ms[sel]):.1f} ms")
         if fb.any():
             a.plot(k[fb], ms[fb], "x", color="#b2182b", markersize=4, label=f"fell back to the law ({fb.sum()})")
-        _ylim0(a, ms)
-        _ylabel(a, "solve [ms]")
+        if np.nanmax(ms) > 20 * max(np.nanmin(ms), 1e-3):
+            a.set_yscale("log")  # Newton's ~1 ms and IPOPT's tens of ms on one axis
+        else:
+            _ylim0(a, ms)
+        _ylabel(a, "MPC step [ms]")
     for a in axs[:, 0]:
         a.legend(**LEGEND)
     _xlim(axs, layers[0], layers[-1])
@@ -695,7 +703,8 @@ def model_figure(run: str, records: dict[int, dict], path: Path) -> FigureInfo |
     _title(fig, title, "from the journal's policy_layers")
     caption = ("Per layer: the online model's conductance parameters (RLS with forgetting on every measured ILT "
                "pair), the filtered one-step error the MPC adds to its model, and the wall-clock time of each "
-               "heating layer's solve (crosses: fallback to the feedback law).")
+               "heating layer's solve and overhead, by the solver that solved it (crosses: fallback to the "
+               "feedback law).")
     return _save(fig, path, path.stem, title, caption)
 
 
