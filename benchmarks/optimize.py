@@ -359,20 +359,6 @@ def nominal_start(prob, data, bounds) -> np.ndarray:
     return np.concatenate([u.ravel(), np.zeros(n_l), np.clip(ilt[:, 1:] / op.T_SCALE_K, 0.05, 10.0).ravel()])
 
 
-def rule_agreement(prob, data, bounds) -> float:
-    """Largest difference [W, s or K] between PlateProblem's sequential rule start and
-    planner.ocp.rule.switched_rule on the cells with a layer."""
-    from planner.ocp.rule import switched_rule
-
-    c = data.coefficients(prob.mat)
-    ilt, power, idt = prob._sequential_rule(data, bounds, c)
-    rule = switched_rule(c, data.active, data.ilt0_k, data.t_ref_k, data.buffer_layers, prob.power_min_w,
-                         prob.power_max_w, bounds.power_nominal_w, bounds.max_idt_s, bounds.fix_power, bounds.no_dwell)
-    act = np.asarray(data.active, bool)
-    return max(np.max(np.abs(power - rule.power_w)[act]), np.max(np.abs(idt - rule.idt_s)),
-               np.max(np.abs(ilt - rule.ilt_k)[act]))
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeat", type=int, default=7)
@@ -417,8 +403,6 @@ def main() -> None:
                              build=t_build, solve=t_solve, ipopt=ipopt_s, its=sol.iterations, warm=t_warm,
                              warm_its=warm.iterations, primal=t_primal, primal_its=primal.iterations,
                              obj=sol.objective, status=sol.status, stage=t_stage))
-            notes.append(f"{case.name}: sequential rule start vs planner.ocp.rule.switched_rule, max difference "
-                         f"{rule_agreement(prob, data, b):.1e} (W, s, K)")
             x_nominal = nominal_start(prob, data, b)
             t_nom, nom = median_time(lambda: prob.solve(data, b, w, x0=x_nominal), max(3, r // 2))
             notes.append(f"{case.name}: IPOPT from nominal power without dwell (the start before): {nom.iterations} "

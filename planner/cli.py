@@ -45,6 +45,11 @@ def _console():
     return Console(stderr=True, highlight=False, markup=False, width=width)
 
 
+def _notifier(console, as_json: bool):
+    """Where a stage's progress messages go: the console, or nowhere with --json."""
+    return (lambda msg: None) if as_json else console.print
+
+
 def _command(fn):
     """Turn PlannerError (and Ctrl-C) into one line on stderr and a non-zero exit."""
 
@@ -222,7 +227,7 @@ def optimize_cmd(
         time_limit_s=o.time_limit_s if time_limit is None else time_limit, max_iter=o.max_iter, warm_start=not cold,
     )
     console = _console()
-    notify = (lambda msg: None) if as_json else (lambda msg: console.print(msg, markup=False))
+    notify = _notifier(console, as_json)
     mfile = load_model(work, model)
     ws = Workspace(work)
     with console.status("optimizing ...", spinner="dots") if not as_json else _nothing():
@@ -373,7 +378,7 @@ def run_cmd(
 
     cfg, source = _load(work, config)
     console = _console()
-    notify = (lambda msg: None) if as_json else (lambda msg: console.print(msg))
+    notify = _notifier(console, as_json)
     ws = Workspace(work)
     with _progress(console, as_json) as progress:
         if resume is not None:
@@ -651,7 +656,7 @@ def study_supports_cmd(
     cfg, source = _load(work, config)
     t_ref_k = parse_temperature(t_ref, "--t-ref") if t_ref else None
     console = _console()
-    notify = (lambda msg: None) if as_json else (lambda msg: console.print(msg))
+    notify = _notifier(console, as_json)
     with _progress(console, as_json) as progress:
         summary = run_supports_study(part, Workspace(work), cfg, source, t_ref_k, progress, notify, seed)
     if not as_json:
@@ -683,7 +688,7 @@ def study_control_cmd(
     cfg, source = _load(work, config)
     t_ref_k = parse_temperature(t_ref, "--t-ref") if t_ref else None
     console = _console()
-    notify = (lambda msg: None) if as_json else (lambda msg: console.print(msg))
+    notify = _notifier(console, as_json)
     with _progress(console, as_json) as progress:
         summary = run_control_study(part, Workspace(work), cfg, source, t_ref_k, mismatch, mpc_horizon, progress,
                                     notify, seed)

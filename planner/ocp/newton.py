@@ -40,6 +40,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from planner.ocp.problem import BoundFunction
+
 # Converged when the dynamics' defects are below this (scaled ILT: 1e-7 of 1000 K = 0.1 mK)...
 PRIMAL_TOL = 1e-7
 # ... and the stationarity residual of the free variables below this (objective units per unit
@@ -67,25 +69,6 @@ class NewtonResult:
     solve_s: float
     factorizations: int = 0  # banded LUs (more than the steps when the Hessian was shifted)
     halvings: int = 0  # steps halved by the merit backtracking
-
-
-class _Buffered:
-    """A CasADi function evaluated on numpy arrays bound once (no conversions per call)."""
-
-    def __init__(self, fn, args: list[np.ndarray]):
-        self.args = args
-        self.res = [np.zeros(fn.sparsity_out(i).nnz()) for i in range(fn.n_out())]
-        self.buffer, self.evaluate = fn.buffer()
-        for i, a in enumerate(args):
-            self.buffer.set_arg(i, memoryview(a))
-        for i, a in enumerate(self.res):
-            self.buffer.set_res(i, memoryview(a))
-
-    def __call__(self) -> list[np.ndarray]:
-        self.evaluate()
-        if self.buffer.ret():
-            raise FloatingPointError("evaluation failed")
-        return self.res
 
 
 class ActiveSetNewton:
@@ -137,7 +120,7 @@ class ActiveSetNewton:
                          [resid, lo, hi, vals, rhs_x, -g, r])
         self.z, self.p, self.lam, self.lbx, self.ubx, self.lo, self.hi = (np.zeros(k) for k in (
             n_x, n_p, n_g, n_x, n_x, n_x, n_x))
-        self._step = _Buffered(fn, [self.z, self.p, self.lam, self.lbx, self.ubx, self.lo, self.hi])
+        self._step = BoundFunction(fn, [self.z, self.p, self.lam, self.lbx, self.ubx, self.lo, self.hi])
 
         # The KKT matrix's entries in the order of `vals`: the Hessian's upper triangle and its
         # mirror, J below and J^T to the right; unknowns [dz (n_x), lambda (n_g)].
@@ -190,7 +173,7 @@ class ActiveSetNewton:
             for it in range(self.max_iter + 1):
                 try:
                     resid, lo, hi, vals, rhs_x, rhs_g, r = self._step()
-                except FloatingPointError:
+                except RuntimeError:  # CasADi's evaluation failed (NaN): treated as not finite
                     resid = np.full(5, np.nan)
                 f, primal, dual, changed, g1 = resid
                 finite = bool(np.all(np.isfinite(resid)))

@@ -23,7 +23,6 @@ Objective (all sums over cells or layers)::
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 from functools import lru_cache
@@ -31,6 +30,7 @@ from functools import lru_cache
 import numpy as np
 
 from planner.errors import PlannerError
+from planner.ocp.rule import switched_rule
 from planner.thermal.affine import (LayerCoefficients, dwell_to_reach, layer_coefficients, next_ilt,
                                    power_to_reach, pre_dwell)
 from planner.thermal.model import ThermalConstants
@@ -229,32 +229,46 @@ def _sparse(ca, rows, cols, vals, shape, sign=None):
     return ca.MX(ca.Sparsity(shape[0], shape[1], colind.tolist(), (keys % shape[0]).tolist()), nz)
 
 
-class _Call:
-    """A solver with its argument and result arrays bound once (CasADi's FunctionBuffer).
+class BoundFunction:
+    """A CasADi function with numpy argument and result arrays bound once (its FunctionBuffer).
 
-    Calling the solver with numpy arrays converts every number on the way in and out, ~0.1 us
-    each: 3 ms of a totem's solve, 14 ms of a 4-totem plate's, for nothing.
+    Calling a CasADi function with numpy arrays converts every number on the way in and out,
+    ~0.1 us each: 3 ms of a totem's solve, 14 ms of a 4-totem plate's, for nothing. ``args``
+    are the input arrays in the function's input order (written in place by the caller);
+    ``res`` the output arrays (nonzeros), overwritten by every call.
     """
 
+    def __init__(self, fn, args: list[np.ndarray]):
+        self.fn = fn
+        self.args = args
+        self.res = [np.zeros(fn.sparsity_out(i).nnz()) for i in range(fn.n_out())]
+        self.buffer, self.evaluate = fn.buffer()
+        for i, a in enumerate(args):
+            self.buffer.set_arg(i, memoryview(a))
+        for i, a in enumerate(self.res):
+            self.buffer.set_res(i, memoryview(a))
+
+    def __call__(self) -> list[np.ndarray]:
+        self.evaluate()
+        if self.buffer.ret():
+            raise RuntimeError(f"{self.fn.name()}: the evaluation failed")
+        return self.res
+
+
+class _Call:
+    """An nlpsol solver as a :class:`BoundFunction`, called with its named arguments."""
+
     def __init__(self, solver, n_x: int, n_g: int, n_p: int):
-        self.solver = solver
-        self.args = {"x0": np.zeros(n_x), "p": np.zeros(n_p), "lbx": np.zeros(n_x), "ubx": np.zeros(n_x),
-                     "lbg": np.zeros(n_g), "ubg": np.zeros(n_g), "lam_x0": np.zeros(n_x), "lam_g0": np.zeros(n_g)}
-        self.res = {"f": np.zeros(1), "g": np.zeros(n_g), "x": np.zeros(n_x), "lam_x": np.zeros(n_x),
-                    "lam_g": np.zeros(n_g), "lam_p": np.zeros(n_p)}
-        self.buffer, self.evaluate = solver.buffer()
-        for name, a in self.args.items():
-            self.buffer.set_arg(solver.index_in(name), memoryview(a))
-        for name, a in self.res.items():
-            self.buffer.set_res(solver.index_out(name), memoryview(a))
+        sizes = {"x0": n_x, "p": n_p, "lbx": n_x, "ubx": n_x, "lbg": n_g, "ubg": n_g, "lam_x0": n_x, "lam_g0": n_g}
+        self.args = {name: np.zeros(sizes[name]) for name in solver.name_in()}
+        self.bound = BoundFunction(solver, list(self.args.values()))
+        self.res = dict(zip(solver.name_out(), self.bound.res))
 
     def __call__(self, **args) -> tuple[dict, dict]:
         for name, a in self.args.items():
             a[...] = args.get(name, 0.0)
-        self.evaluate()
-        if self.buffer.ret():
-            raise RuntimeError("the NLP's evaluation failed")
-        return {k: v.copy() for k, v in self.res.items()}, self.buffer.stats()
+        self.bound()
+        return {k: v.copy() for k, v in self.res.items()}, self.bound.buffer.stats()
 
 
 class PlateProblem:
@@ -614,7 +628,7 @@ class PlateProblem:
             ilt[:, k] = t
             t = np.where(act[:, k], slope[k] * t + base[k], t)
         if b > 0:
-            ck = LayerCoefficients(*(v[:, b - 1] for v in (c.slope, c.offset_k, c.gain_k_per_w, c.t_inf_k, c.tau_s)))
+            ck = c.map(lambda v: v[:, b - 1])
             idt[b - 1] = min(float(np.max(np.where(act[:, b - 1], dwell_to_reach(ck, t, t_ref[:, 0]), 0.0))), max_idt)
             t = np.where(act[:, b - 1], ck.t_inf_k + (t - ck.t_inf_k) * np.exp(-idt[b - 1] / ck.tau_s), t)
         ilt[:, b] = t
@@ -627,42 +641,13 @@ class PlateProblem:
         return ilt, power, idt
 
     def _sequential_rule(self, data: PlateData, bounds: Bounds, c: LayerCoefficients):
-        """:func:`planner.ocp.rule.switched_rule`, layer by layer over Python floats: the same
-        (ILT, power, dwell) but for the (fixed) power of cells without a layer, in ~10 ms for
-        1000 layers of one part and ~20 ms for four, where switched_rule's numpy calls per layer
-        take 85 ms. Only a
-        start: were it to drift from the rule, a solve would take more iterations, no other
-        plan (benchmarks/optimize.py compares the two).
-        """
-        n_p = self.n_parts
-        b = data.buffer_layers
-        lo, hi, nominal = self.power_min_w, self.power_max_w, bounds.power_nominal_w
-        max_idt = 0.0 if bounds.no_dwell else bounds.max_idt_s
-        plan_power = not bounds.fix_power
-        exp, log, inf = math.exp, math.log, math.inf
-        rows = zip(*(np.asarray(v).T.tolist() for v in (c.slope, c.offset_k, c.gain_k_per_w, c.t_inf_k, c.tau_s,
-                                                          np.asarray(data.active, bool))))
-        tref = [float(v) for v in data.t_ref_k]
-        t = [float(v) for v in data.ilt0_k]
-        ilt, power, idt = [], [], []
-        for k, (sl, of, ga, ti, ta, on) in enumerate(rows):
-            ilt.append(t)
-            if k >= b and plan_power:
-                pw = [min(max((r - a * x - o) / g, lo), hi) if q and g > 0.0 else nominal
-                      for r, a, x, o, g, q in zip(tref, sl, t, of, ga, on)]
-            else:
-                pw = [nominal] * n_p
-            pre = [a * x + o + g * w for a, x, o, g, w in zip(sl, t, of, ga, pw)]
-            wait = 0.0
-            if k >= b - 1 and max_idt > 0.0:
-                for q, y, r, i, tc in zip(on, pre, tref, ti, ta):
-                    if q and y > r:
-                        wait = max(wait, inf if r <= i else tc * log((y - i) / (r - i)))
-                wait = min(wait, max_idt)
-            t = [i + (y - i) * exp(-wait / tc) if q else x for q, y, i, tc, x in zip(on, pre, ti, ta, t)]
-            power.append(pw)
-            idt.append(wait)
-        return np.array(ilt).T, np.array(power).T, np.array(idt)
+        """:func:`planner.ocp.rule.switched_rule` (layer by layer over Python floats, ~10 ms
+        for 1000 layers of one part) as (ILT [K], power [W], dwell [s]) of shapes (P, N), (P, N),
+        (N,)."""
+        r = switched_rule(c, data.active, data.ilt0_k, data.t_ref_k, data.buffer_layers, self.power_min_w,
+                          self.power_max_w, bounds.power_nominal_w, bounds.max_idt_s, fix_power=bounds.fix_power,
+                          no_dwell=bounds.no_dwell)
+        return r.ilt_k, r.power_w, r.idt_s
 
 
 @lru_cache(maxsize=8)

@@ -39,8 +39,7 @@ def switched_rule(c: LayerCoefficients, active: np.ndarray, ilt0_k: np.ndarray, 
     lo, hi, nominal = power_min_w, power_max_w, power_nominal_w
     max_idt = 0.0 if no_dwell else max_idt_s
     exp, log, inf = math.exp, math.log, math.inf
-    rows = zip(*(np.asarray(v).T.tolist() for v in (c.slope, c.offset_k, c.gain_k_per_w, c.t_inf_k, c.tau_s,
-                                                      np.asarray(active, bool))))
+    rows = zip(*(np.asarray(v).T.tolist() for v in (*c.arrays(), np.asarray(active, bool))))
     tref = [float(v) for v in np.asarray(t_ref_k)]
     t = [float(v) for v in np.asarray(ilt0_k)]
     ilt, power, idt = [], [], []

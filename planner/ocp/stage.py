@@ -117,7 +117,7 @@ def resimulate(data: PlateData, mat: ThermalConstants, power_w: np.ndarray, idt_
     pre = np.empty((n_p, n_l))
     t = np.asarray(data.ilt0_k, float).copy()
     for k in range(n_l):
-        ck = tuple(getattr(c, f)[:, k] for f in ("slope", "offset_k", "gain_k_per_w", "t_inf_k", "tau_s"))
+        ck = tuple(v[:, k] for v in c.arrays())
         ilt[:, k] = t
         pre[:, k] = ck[0] * t + ck[1] + ck[2] * power_w[:, k]
         t = next_ilt(ck, t, power_w[:, k], idt_s[k])

@@ -64,11 +64,6 @@ _PLAN_DWELL_S = 0.1  # a planned dwell above this counts as one [s] (IPOPT leave
 _OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
 
-def _fields(c: LayerCoefficients) -> tuple:
-    """The coefficient arrays in LayerCoefficients' order (dataclasses.astuple deep-copies them)."""
-    return c.slope, c.offset_k, c.gain_k_per_w, c.t_inf_k, c.tau_s
-
-
 @dataclass(frozen=True)
 class MpcParams:
     horizon: int | None = DEFAULT_HORIZON  # window [layers]; None: the full remaining horizon
@@ -181,7 +176,7 @@ class MpcController(SwitchedController):
     def _cell(self, i: int, j: int) -> LayerCoefficients:
         """The layer map's coefficients (no bias) of part i's plate layer index j, current model."""
         c = self._block(j, j + 1)[1]
-        return LayerCoefficients(*(float(v[i, 0]) for v in _fields(c)))
+        return c.map(lambda v: float(v[i, 0]))
 
     def _model_power(self, i: int, j: int, power_w: float, p_ref_w: float) -> float:
         """The power [W] at which the planning model's map of part i's layer index j equals the
@@ -258,11 +253,11 @@ class MpcController(SwitchedController):
                 g_pad, c_pad = self._padding()
                 g = np.concatenate([g, np.repeat(g_pad, n_pad, axis=1)], axis=1)
                 c = LayerCoefficients(*(np.concatenate([v, np.repeat(w, n_pad, axis=1)], axis=1)
-                                        for v, w in zip(_fields(c), _fields(c_pad))))
+                                        for v, w in zip(c.arrays(), c_pad.arrays())))
             b = self._coef = (key, lo, hi, g, c)
         _, first, _, g, c = b
         w = slice(start - first, stop - first)
-        return g[:, w], LayerCoefficients(*(v[:, w] for v in _fields(c)))
+        return g[:, w], c.map(lambda v: v[:, w])
 
     def _window(self, layer: int, ilt0: np.ndarray) -> tuple[PlateData, LayerCoefficients]:
         """The NLP's data for the H plate layers from ``layer`` on, started from ilt0 [K]

@@ -31,6 +31,14 @@ class LayerCoefficients:
     t_inf_k: np.ndarray
     tau_s: np.ndarray
 
+    def arrays(self) -> tuple:
+        """(slope, offset_k, gain_k_per_w, t_inf_k, tau_s), the arrays themselves (no copies)."""
+        return self.slope, self.offset_k, self.gain_k_per_w, self.t_inf_k, self.tau_s
+
+    def map(self, fn) -> "LayerCoefficients":
+        """The coefficients with ``fn`` applied to each array (e.g. a slice)."""
+        return LayerCoefficients(*(fn(v) for v in self.arrays()))
+
 
 def layer_coefficients(a_m2, exposure_s, other_laser_s, g_w_per_k, mat: ThermalConstants) -> LayerCoefficients:
     """Coefficients of the layer map for areas [m^2], own exposure [s], other laser time [s], G [W/K]."""
@@ -50,8 +58,7 @@ def next_ilt(c: LayerCoefficients | tuple, ilt_k, power_w, idt_s):
     ``c`` is a :class:`LayerCoefficients` or a tuple (slope, offset_k, gain_k_per_w, t_inf_k,
     tau_s) of arrays or symbols of matching shape.
     """
-    slope, offset, gain, t_inf, tau = (c.slope, c.offset_k, c.gain_k_per_w, c.t_inf_k, c.tau_s) if isinstance(
-        c, LayerCoefficients) else c
+    slope, offset, gain, t_inf, tau = c.arrays() if isinstance(c, LayerCoefficients) else c
     ns = namespace(ilt_k, power_w, idt_s, slope, tau)
     pre = slope * ilt_k + offset + gain * power_w
     return t_inf + (pre - t_inf) * ns.exp(-idt_s / tau)
