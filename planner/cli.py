@@ -676,6 +676,7 @@ def study_control_cmd(
     mismatch: Annotated[float, typer.Option("--mismatch", help="Mismatch case: virtual powder conductivity lower and absorptivity higher by this fraction [1] (0.3 = 30 %).")] = 0.3,
     mpc_horizon: Annotated[int, typer.Option("--mpc-horizon", help="MPC window [layers]; 0: the full remaining horizon.")] = 200,
     seed: Annotated[int, typer.Option(help="Seed of the virtual machine and camera (every build).")] = 0,
+    seeds: Annotated[int, typer.Option("--seeds", help="Seeds per build, from --seed on: every build runs once per seed, the table gives each and the MPC + online minus switched spread [1].")] = 1,
     work: WorkOpt = DEFAULT_WORK,
     config: ConfigOpt = None,
     as_json: JsonOpt = False,
@@ -691,13 +692,19 @@ def study_control_cmd(
     notify = _notifier(console, as_json)
     with _progress(console, as_json) as progress:
         summary = run_control_study(part, Workspace(work), cfg, source, t_ref_k, mismatch, mpc_horizon, progress,
-                                    notify, seed)
+                                    notify, seed, seeds)
     if not as_json:
         _print_table(console, f"control study -> {summary['csv']}", [c.replace("_", " ") for c in summary["header"]],
                      summary["table"], left_columns=2)
+        n = summary["seeds"]
         for case, a in summary["acceptance"].items():
-            verdict = ", ".join(f"{k.replace('_', ' ')}: {'yes' if v else 'no'}" for k, v in a.items())
+            held = {k: sum(bool(v[k]) for v in summary["acceptance_by_seed"][case].values()) for k in a}
+            verdict = ", ".join(f"{k.replace('_', ' ')}: {'yes' if v else 'no'}" + (f" ({held[k]} of {n} seeds)" if n > 1 else "")
+                                for k, v in a.items())
             console.print(f"{case}, MPC + online model vs switched: {verdict}")
+            if n > 1:
+                spread = ", ".join(f"{label} {v}" for label, v in summary["paired"][case].items())
+                console.print(f"  MPC + online minus switched, median [min, max]: {spread}")
         for note in summary["notes"]:
             console.print(f"note: {note}")
         console.print(f"figure -> {summary['figure']['path']}; table -> {summary['md']}")

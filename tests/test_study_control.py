@@ -38,7 +38,8 @@ def test_six_builds_and_their_table(study):
         (c, n) for c in ("nominal", "mismatch") for n in ("switched", "mpc", "mpc-online")]
     with open(s["csv"], newline="") as f:
         table = list(csv.DictReader(f))
-    assert len(table) == 6 and all("[" in col for col in list(table[0])[2:])  # units in every number column
+    assert len(table) == 6 and all("[" in col for col in list(table[0]) if col not in ("case", "controller", "seed"))
+    assert {line["seed"] for line in table} == {"0"}  # units in every number column; seed is a label
     for r, line in zip(rows, table):
         with Journal(r["journal"]) as j:
             pl = j.part_layers()
@@ -82,4 +83,49 @@ def test_bad_options_are_one_line_errors(tmp_path, examples_dir, args, message):
     res = runner.invoke(app, ["study", "control", str(examples_dir / "inverted_pyramid.stl"), *args,
                               "--work", str(tmp_path)])
     assert res.exit_code != 0 and message in res.output
+    assert len(res.output.strip().splitlines()) == 1
+
+
+def test_seeds_repeat_every_build_and_give_the_paired_spread(tmp_path):
+    """`--seeds 2`: twelve builds through the CLI; the second seed's builds are other noise
+    draws, and the spread of MPC + online minus switched is recomputed from the CSV."""
+    import trimesh
+
+    pts = [[x * s, y * s, z] for z, s in ((0.0, 1.5), (2.43, 4.0)) for x in (-1, 1) for y in (-1, 1)]
+    stl = tmp_path / "small.stl"
+    trimesh.convex.convex_hull(np.array(pts)).export(stl)
+    (tmp_path / "w").mkdir()
+    (tmp_path / "w" / "config.toml").write_text("[controller]\nbuffer_layers = 30\n")
+    res = runner.invoke(app, ["study", "control", str(stl), "--t-ref", "620C", "--mpc-horizon", "40",
+                              "--seeds", "2", "--seed", "3", "--work", str(tmp_path / "w"), "--json"])
+    assert res.exit_code == 0, res.output
+    s = json.loads(res.output)
+    assert s["seeds"] == 2
+    with open(s["csv"], newline="") as f:
+        table = list(csv.DictReader(f))
+    assert len(table) == 12 and sorted({line["seed"] for line in table}) == ["3", "4"]
+    runs = tmp_path / "w" / "study-control" / "small" / "runs"
+    assert (runs / "nominal-switched").is_dir() and (runs / "nominal-switched-seed4").is_dir()
+    ilt = {}
+    for seed in (3, 4):
+        path = next(r["journal"] for r in s["rows"] if (r["case"], r["controller"], r["seed"]) == ("nominal", "switched", seed))
+        with Journal(path) as j:
+            ilt[seed] = j.part_layers()["ilt_k"]
+    assert not np.array_equal(ilt[3], ilt[4])  # another draw of the machine's and camera's noise
+    for case in ("nominal", "mismatch"):
+        by = {(line["controller"], line["seed"]): line for line in table if line["case"] == case}
+        diffs = [int(by[("mpc-online", sd)]["layers_within_1pct [layers]"])
+                 - int(by[("switched", sd)]["layers_within_1pct [layers]"]) for sd in ("3", "4")]
+        want = f"{np.median(diffs):+.0f} [{min(diffs):+.0f}, {max(diffs):+.0f}]"
+        assert s["paired"][case]["within 1 % [layers]"] == want
+        per_seed = s["acceptance_by_seed"][case]
+        for key, held in s["acceptance"][case].items():
+            assert held == all(v[key] for v in per_seed.values())
+    assert "of 2 seeds" in open(s["md"]).read()
+
+
+def test_seeds_must_be_positive(tmp_path, examples_dir):
+    res = runner.invoke(app, ["study", "control", str(examples_dir / "inverted_pyramid.stl"), "--seeds", "0",
+                              "--work", str(tmp_path)])
+    assert res.exit_code != 0 and "--seeds 0" in res.output
     assert len(res.output.strip().splitlines()) == 1

@@ -196,8 +196,11 @@ CONTROL_COLUMNS = (  # key, CSV column (with its unit)
     ("rise_time_layers", "rise_time [layers]"), ("total_idt_min", "total_dwell [min]"),
     ("energy_kj", "energy [kJ]"), ("build_time_h", "build_time [h]"), ("heating_layers", "heating_layers [layers]"),
     ("cooling_layers", "cooling_layers [layers]"), ("mpc_fallbacks", "mpc_fallbacks [layers]"),
-    ("mpc_step_median_ms", "mpc_step_median [ms]"), ("mpc_step_max_ms", "mpc_step_max [ms]"),
+    ("mpc_step_median_ms", "mpc_step_median [ms]"), ("mpc_step_max_ms", "mpc_step_max [ms]"), ("seed", "seed"),
 )
+# The acceptance's three numbers, as MPC + online model minus switched (over the seeds of --seeds)
+PAIRED = (("layers_within_1pct", "within 1 % [layers]", "{:+.0f}"), ("rise_time_layers", "rise [layers]", "{:+.0f}"),
+          ("total_idt_min", "total dwell [min]", "{:+.2f}"))
 
 
 def mismatch_config(cfg: Config, mismatch_rel: float) -> Config:
@@ -212,10 +215,14 @@ def mismatch_config(cfg: Config, mismatch_rel: float) -> Config:
 
 def run_control_study(part: Path, workspace: Workspace, cfg: Config, config_source: str, t_ref_k: float | None = None,
                       mismatch_rel: float = 0.3, horizon: int = 200, progress=lambda info: None,
-                      notify=lambda msg: None, seed: int = 0) -> dict:
+                      notify=lambda msg: None, seed: int = 0, seeds: int = 1) -> dict:
     """Switched vs switched + MPC vs switched + MPC + online model on ``part``, on the virtual
     machine as configured ("nominal") and with the mismatch of :func:`mismatch_config`; every
-    run at the same T_ref [K] and seed. Writes WORK/study-control/<part>/study.{csv,md,json,png}."""
+    run at the same T_ref [K]. Each of the six builds runs once per seed ``seed``,
+    ``seed + 1``, ... (``seeds`` of them: the virtual machine's and camera's noise), so a
+    difference between controllers can be told from the noise of one build. Writes
+    WORK/study-control/<part>/study.{csv,md,json,png}; run ids ``<case>-<controller>`` for the
+    first seed and ``<case>-<controller>-seed<N>`` for the others."""
     from planner.runtime.controller import DEFAULT_HEATING_MODEL
     from planner.runtime.stage import RunOptions, start_run
     from planner.slicing.stage import PartSpec, run_slice
@@ -227,6 +234,8 @@ def run_control_study(part: Path, workspace: Workspace, cfg: Config, config_sour
         raise PlannerError(f"--mismatch {mismatch_rel:g}: must be a fraction in (-1, 1) (0.3 is 30 %)")
     if horizon < 0 or horizon == 1:
         raise PlannerError(f"--mpc-horizon {horizon}: must be 0 (full horizon) or at least 2 layers")
+    if seeds < 1:
+        raise PlannerError(f"--seeds {seeds}: must be at least 1 (builds per controller and machine)")
     t_ref = cfg.optimize.t_ref_k if t_ref_k is None else float(t_ref_k)
     base = workspace.ensure().path(CONTROL_DIR) / part.stem
     sub = Workspace(base).ensure()
@@ -256,20 +265,23 @@ def run_control_study(part: Path, workspace: Workspace, cfg: Config, config_sour
     notes.append(f"mismatch: virtual.powder_conductivity_w_per_m_k {v.powder_conductivity_w_per_m_k:g} -> "
                  f"{mv.powder_conductivity_w_per_m_k:g} W/(m K), virtual.absorptivity {v.absorptivity:g} -> "
                  f"{mv.absorptivity:g} (the model is not refitted)")
-    journals: dict[tuple[str, str], Path] = {}
-    for case, case_cfg in cases.items():
-        for name, legend, fields in CONTROLLERS:
-            rid = f"{case}-{name}"
-            _drop_run(sub, rid)
-            notify(f"{case}: {legend}, T_ref {t_ref - 273.15:.1f} °C")
-            res = start_run(sub, case_cfg, config_source,
-                            RunOptions(mode="closed-loop", seed=seed, t_ref_k={"": t_ref}, run_id=rid,
-                                       mpc_horizon=horizon, **fields), progress, notify)
-            journals[(case, name)] = Path(res["journal"])
+    if seeds > 1:
+        notes.append(f"{seeds} seeds ({seed}..{seed + seeds - 1}); the figure shows seed {seed}")
+    journals: dict[tuple[str, str, int], Path] = {}
+    for s in range(seed, seed + seeds):
+        for case, case_cfg in cases.items():
+            for name, legend, fields in CONTROLLERS:
+                rid = f"{case}-{name}" + (f"-seed{s}" if s != seed else "")
+                _drop_run(sub, rid)
+                notify(f"{case}: {legend}, T_ref {t_ref - 273.15:.1f} °C" + (f", seed {s}" if seeds > 1 else ""))
+                res = start_run(sub, case_cfg, config_source,
+                                RunOptions(mode="closed-loop", seed=s, t_ref_k={"": t_ref}, run_id=rid,
+                                           mpc_horizon=horizon, **fields), progress, notify)
+                journals[(case, name, s)] = Path(res["journal"])
     return control_outputs(base, part, part_id, journals, t_ref, mismatch_rel, horizon, notes)
 
 
-def _control_row(case: str, name: str, path: Path, part_id: str) -> dict:
+def _control_row(case: str, name: str, seed: int, path: Path, part_id: str) -> dict:
     import numpy as np
 
     from planner.runtime.journal import Journal
@@ -288,23 +300,60 @@ def _control_row(case: str, name: str, path: Path, part_id: str) -> dict:
             "cooling_layers": pm["cooling_layers"],
             "mpc_fallbacks": int(np.sum(pl["fallback"][heating] > 0)) if steps else None,
             "mpc_step_median_ms": float(np.median(steps)) if steps else None,
-            "mpc_step_max_ms": float(np.max(steps)) if steps else None, "journal": str(path)}
+            "mpc_step_max_ms": float(np.max(steps)) if steps else None, "seed": seed, "journal": str(path)}
 
 
 def _acceptance(rows: list[dict]) -> dict:
-    """Per case, MPC + online model against the switched controller: the issue's three tests."""
-    out = {}
+    """Per case, MPC + online model against the switched controller: the issue's three tests,
+    each true when it holds for every seed."""
+    by_seed = _acceptance_by_seed(rows)
+    return {case: {k: all(v[k] for v in seeds.values()) for k in next(iter(seeds.values()))}
+            for case, seeds in by_seed.items()}
+
+
+def _acceptance_by_seed(rows: list[dict]) -> dict:
+    """{case: {seed: the three tests}} of MPC + online model against the switched controller."""
+    out: dict = {}
     for case in sorted({r["case"] for r in rows}):
-        by = {r["controller"]: r for r in rows if r["case"] == case}
-        a, b = by.get("switched"), by.get("mpc-online")
-        if a is None or b is None:
-            continue
-        rise_ok = b["rise_time_layers"] is not None and (a["rise_time_layers"] is None
-                                                       or b["rise_time_layers"] <= a["rise_time_layers"])
-        out[case] = {"within_1pct_at_least_as_many": b["layers_within_1pct"] >= a["layers_within_1pct"],
-                     "rise_no_later": bool(rise_ok),
-                     "dwell_no_more": b["total_idt_min"] <= a["total_idt_min"] + 1e-9}
+        for seed in sorted({r["seed"] for r in rows if r["case"] == case}):
+            by = {r["controller"]: r for r in rows if r["case"] == case and r["seed"] == seed}
+            a, b = by.get("switched"), by.get("mpc-online")
+            if a is None or b is None:
+                continue
+            rise_ok = b["rise_time_layers"] is not None and (a["rise_time_layers"] is None
+                                                           or b["rise_time_layers"] <= a["rise_time_layers"])
+            out.setdefault(case, {})[seed] = {
+                "within_1pct_at_least_as_many": b["layers_within_1pct"] >= a["layers_within_1pct"],
+                "rise_no_later": bool(rise_ok), "dwell_no_more": b["total_idt_min"] <= a["total_idt_min"] + 1e-9}
     return out
+
+
+def _paired(rows: list[dict]) -> dict:
+    """{case: {key: [MPC + online minus switched, one per seed]}} for the acceptance's numbers
+    (None where a rise time is missing)."""
+    out: dict = {}
+    for case in sorted({r["case"] for r in rows}):
+        for seed in sorted({r["seed"] for r in rows if r["case"] == case}):
+            by = {r["controller"]: r for r in rows if r["case"] == case and r["seed"] == seed}
+            a, b = by.get("switched"), by.get("mpc-online")
+            if a is None or b is None:
+                continue
+            for key, _, _ in PAIRED:
+                d = None if a[key] is None or b[key] is None else b[key] - a[key]
+                out.setdefault(case, {}).setdefault(key, []).append(d)
+    return out
+
+
+def _spread(values: list, fmt: str) -> str:
+    """'median [min, max]' of the numbers in values (one number alone as it is), '-' if none."""
+    import numpy as np
+
+    v = [x for x in values if x is not None]
+    if not v:
+        return "-"
+    if len(v) == 1:
+        return fmt.format(v[0])
+    return f"{fmt.format(float(np.median(v)))} [{fmt.format(min(v))}, {fmt.format(max(v))}]"
 
 
 def _fmt_cell(v) -> str:
@@ -324,8 +373,9 @@ def control_outputs(base: Path, part: Path, part_id: str, journals: dict[tuple[s
     from planner.report.figures import control_figure
     from planner.report.runs import load_run
 
-    rows = [_control_row(case, name, path, part_id) for (case, name), path in journals.items()]
-    accept = _acceptance(rows)
+    rows = [_control_row(case, name, seed, path, part_id) for (case, name, seed), path in journals.items()]
+    accept, by_seed, paired = _acceptance(rows), _acceptance_by_seed(rows), _paired(rows)
+    n_seeds = len({r["seed"] for r in rows})
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow([c for _, c in CONTROL_COLUMNS])
@@ -341,18 +391,32 @@ def control_outputs(base: Path, part: Path, part_id: str, journals: dict[tuple[s
     md += ["| " + " | ".join(row) + " |" for row in body]
     md += ["", "## MPC + online model against the switched controller", "",
            "| case | within 1 % at least as many | rise no later | no more dwell |", "|---|---|---|---|"]
+    keys = ("within_1pct_at_least_as_many", "rise_no_later", "dwell_no_more")
     for case, a in accept.items():
-        md.append(f"| {case} | {'yes' if a['within_1pct_at_least_as_many'] else 'no'} | "
-                  f"{'yes' if a['rise_no_later'] else 'no'} | {'yes' if a['dwell_no_more'] else 'no'} |")
+        held = [sum(bool(v[k]) for v in by_seed[case].values()) for k in keys]
+        cells = [("yes" if a[k] else "no") + (f" ({n} of {n_seeds} seeds)" if n_seeds > 1 else "")
+                 for k, n in zip(keys, held)]
+        md.append(f"| {case} | " + " | ".join(cells) + " |")
+    md += ["", "MPC + online model minus switched" + (f", median [min, max] over {n_seeds} seeds" if n_seeds > 1 else "")
+           + ":", "", "| case | " + " | ".join(label for _, label, _ in PAIRED) + " |", "|---|" + "---:|" * len(PAIRED)]
+    for case, d in paired.items():
+        md.append(f"| {case} | " + " | ".join(_spread(d[key], fmt) for key, _, fmt in PAIRED) + " |")
     md += [""] + [f"- {n}" for n in notes]
     write_text_atomic(base / "study.md", "\n".join(md) + "\n")
-    runs = {key: load_run(path).parts[part_id] for key, path in journals.items()}
+    first = min(seed for _, _, seed in journals)
+    runs = {(case, name): load_run(path).parts[part_id] for (case, name, seed), path in journals.items()
+            if seed == first}
     legends = {name: legend for name, legend, _ in CONTROLLERS}
     fig = control_figure(runs, legends, base / "study.png")
     body_json = {"part": part_id, "stl": str(part), "t_ref_k": t_ref_k, "mismatch_rel": mismatch_rel,
-                 "mpc_horizon_layers": horizon, "rows": rows, "acceptance": accept, "notes": notes,
+                 "mpc_horizon_layers": horizon, "seeds": sorted({r["seed"] for r in rows}), "rows": rows,
+                 "acceptance": accept,
+                 "acceptance_by_seed": {c: {str(k): v for k, v in d.items()} for c, d in by_seed.items()},
+                 "mpc_online_minus_switched": paired, "notes": notes,
                  "units": {c: c[c.find("[") + 1:-1] for _, c in CONTROL_COLUMNS if "[" in c}}
     write_text_atomic(base / "study.json", json.dumps(body_json, indent=2) + "\n")
     return {"study": str(base), "csv": str(base / "study.csv"), "md": str(base / "study.md"),
             "json": str(base / "study.json"), "figure": fig.to_json_dict(), "part": part_id, "rows": rows,
-            "header": header, "table": body, "acceptance": accept, "notes": notes}
+            "header": header, "table": body, "acceptance": accept, "acceptance_by_seed": by_seed,
+            "paired": {c: {label: _spread(d[key], fmt) for key, label, fmt in PAIRED} for c, d in paired.items()},
+            "seeds": n_seeds, "notes": notes}
