@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner.thermal.model import ThermalConstants, _dwell_core, layer_affine, namespace, off_asymptote_k, pre_dwell_k
+from planner.thermal.model import ThermalConstants, _dwell_core, layer_map, layer_slope, namespace, off_asymptote_k
 
 
 @dataclass(frozen=True)
@@ -44,9 +44,12 @@ def layer_coefficients(a_m2, exposure_s, other_laser_s, g_w_per_k, mat: ThermalC
     """Coefficients of the layer map for areas [m^2], own exposure [s], other laser time [s], G [W/K]."""
     a, te, other, g = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (a_m2, exposure_s, other_laser_s, g_w_per_k)))
     pre_time = other + mat.recoat_s
-    slope, offset = layer_affine(a, 0.0, te, pre_time, g, mat)
-    # The map is affine in power: its gain is the response to 1 W from a 0 K start, minus the 0 W one.
-    gain = pre_dwell_k(0.0, a, 1.0, te, g, mat, other) - offset
+    slope = layer_slope(a, te, pre_time, g, mat)
+    # The map is affine in power: from a 0 K start, its offset is the response at 0 W and its
+    # gain the response to 1 W minus that (both in one call of the kernel, on a stacked axis).
+    power = np.array([0.0, 1.0]).reshape((2,) + (1,) * a.ndim)
+    offset, at_1w = layer_map(0.0, a, power, te, pre_time, g, mat)
+    gain = at_1w - offset
     t_inf = off_asymptote_k(a, g, mat)
     tau = mat.heat_capacity_j_per_m2_k * a / (g + mat.convection_w_per_m2_k * a)
     return LayerCoefficients(slope, offset, gain, np.asarray(t_inf, float), tau)

@@ -135,7 +135,15 @@ def _phi(x, ns):
     The division is done on a guarded copy of x so that neither branch is ever 0/0: CasADi's
     if_else evaluates both branches, and a NaN in the unused one would still poison gradients.
     """
-    small = ns.fabs(x) < _PHI_SERIES_BELOW
+    if ns is NUMPY:
+        # numpy evaluates only what is asked: the series only if some |x| is small (a layer
+        # hardly cooling in its phase), which saves two thirds of this on the common path.
+        x = np.asarray(x, dtype=float)
+        small = np.abs(x) < _PHI_SERIES_BELOW
+        if not small.any():
+            return -np.expm1(-x) / x
+    else:
+        small = ns.fabs(x) < _PHI_SERIES_BELOW
     x_safe = ns.where(small, 1.0, x)
     series = 1.0 - x / 2.0 + x * x / 6.0 - x * x * x / 24.0
     return ns.where(small, series, -ns.expm1(-x_safe) / x_safe)
@@ -357,11 +365,15 @@ def layer_affine(a_m2, power_w, exposure_s, off_s, g_w_per_k, mat: ThermalConsta
     step is two float operations.
     """
     a, p, te, off, g = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (a_m2, power_w, exposure_s, off_s, g_w_per_k)))
-    cap = mat.heat_capacity_j_per_m2_k * a
-    loss = g + mat.convection_w_per_m2_k * a
-    slope = np.exp(-loss * (te + off) / cap)
-    offset = layer_map(0.0, a, p, te, off, g, mat)
-    return slope, offset
+    return layer_slope(a, te, off, g, mat), layer_map(0.0, a, p, te, off, g, mat)
+
+
+def layer_slope(a_m2, exposure_s, off_s, g_w_per_k, mat: ThermalConstants) -> np.ndarray:
+    """d ILT_{k+1} / d ILT_k of the layer map [1] (numpy): exp(-(G + h a) (tau_e + off) / C)."""
+    a = np.asarray(a_m2, dtype=float)
+    loss = np.asarray(g_w_per_k, dtype=float) + mat.convection_w_per_m2_k * a
+    return np.exp(-loss * (np.asarray(exposure_s, dtype=float) + np.asarray(off_s, dtype=float))
+                  / (mat.heat_capacity_j_per_m2_k * a))
 
 
 def off_asymptote_k(a_m2, g_w_per_k, mat: ThermalConstants):
