@@ -84,9 +84,12 @@ def test_state_round_trip_through_json():
     assert a.params() == b.params()
 
 
-def test_online_model_converges_in_closed_loop_on_a_machine_that_is_the_model():
+@pytest.mark.parametrize("curves", [False, True])
+def test_online_model_converges_in_closed_loop_on_a_machine_that_is_the_model(curves):
     """Issue 8's acceptance: the MPC with the online model, on a 'virtual machine' whose physics
-    is the planning model with known (alpha, beta), ends with those values and no bias."""
+    is the planning model with known (alpha, beta), ends with those values and no bias; with
+    ``curves`` the camera's readings of every wait reach the estimator as cooling curves, as
+    planner run's loop gives them (run.py, observe_curve)."""
     from planner.runtime.controller import ControllerParams, load_heating_model
     from planner.runtime.mpc import MpcController, MpcParams, PlateGrid
     from planner.thermal.model import layer_map, off_time_s
@@ -114,6 +117,9 @@ def test_online_model_converges_in_closed_loop_on_a_machine_that_is_the_model():
                 idt += cycle_s
                 snaps += 1
             ctl.warn_dwell(layer, idt)
+        if curves:
+            times = cycle_s * np.arange(snaps)
+            ctl.observe_curve(layer, {"p": (1000.0 * layer + times, [machine(ilt, j, power, t) for t in times])})
         ctl.observe(layer, d, {"p": snaps})
         modes.add(d.mode["p"])
         ilt = machine(ilt, j, power, idt)
@@ -121,6 +127,7 @@ def test_online_model_converges_in_closed_loop_on_a_machine_that_is_the_model():
     assert est.model.alpha == pytest.approx(TRUE.alpha, rel=0.02)
     assert est.model.beta == pytest.approx(TRUE.beta, rel=0.02)
     assert abs(ctl.bias["p"]) < 0.5  # the (learned) model predicts the machine: nothing left to correct
+    assert (est.curve_updates > 50) == curves
 
 
 def test_absorptivity_converges_when_asked():
@@ -157,3 +164,52 @@ def test_linear_model_converges_from_the_shipped_default():
     assert est.model.kind == "linear"
     assert est.model.beta == pytest.approx(1.2e-3, rel=1e-3)
     assert est.model.kappa == pytest.approx(30.0, rel=1e-3)
+
+
+def _curves(model, n=300, seed=0, noise_k=0.0, cycle_s=0.8):
+    """Cooling-mode dwells through the model's off phase: per layer a start temperature, an
+    area and 2 to 8 readings one camera cycle apart, each the exact phase_end of the first."""
+    from planner.thermal.model import phase_end
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        area = 1e-6 * rng.uniform(20, 300)
+        t0 = rng.uniform(880, 1000)
+        times = cycle_s * np.arange(rng.integers(2, 9))
+        temps = phase_end(t0, area, 0.0, times, effective_g(model, area), MAT)
+        out.append((times + 100.0 * k, temps + rng.normal(0, noise_k, times.size), area))
+    return out
+
+
+@pytest.mark.parametrize("truth, start", [(TRUE, AREA_START),
+                                          (ConductanceModel.linear(9e-4, 25.0), ConductanceModel.linear(2e-3, 5.0))])
+def test_cooling_curves_alone_identify_the_model(truth, start):
+    """update_curve: readings of the off phase only (no laser), exact; the estimate is the
+    model that made them, whichever family."""
+    est = ConductanceEstimator(start, MAT)
+    used = sum(est.update_curve(times, temps, area, forget=True) for times, temps, area in _curves(truth))
+    assert used == est.curve_updates > 300
+    for key, value in truth.params.items():
+        assert est.model.params[key] == pytest.approx(value, rel=1e-3), key
+
+
+def test_cooling_curves_with_camera_noise_and_bad_readings():
+    """Readings with 0.75 K of noise, some missing (NaN, as a camera fault leaves them): G within
+    a few percent over the areas seen; a curve of one reading, or a tiny area, is not used."""
+    errs = []
+    for seed in range(3):
+        est = ConductanceEstimator(AREA_START, MAT)
+        for times, temps, area in _curves(TRUE, n=600, seed=seed, noise_k=0.75):
+            temps = temps.copy()
+            if temps.size > 3:
+                temps[1] = np.nan
+            est.update_curve(times, temps, area, forget=True)
+        a = np.array([3e-5, 1e-4, 3e-4])
+        errs.append(np.max(np.abs(effective_g(est.model, a) / effective_g(TRUE, a) - 1)))
+    assert max(errs) < 0.05, errs
+    est = ConductanceEstimator(AREA_START, MAT)
+    assert est.update_curve([0.0], [950.0], 1e-4) == 0
+    assert est.update_curve([0.0, 0.8], [950.0, 949.0], 1e-9) == 0
+    assert est.update_curve([0.0, 0.8, 0.8], [950.0, 949.0, 948.0], 1e-4) == 1  # no time between: left out
+    assert est.model == AREA_START or est.curve_updates == 1

@@ -134,6 +134,15 @@ def test_stop_and_resume_with_the_online_model_equals_uninterrupted(pyramid):
     # the online model moved away from its start and is journaled every layer
     first, last = ra[1]["model"], ra[333]["model"]
     assert set(first) == set(SHIPPED_PARAMS) and first != last
+    # every wait's readings reached it as a cooling curve: one residual per reading after the
+    # first, counted here from the journal's snapshots (the last layer's curve is never used)
+    with _journal(pyramid, "on-full") as a:
+        snaps = a.snapshots()
+        est = a.last_state()[2]["policy"]["estimator"]
+    good = np.array([v is not None and not np.isnan(v) for v in snaps["ilt_k"]]) & (snaps["fault"] == "")
+    layers, counts = np.unique(snaps["layer"][good & (snaps["layer"] < 333)], return_counts=True)
+    expected = int(np.sum(counts[counts >= 2] - 1))
+    assert expected > 50 and est["curve_updates"] == expected
 
 
 def test_sigkill_then_resume_gives_the_uninterrupted_journal(pyramid):

@@ -18,6 +18,14 @@ Two measurement equations, chosen by ``method``:
 * ``"g"``: the inverse-identified G_k itself (:func:`planner.thermal.model.g_from_ilt_pair`),
   y_k = G_k = phi_k . theta. Simple, but 1 K of noise on a slow layer is a large error in G.
 
+Cooling curves (``cooling_curves``, on; residual method): in a cooling-mode layer the camera
+reads the part every cycle while it waits for T_ref, with the laser off. Those readings are a
+measured cooling curve, T(t) = T_inf + (T_0 - T_inf) exp(-t / tau) with T_inf and tau set by G
+(the model's off phase), and :meth:`ConductanceEstimator.update_curve` makes each reading after
+the first one more residual update, predicted from the reading before. The layer's pair then
+ends at its first reading (right after the recoat, before the wait), so that no reading is used
+twice. A layer without a wait has one reading, and its pair is the whole layer as before.
+
 With ``absorptivity`` (off by default; residual method only) the absorbed fraction eta of the
 laser power is a third parameter: the layer map is linear in eta, and a lumped element fitted at
 one dwell overstates the ILT's response to power (on the virtual machine the model's
@@ -45,7 +53,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from planner.thermal.model import ConductanceModel, ThermalConstants, g_from_ilt_pair, layer_map, off_time_s
+from planner.thermal.model import ConductanceModel, ThermalConstants, g_from_ilt_pair, layer_map, off_time_s, phase_end
 
 A_REF_M2 = 1e-4  # 100 mm^2: scales alpha so that both parameters are W/K of the same order
 # Relative step of the finite difference for dT/dG; the map is smooth (exponentials) in G.
@@ -67,6 +75,9 @@ class EstimatorParams:
     kappa_box: tuple[float, float] = (0.0, 1000.0)  # W/(m^2 K), the linear model's area term
     min_area_m2: float = 1e-7  # layers below this (a 0.3 mm neck) say nothing reliable
     absorptivity: bool = False  # also estimate the absorbed fraction eta (residual method only)
+    # Cooling-mode layers: the camera's readings during the wait are a cooling curve
+    # (update_curve); the layer's pair then ends at its first reading, after the recoat.
+    cooling_curves: bool = True
     eta_box: tuple[float, float] = (0.05, 1.0)
 
 
@@ -89,6 +100,7 @@ class ConductanceEstimator:
             self.prior_var = np.append(self.prior_var, (params.prior_rel * mat.absorptivity) ** 2)
         self.cov = np.diag(self.prior_var)
         self.updates = 0
+        self.curve_updates = 0  # residuals of cooling curves used (update_curve)
         self.skipped = 0
         self.area_seen = [math.inf, 0.0]  # smallest and largest area used [m^2]
         self._project()
@@ -212,6 +224,62 @@ class ConductanceEstimator:
         self.updates += 1
         return True
 
+    def update_curve(self, times_s, ilt_k, area_m2: float, forget: bool = False) -> int:
+        """One dwell's cooling curve: camera readings ilt_k [K] at times_s [s] with the laser off
+        (after the recoat, while cooling mode waits for T_ref), area [m^2]. Each reading after
+        the first is predicted from the one before through the model's off phase
+        (:func:`planner.thermal.model.phase_end` at 0 W), and its residual is one RLS update of
+        the same linearised form as :meth:`update` (residual method). Forgetting is the layer's,
+        applied once by its pair update (:meth:`update`), or here with ``forget`` when the curve
+        is all a layer gives; never per reading. The noise of a residual is that of two readings,
+        noise_k^2 (1 + s^2), s the phase's decay over the interval. Readings that are missing
+        or not later than the one before are left out. Returns how many residuals were used."""
+        if self.p.method != "residual" or not area_m2 > self.p.min_area_m2:
+            return 0
+        t = np.asarray(times_s, dtype=float)
+        y_all = np.asarray(ilt_k, dtype=float)
+        ok = np.isfinite(t) & np.isfinite(y_all)
+        t, y_all = t[ok], y_all[ok]
+        if t.size < 2:
+            return 0
+        dt = np.diff(t)
+        keep = dt > 0
+        start, end, dt = y_all[:-1][keep], y_all[1:][keep], dt[keep]
+        if dt.size == 0:
+            return 0
+        mat = self.constants()
+        phi = self._phi(area_m2)
+        g_now = max(float(phi @ self.theta[: self.n_g]), 0.0)
+        dg = max(abs(g_now) * _DG_REL, 1e-8)
+        lo = max(g_now - dg, 0.0)
+        hi = lo + 2 * dg
+        g3 = np.array([g_now, lo, hi])[:, None]
+        f = phase_end(start[None, :], area_m2, 0.0, dt[None, :], g3, mat)  # (3, n)
+        t_hat, dtdg = f[0], (f[2] - f[1]) / (hi - lo)
+        cap = mat.heat_capacity_j_per_m2_k * area_m2
+        decay = np.exp(-(g_now + mat.convection_w_per_m2_k * area_m2) * dt / cap)
+        theta0 = self.theta.copy()
+        if forget:
+            self.cov = self.cov / self.p.forgetting
+        for n in range(dt.size):
+            h = dtdg[n] * phi
+            if self.estimates_eta:
+                h = np.append(h, 0.0)  # no laser in the off phase
+            y = end[n] - t_hat[n] + h @ theta0
+            r = self.p.noise_k ** 2 * (1.0 + decay[n] ** 2)
+            ph = self.cov @ h
+            gain = ph / (r + h @ ph)
+            self.theta = self.theta + gain * (y - h @ self.theta)
+            self.cov = self.cov - np.outer(gain, ph)
+        self.cov = 0.5 * (self.cov + self.cov.T)
+        over = np.max(np.diag(self.cov) / (100.0 * self.prior_var))  # the cap of update()
+        if over > 1.0:
+            self.cov /= over
+        self.area_seen = [min(self.area_seen[0], area_m2), max(self.area_seen[1], area_m2)]
+        self._project()
+        self.curve_updates += int(dt.size)
+        return int(dt.size)
+
     def _dtdg(self, ilt_k, area_m2, power_w, exposure_s, off_s, g, mat: ThermalConstants) -> float:
         return self._map_and_slope(ilt_k, area_m2, power_w, exposure_s, off_s, g, mat)[1]
 
@@ -229,7 +297,7 @@ class ConductanceEstimator:
 
     def state(self) -> dict:
         return {"kind": self.kind, "absorptivity": self.estimates_eta, "theta": self.theta.tolist(), "cov": self.cov.tolist(), "updates": self.updates,
-                "skipped": self.skipped, "area_seen": [None if not math.isfinite(v) else v for v in self.area_seen],
+                "curve_updates": self.curve_updates, "skipped": self.skipped, "area_seen": [None if not math.isfinite(v) else v for v in self.area_seen],
                 "params": self.params()}
 
     def restore(self, state: dict) -> None:
@@ -240,5 +308,6 @@ class ConductanceEstimator:
         self.theta = np.asarray(state["theta"], dtype=float)
         self.cov = np.asarray(state["cov"], dtype=float)
         self.updates, self.skipped = int(state["updates"]), int(state["skipped"])
+        self.curve_updates = int(state.get("curve_updates", 0))
         self.area_seen = [math.inf if state["area_seen"][0] is None else float(state["area_seen"][0]),
                           float(state["area_seen"][1])]

@@ -22,7 +22,9 @@ is the parent class's and stays as it is.
   virtual machine (docs/calibration.md); without this the window's first power is biased the
   same way, whatever the measurement.
 * Online model: with an estimator (:mod:`planner.runtime.estimator`), every measured ILT pair
-  updates the conductance model before the solve, and the window's G comes from it.
+  updates the conductance model before the solve, and the window's G comes from it; a cooling
+  layer's readings during its wait (``observe_curve``, from planner run's loop) update it as a
+  cooling curve.
 * Gain correction (``dc_gain_k_per_w``, on with the online model): the lumped element's power
   gain is not the machine's (docs/control-study.md), and G cannot fix it. Each window layer's
   gain is set so that its settled response to a held power change, gain / (1 - slope), is the
@@ -132,6 +134,7 @@ class MpcController(SwitchedController):
         self._fell_back = False
         self._fallback_parts: set[str] = set()
         self._prev = None  # (layer, {part: ilt [K]}, {part: power [W]}) of the last decision
+        self._curve = None  # (layer, {part: (times [s], ILT [K])}) of the camera after the recoat
         self._idt = 0.0  # dwell of the last layer [s]
         self.bias = {p: 0.0 for p in self.parts}  # filtered one-step model error per part [K]
         self._record: dict = {}
@@ -168,7 +171,13 @@ class MpcController(SwitchedController):
             p_ref = float(self.ff[part][min(j, len(self.ff[part]) - 1)])
             if self.estimator is not None:
                 area, te, other = float(pl.area_m2[i, j]), float(pl.exposure_s[i, j]), float(pl.other_laser_s[i, j])
-                self.estimator.update(t0, t1, area, self._model_power(i, j, power, p_ref), te, other, self._idt)
+                curve = self._curve[1].get(part) if self._curve and self._curve[0] == prev_layer else None
+                if curve is not None and len(curve[0]) >= 2 and self.estimator.p.cooling_curves:
+                    # Exposure and recoat up to the first reading, then the wait's cooling curve.
+                    self.estimator.update(t0, curve[1][0], area, self._model_power(i, j, power, p_ref), te, other, 0.0)
+                    self.estimator.update_curve(curve[0], curve[1], area)
+                else:
+                    self.estimator.update(t0, t1, area, self._model_power(i, j, power, p_ref), te, other, self._idt)
             if self.mp.bias_gain > 0:  # with the updated model
                 pred = self._one_step(i, j, t0, self._model_power(i, j, power, p_ref), self._idt)
                 self.bias[part] += self.mp.bias_gain * ((t1 - pred) - self.bias[part])
@@ -412,6 +421,13 @@ class MpcController(SwitchedController):
         self._idt = float(idt_s)  # run_layers reports the dwell of every waiting layer here
         return super().warn_dwell(layer, idt_s)
 
+    def observe_curve(self, layer: int, readings: dict[str, tuple[list, list]]) -> None:
+        """The camera's readings of this layer after its recoat, per part: (times [s], ILT [K]),
+        the first right after the recoat, the rest while cooling mode waited. Kept for the
+        online model's update at the next layer (:meth:`_innovate`)."""
+        if self.estimator is not None:
+            self._curve = (layer, {p: (list(map(float, t)), list(map(float, v))) for p, (t, v) in readings.items()})
+
     def observe(self, layer: int, decision, snapshots) -> None:
         if not decision.wait_for_t_ref:
             self._idt = float(decision.idt_s)
@@ -419,7 +435,7 @@ class MpcController(SwitchedController):
 
     def state(self) -> dict:
         out = {"parts": super().state(),
-               "mpc": {"horizon": self.h, "prev": self._prev, "idt_s": self._idt, "bias_k": self.bias,
+               "mpc": {"horizon": self.h, "prev": self._prev, "curve": self._curve, "idt_s": self._idt, "bias_k": self.bias,
                        "stays_low": self._stays_low,
                        "warm": None if self._warm is None else [self._warm[0]] + [v.tolist() for v in self._warm[1:]],
                        "plan_idt_s": None if not self.mp.replan_dwell else self.plan_idt.tolist()}}
@@ -432,6 +448,8 @@ class MpcController(SwitchedController):
         m = state["mpc"]
         self._prev = None if m["prev"] is None else (int(m["prev"][0]), m["prev"][1], m["prev"][2])
         self._idt = float(m["idt_s"])
+        c = m.get("curve")
+        self._curve = None if c is None else (int(c[0]), {p: (list(t), list(v)) for p, (t, v) in c[1].items()})
         self.bias = {p: float(m["bias_k"].get(p, 0.0)) for p in self.parts}
         self._stays_low = {p: bool(v) for p, v in m.get("stays_low", {}).items()}
         w = m["warm"]

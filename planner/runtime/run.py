@@ -134,6 +134,17 @@ def _snap_and_read(machine, reader: Reader, layer: int, rec: LayerRecord, seq0: 
     return values, seq
 
 
+def _readings(rec: LayerRecord, parts: list[str]) -> dict[str, tuple[list[float], list[float]]]:
+    """The layer's camera readings after its recoat, per part, in order: (times [s], ILT [K]),
+    faulted or empty readings left out."""
+    out: dict[str, tuple[list[float], list[float]]] = {p: ([], []) for p in parts}
+    for _, part, t, ilt, fault in sorted(rec.snapshots, key=lambda s: s[0]):
+        if part in out and ilt is not None and not fault:
+            out[part][0].append(float(t))
+            out[part][1].append(float(ilt))
+    return out
+
+
 def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reader: Reader, first_layer: int,
                pending_ilt: dict[str, float | None], progress: Callable[[dict], None] = lambda info: None,
                stop_flag: Callable[[], bool] = lambda: False) -> dict[str, float | None]:
@@ -213,6 +224,9 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
                 "energy_j": power[p] * te + float(ctx.support_energy_j[p][k - 1]),
                 "mode": decision.mode.get(p, policy.name), "fallback": decision.fallback.get(p, False),
             }
+        curve = getattr(policy, "observe_curve", None)
+        if curve is not None:
+            curve(k, _readings(rec, active))
         policy.observe(k, decision, {p: needed.get(p, snapshots) for p in active})
         rec.policy = decision.record
         ilt = {p: last.get(p) for p in ctx.parts}
