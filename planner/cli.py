@@ -677,6 +677,7 @@ def study_control_cmd(
     mpc_horizon: Annotated[int, typer.Option("--mpc-horizon", help="MPC window [layers]; 0: the full remaining horizon.")] = 200,
     seed: Annotated[int, typer.Option(help="Seed of the virtual machine and camera (every build).")] = 0,
     seeds: Annotated[int, typer.Option("--seeds", help="Seeds per build, from --seed on: every build runs once per seed, the table gives each and the MPC + online minus switched spread [1].")] = 1,
+    supports: Annotated[str, typer.Option(help="'none', 'lines' (generate breakaway line supports) or an STL of the supports; results in WORK/study-control/<part>-supported/.")] = "none",
     work: WorkOpt = DEFAULT_WORK,
     config: ConfigOpt = None,
     as_json: JsonOpt = False,
@@ -692,7 +693,7 @@ def study_control_cmd(
     notify = _notifier(console, as_json)
     with _progress(console, as_json) as progress:
         summary = run_control_study(part, Workspace(work), cfg, source, t_ref_k, mismatch, mpc_horizon, progress,
-                                    notify, seed, seeds)
+                                    notify, seed, seeds, supports)
     if not as_json:
         _print_table(console, f"control study -> {summary['csv']}", [c.replace("_", " ") for c in summary["header"]],
                      summary["table"], left_columns=2)

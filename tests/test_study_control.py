@@ -129,3 +129,30 @@ def test_seeds_must_be_positive(tmp_path, examples_dir):
                               "--work", str(tmp_path)])
     assert res.exit_code != 0 and "--seeds 0" in res.output
     assert len(res.output.strip().splitlines()) == 1
+
+
+def test_supports_lines_builds_the_supported_part(tmp_path):
+    """`--supports lines`: the study slices the part with generated line supports into
+    <part>-supported/, and their exposure counts in every build's energy."""
+    import trimesh
+
+    pts = [[x * s, y * s, z] for z, s in ((0.0, 1.5), (2.43, 5.0)) for x in (-1, 1) for y in (-1, 1)]
+    stl = tmp_path / "small.stl"
+    trimesh.convex.convex_hull(np.array(pts)).export(stl)
+    (tmp_path / "w").mkdir()
+    (tmp_path / "w" / "config.toml").write_text("[controller]\nbuffer_layers = 30\n")
+    res = runner.invoke(app, ["study", "control", str(stl), "--t-ref", "620C", "--mpc-horizon", "40",
+                              "--supports", "lines", "--work", str(tmp_path / "w"), "--json"])
+    assert res.exit_code == 0, res.output
+    s = json.loads(res.output)
+    assert s["study"].endswith("small-supported")
+    assert any(n.startswith("supports: lines") for n in s["notes"])
+    with open(tmp_path / "w" / "study-control" / "small-supported" / "layers.csv", newline="") as f:
+        table = list(csv.DictReader(f))
+    support_j = sum(float(r["support_energy_j"]) for r in table)
+    assert support_j > 0
+    for r in s["rows"]:
+        with Journal(r["journal"]) as j:
+            pl = j.part_layers()
+        own = float(np.sum(pl["power_w"] * pl["exposure_s"]))
+        assert r["energy_kj"] * 1000 == pytest.approx(own + support_j, rel=1e-9)

@@ -215,14 +215,16 @@ def mismatch_config(cfg: Config, mismatch_rel: float) -> Config:
 
 def run_control_study(part: Path, workspace: Workspace, cfg: Config, config_source: str, t_ref_k: float | None = None,
                       mismatch_rel: float = 0.3, horizon: int = 200, progress=lambda info: None,
-                      notify=lambda msg: None, seed: int = 0, seeds: int = 1) -> dict:
+                      notify=lambda msg: None, seed: int = 0, seeds: int = 1, supports: str = "none") -> dict:
     """Switched vs switched + MPC vs switched + MPC + online model on ``part``, on the virtual
     machine as configured ("nominal") and with the mismatch of :func:`mismatch_config`; every
     run at the same T_ref [K]. Each of the six builds runs once per seed ``seed``,
     ``seed + 1``, ... (``seeds`` of them: the virtual machine's and camera's noise), so a
     difference between controllers can be told from the noise of one build. Writes
-    WORK/study-control/<part>/study.{csv,md,json,png}; run ids ``<case>-<controller>`` for the
-    first seed and ``<case>-<controller>-seed<N>`` for the others."""
+    WORK/study-control/<part>/study.{csv,md,json,png} (``<part>-supported/`` with ``supports``
+    other than "none": 'lines' generates breakaway line supports, or an STL of them, as
+    ``planner slice --supports``); run ids ``<case>-<controller>`` for the first seed and
+    ``<case>-<controller>-seed<N>`` for the others."""
     from planner.runtime.controller import DEFAULT_HEATING_MODEL
     from planner.runtime.stage import RunOptions, start_run
     from planner.slicing.stage import PartSpec, run_slice
@@ -237,13 +239,19 @@ def run_control_study(part: Path, workspace: Workspace, cfg: Config, config_sour
     if seeds < 1:
         raise PlannerError(f"--seeds {seeds}: must be at least 1 (builds per controller and machine)")
     t_ref = cfg.optimize.t_ref_k if t_ref_k is None else float(t_ref_k)
-    base = workspace.ensure().path(CONTROL_DIR) / part.stem
+    base = workspace.ensure().path(CONTROL_DIR) / (part.stem + ("" if supports == "none" else "-supported"))
     sub = Workspace(base).ensure()
     _copy_config(config_source, sub)
     notes: list[str] = []
-    notify(f"slicing {part}")
-    sliced = run_slice([PartSpec(part)], sub, cfg, config_source, notify=notify)
+    notify(f"slicing {part}" + ("" if supports == "none" else f" with supports ({supports})"))
+    sliced = run_slice([PartSpec(part)], sub, cfg, config_source, supports=supports, notify=notify)
     part_id = sliced["parts"][0]["part"]
+    if supports != "none":
+        if sliced["parts"][0]["support_exposure_s"] <= 0:
+            notes.append(f"supports {supports}: none were generated (no face flatter than supports.overhang_deg = "
+                         f"{cfg.supports.overhang_deg:g} deg): the part is built alone")
+        else:
+            notes.append(f"supports: {supports} (exposed at their fixed power, counted in exposure time and energy)")
     mine = workspace.path("heating_model.json")
     if mine.exists():
         shutil.copyfile(mine, sub.path("heating_model.json"))
