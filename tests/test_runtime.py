@@ -124,3 +124,22 @@ def test_run_needs_one_mode(pyramid_ws):
     assert res.exit_code == 2
     res = run("export", "nope", "--work", pyramid_ws.root)
     assert res.exit_code == 2 and "no journal" in res.output
+
+
+def test_a_part_the_camera_cannot_see_is_a_warning_not_a_traceback(tmp_path):
+    """A 0.2 mm wall (narrower than the camera's region of interest can use): the closed-loop run
+    finishes, says in a warning that it measured nothing, and its max ILT is empty, not a crash."""
+    import trimesh
+
+    stl = tmp_path / "wall.stl"
+    trimesh.creation.box(extents=(0.2, 10.0, 0.9)).apply_translation((0, 0, 0.45)).export(stl)
+    work = str(tmp_path / "w")
+    assert runner.invoke(app, ["slice", str(stl), "--work", work]).exit_code == 0
+    res = runner.invoke(app, ["run", "--closed-loop", "--t-ref", "620C", "--work", work])
+    assert res.exit_code == 0, res.output
+    assert "camera read no ILT of part wall in any layer" in " ".join(res.output.split())
+    with Journal(next((tmp_path / "w" / "runs").glob("*/journal.sqlite"))) as j:
+        meta, events = j.meta(), j.events()
+        faults = set(j.snapshots()["fault"])
+    assert meta["metrics"]["max_ilt_k"] is None and meta["finished"]
+    assert "" not in faults and any(e[2] == "warning" and "camera read no ILT" in e[3] for e in events)

@@ -68,7 +68,8 @@ def run_metrics(journal: Journal) -> dict:
         summary["layers_within_1pct"] = min(p["layers_within_1pct"] for p in out_parts.values())
         rises = [p["rise_time_layers"] for p in out_parts.values()]
         summary["rise_time_layers"] = None if any(r is None for r in rises) else max(rises)
-        summary["max_ilt_k"] = max(p["max_ilt_k"] for p in out_parts.values() if p["max_ilt_k"] is not None)
+        seen = [p["max_ilt_k"] for p in out_parts.values() if p["max_ilt_k"] is not None]
+        summary["max_ilt_k"] = max(seen) if seen else None  # None: the camera never read a part
     summary["parts"] = out_parts
     del first
     return summary

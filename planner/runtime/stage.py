@@ -270,6 +270,13 @@ def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, f
         finally:
             machine.stop()
     metrics = run_metrics(journal)
+    for part, pm in metrics["parts"].items():
+        if pm.get("max_ilt_k") is None and journal.last_layer() > 0:
+            # Nothing was measured: the run's numbers are the feed-forward's, not a control result.
+            msg = (f"the camera read no ILT of part {part} in any layer (its region of interest gave no "
+                   "usable pixels): the controller had nothing to act on")
+            journal.event(journal.last_layer(), None, "warning", msg)
+            notify(f"warning: {msg}")
     journal.set_meta(finished=finished, metrics=metrics)
     meta = journal.meta()
     return {"run": meta["run"], "journal": str(journal.path), "mode": meta["mode"], "finished": finished,
