@@ -143,3 +143,22 @@ def test_a_part_the_camera_cannot_see_is_a_warning_not_a_traceback(tmp_path):
         faults = set(j.snapshots()["fault"])
     assert meta["metrics"]["max_ilt_k"] is None and meta["finished"]
     assert "" not in faults and any(e[2] == "warning" and "camera read no ILT" in e[3] for e in events)
+
+
+def test_the_latest_run_is_the_one_started_last_whatever_its_id(tmp_path, examples_dir):
+    """`planner export` / `report` / `--resume latest` default to the run started last: a run
+    named "zz-first" (which sorts after time-stamp ids) started before a default-id run is not it."""
+    import datetime as dt
+    from pathlib import Path
+
+    from planner.runtime.export import resolve_run
+
+    assert run("slice", examples_dir / "inverted_pyramid.stl", "--work", tmp_path).exit_code == 0
+    ws, cfg = Workspace(tmp_path), Config()
+    start_run(ws, cfg, "defaults", RunOptions("uncontrolled", run_id="zz-first", max_layers=3))
+    with Journal(ws.path("runs") / "zz-first" / "journal.sqlite") as j:
+        j.set_meta(created=(dt.datetime.now() - dt.timedelta(minutes=5)).isoformat(timespec="seconds"))
+    later = start_run(ws, cfg, "defaults", RunOptions("uncontrolled", max_layers=3))
+    assert resolve_run(ws, None) == Path(later["journal"])
+    res = run("export", "--work", tmp_path)
+    assert res.exit_code == 0 and later["run"] in res.output, res.output

@@ -206,10 +206,10 @@ def _closed_loop_run(workspace: Workspace, loaded: list[Run], part: str) -> Part
     for r in loaded:
         if r.mode == "closed-loop" and part in r.parts:
             return r.parts[part]
-    from planner.runtime.export import _ids, runs_dir
+    from planner.runtime.export import by_start, runs_dir
     from planner.runtime.journal import Journal
 
-    for rid in reversed(_ids(runs_dir(workspace))):
+    for rid in reversed(by_start(runs_dir(workspace))):
         path = runs_dir(workspace) / rid / "journal.sqlite"
         with Journal(path) as j:
             meta = j.meta()

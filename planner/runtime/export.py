@@ -26,7 +26,22 @@ def resolve_run(workspace: Workspace, run: str | None) -> Path:
     ids = _ids(base)
     if not ids:
         raise PlannerError(f"{base}: no runs yet; run `planner run` first")
-    return base / ids[-1] / "journal.sqlite"
+    return base / by_start(base)[-1] / "journal.sqlite"
+
+
+def by_start(base: Path) -> list[str]:
+    """The run ids in ``base`` from the first started to the last (ties: by id)."""
+    return sorted(_ids(base), key=lambda i: (_created(base / i / "journal.sqlite"), i))
+
+
+def _created(path: Path) -> str:
+    """When the run started (the journal's ISO ``created``), '' if unreadable: the latest run is
+    the one started last, whatever its id (``--run-id`` names need not sort by time)."""
+    try:
+        with Journal(path) as j:
+            return str(j.meta().get("created", ""))
+    except PlannerError:
+        return ""
 
 
 def _ids(base: Path) -> list[str]:
