@@ -281,28 +281,34 @@ def test_the_online_models_window_has_the_heating_models_steady_state_gain(pyram
         np.testing.assert_array_equal(np.asarray(coef.gain_k_per_w)[0, ~act], np.asarray(own.gain_k_per_w)[0, ~act])
 
 
-def test_keep_heating_experiment_when_the_plan_leaves_p_low_next(pyramid):
-    """Off by default (Algorithm 1's switching stays); when turned on for the experiment of
-    docs/control-study.md, a plan at P_low for its first layer only keeps heating (just above P_low);
-    one that stays at P_low or dwells next switches to cooling as before."""
-    from dataclasses import replace
-
+@pytest.mark.parametrize("dwells_next, ilt_k, offset_k, cooling", [
+    (True, 895.0, 0.0, True),     # the plan dwells and the part is hot: Algorithm 1's switch
+    (False, 895.0, 0.0, False),   # no dwell planned: heating goes on just above P_low
+    (True, 892.0, 0.0, False),    # at or below T_ref nothing needs cooling now
+    (False, 892.0, 80.0, True),   # the model is 80 K off: the P_low test applies as it is
+    (False, 892.0, -80.0, True),
+])
+def test_keep_heating_gives_p_low_only_when_the_plan_cools_a_hot_part(pyramid, dwells_next, ilt_k, offset_k,
+                                                                       cooling):
+    """MpcParams.keep_heating (on): a window whose first power is P_low switches Algorithm 1 to
+    cooling (P_low exactly) only if its plan dwells next and the measured ILT is above T_ref
+    (893.15 K), or when the model's offset is above keep_heating_max_offset_k (50 K); otherwise
+    the heating mode continues 2 mW above P_low."""
     ctl = _online_controller(pyramid)
-    assert not ctl.mp.keep_heating
-    ctl.mp = replace(ctl.mp, keep_heating=True)
+    assert ctl.mp.keep_heating and ctl.mp.keep_heating_max_offset_k == 50.0
     part = ctl.parts[0]
-    ctl.s[part].history = [893.15]
-    for stays, expect_cooling in ((False, False), (True, True)):
-        ctl._solved_layer, ctl._fell_back = 150, False
-        ctl._power, ctl._stays_low = {part: ctl.lo + 1e-4}, {part: stays}
-        p = ctl.heating_power(part, 150)
-        assert (p == ctl.lo) is expect_cooling and ctl.lo <= p < ctl.lo + 0.01
+    ctl.s[part].history = [ilt_k]
+    ctl.bias = {part: offset_k}
+    ctl._solved_layer, ctl._fell_back = 150, False
+    ctl._power, ctl._stays_low = {part: ctl.lo + 1e-4}, {part: dwells_next}
+    p = ctl.heating_power(part, 150)
+    assert (p == ctl.lo) is cooling and ctl.lo <= p <= ctl.lo + 2.001e-3
 
 
 def test_mpc_model_gain_turns_the_correction_off(pyramid):
     """--mpc-model-gain: the online model plans with the planning model's own gain, as --mpc alone."""
     ctl = _online_controller(pyramid, model_gain=True)
-    assert ctl.mp.dc_gain_k_per_w is None and not ctl.mp.keep_heating
+    assert ctl.mp.dc_gain_k_per_w is None
     ctl.bias = {p: 0.0 for p in ctl.parts}
     data, coef = ctl._window(150, np.array([900.0]))
     np.testing.assert_allclose(coef.gain_k_per_w, data.coefficients(ctl.constants()).gain_k_per_w, rtol=1e-12)

@@ -32,9 +32,11 @@ is the parent class's and stays as it is.
   the planning model's). The bias and the estimator are fed the power at which the planning
   model's own map responds the same (the map is affine in power), so the physics stays in
   :mod:`planner.thermal.model` and all three read one map.
-* ``keep_heating`` (off: issue 8 keeps Algorithm 1's switching as it is; an experiment, see
-  docs/control-study.md): a window that wants P_low for its first layer only keeps heating
-  mode just above P_low; the switch to cooling comes when the plan stays at P_low or dwells.
+* ``keep_heating`` (on): Algorithm 1 is unchanged (it switches to cooling when the heating
+  law gives P_low), but the MPC gives exactly P_low only when its plan dwells in the next
+  layer and the part is measured above T_ref; a window that wants P_low otherwise keeps the
+  heating mode just above it. Off while the model's offset is above
+  ``keep_heating_max_offset_k`` (50 K): the plan is then no guide to the heat ahead.
 * Heating mode holds no dwell, so the window's first dwell is 0; later layers may plan dwell
   (``plan_dwell``: the part may be cooling then). ``replan_dwell``: the solved dwells become
   the remaining plan's expected dwell (what a cooling layer falls back on when the camera
@@ -48,6 +50,7 @@ the online model its parameters. A fallback is also a warning of the layer.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from dataclasses import dataclass
 
@@ -81,9 +84,16 @@ class MpcParams:
     # change) is this, e.g. the identified heating model's C (I - A)^-1 B; None: the planning
     # model's own gain. The offset keeps the map's level at the feed-forward (MpcController._scaled).
     dc_gain_k_per_w: float | None = None
-    # A plan at P_low for its first layer only (next layer above P_low, no dwell planned) keeps
-    # heating mode just above P_low instead of switching Algorithm 1 to cooling.
-    keep_heating: bool = False
+    # Algorithm 1 switches to cooling when the heating law gives P_low. The window says more: its
+    # first power is P_low, but does its plan dwell next? With keep_heating, P_low itself (the
+    # switch) is given only when the plan dwells in the next layer and the measured ILT is above
+    # T_ref; otherwise heating continues just above P_low (+2 mW). A part at or below T_ref
+    # needs no cooling now, and cooling mode, once in, waits at least one camera cycle every
+    # layer until one needs none (docs/control-study.md, "Keep heating"). Not while the model's
+    # one-step error (the offset) is above keep_heating_max_offset_k: its plan is then no
+    # better a guide to the heat ahead than the P_low test.
+    keep_heating: bool = True
+    keep_heating_max_offset_k: float = 50.0
     # Warm-started layers try the active-set Newton method (planner.ocp.newton) before IPOPT.
     newton: bool = True
 
@@ -350,10 +360,10 @@ class MpcController(SwitchedController):
             total = time.perf_counter() - t0
             if (sol.success or sol.status in _OK) and total <= self.mp.budget_s:
                 self._power = {p: float(sol.power_w[i, 0]) for i, p in enumerate(self.parts)}
-                # Whether the plan stays at P_low or dwells after this layer (see heating_power)
-                nxt_dwell = float(sol.idt_s[1]) if sol.idt_s.size > 1 else 0.0
-                self._stays_low = {p: (sol.power_w.shape[1] < 2 or float(sol.power_w[i, 1]) <= self.lo + WINDOW_TOL_W
-                                       or nxt_dwell > _PLAN_DWELL_S) for i, p in enumerate(self.parts)}
+                # Whether the plan dwells after this layer (the plate's dwell: every part; see
+                # heating_power); a one-layer window has no next layer to tell
+                nxt_dwell = float(sol.idt_s[1]) if sol.idt_s.size > 1 else math.inf
+                self._stays_low = {p: nxt_dwell > _PLAN_DWELL_S for p in self.parts}
                 self._fell_back = False
                 self._warm = (layer, sol.x, sol.lam_x, sol.lam_g)
                 if self.mp.replan_dwell:
@@ -386,11 +396,12 @@ class MpcController(SwitchedController):
         # An interior point stops a hair inside its bounds: snap, or Algorithm 1 would not see
         # P_low (no switch to cooling) and every layer at P_high would cost the machine's pause.
         if power <= self.lo + WINDOW_TOL_W:
-            # P_low switches Algorithm 1 to cooling, which then waits for T_ref every layer
-            # until one needs no wait. Only when the plan itself stays at P_low or dwells next;
-            # a plan that dips to P_low for one layer keeps heating, just above it.
-            stays = not self.mp.keep_heating or self._stays_low.get(part, True)
-            power = self.lo if stays else self.lo + 2 * WINDOW_TOL_W
+            # P_low switches Algorithm 1 to cooling (see MpcParams.keep_heating)
+            hist = self.s[part].history
+            hot = not hist or hist[-1] > self.t_ref[part]
+            cool = (not self.mp.keep_heating or abs(self.bias[part]) > self.mp.keep_heating_max_offset_k
+                    or (self._stays_low.get(part, True) and hot))
+            power = self.lo if cool else self.lo + 2 * WINDOW_TOL_W
         elif power >= self.hi - WINDOW_TOL_W:
             power = self.hi
         last = self.s[part].power_w
