@@ -158,6 +158,20 @@ def _t_ref_map(values: Optional[list[str]], default_k: float) -> dict[str, float
     return out
 
 
+def _check_seed(seed: int, name: str = "--seed") -> None:
+    """A seed of numpy's generators: a whole number >= 0."""
+    if seed < 0:
+        raise PlannerError(f"{name} {seed}: expected a whole number >= 0")
+
+
+def _check_run_id(run_id: Optional[str]) -> None:
+    """--id names the run's folder WORK/runs/<id>: one plain folder name."""
+    import re
+
+    if run_id is not None and (run_id in ("", ".", "..") or not re.fullmatch(r"[A-Za-z0-9._-]+", run_id)):
+        raise PlannerError(f"--id {run_id!r}: expected a folder name of letters, digits, '.', '_' or '-'")
+
+
 def _weights(text: Optional[str], cfg):
     from planner.ocp.problem import Weights
 
@@ -172,8 +186,8 @@ def _weights(text: Optional[str], cfg):
             w[key] = float(value)
         except ValueError:
             raise PlannerError(f"--weights {text!r}: {key} needs a number, e.g. {key}=0.01") from None
-        if not w[key] >= 0:
-            raise PlannerError(f"--weights {text!r}: {key} must be >= 0")
+        if not 0 <= w[key] < float("inf"):
+            raise PlannerError(f"--weights {text!r}: {key} must be a finite number >= 0")
     return Weights(**w)
 
 
@@ -393,8 +407,11 @@ def run_cmd(
             if len(modes) != 1:
                 raise PlannerError("give one mode: --closed-loop, --heating-only, --open-loop, --uncontrolled, "
                                    "--static-idt SECONDS or --excite")
-            if static_idt is not None and not static_idt >= 0:
-                raise PlannerError(f"--static-idt {static_idt}: must be >= 0 seconds")
+            if static_idt is not None and not 0 <= static_idt <= cfg.machine.max_idt_s:
+                raise PlannerError(f"--static-idt {static_idt}: expected a dwell in [0, {cfg.machine.max_idt_s:g}] "
+                                   "seconds (machine.max_idt_s)")
+            _check_seed(seed)
+            _check_run_id(run_id)
             if buffer_layers is not None and buffer_layers < 0:
                 raise PlannerError(f"--buffer-layers {buffer_layers}: must be >= 0")
             if (mpc or online_model or mpc_replan_dwell) and modes[0] != "closed-loop":
@@ -585,6 +602,7 @@ def machine_virtual_cmd(
 
     if not stdio:
         raise PlannerError("machine virtual: give --stdio (the protocol runs over stdin/stdout)")
+    _check_seed(seed)
     for name, v in (("--latency-pause", latency_pause), ("--latency-call", latency_call), ("--heartbeat", heartbeat)):
         if not v >= 0:
             raise PlannerError(f"{name} {v}: must be >= 0 seconds")
@@ -654,6 +672,7 @@ def study_supports_cmd(
     from planner.workspace import Workspace
 
     cfg, source = _load(work, config)
+    _check_seed(seed)
     t_ref_k = parse_temperature(t_ref, "--t-ref") if t_ref else None
     console = _console()
     notify = _notifier(console, as_json)
@@ -688,6 +707,7 @@ def study_control_cmd(
     from planner.workspace import Workspace
 
     cfg, source = _load(work, config)
+    _check_seed(seed)
     t_ref_k = parse_temperature(t_ref, "--t-ref") if t_ref else None
     console = _console()
     notify = _notifier(console, as_json)

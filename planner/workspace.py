@@ -71,15 +71,25 @@ def atomic_files(*paths: Path) -> Iterator[list[Path]]:
     try:
         for p in paths:
             p = Path(p)
-            p.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+            # Checked before anything is written: a folder in the way would fail the rename
+            # after the first file of a pair is already in place.
+            if p.is_dir():
+                raise PlannerError(f"{p}: is a folder, expected a file to write")
+            try:
+                p.parent.mkdir(parents=True, exist_ok=True)
+                fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+            except OSError as exc:
+                raise PlannerError(f"{p}: cannot write: {exc.strerror or exc.__class__.__name__}") from None
             os.close(fd)
             os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; artefacts are ordinary files
             temps.append(Path(tmp))
         yield temps
         # The sidecar (last path) is renamed last: a table without its sidecar is incomplete.
         for tmp, p in zip(temps, paths):
-            os.replace(tmp, p)
+            try:
+                os.replace(tmp, p)
+            except OSError as exc:
+                raise PlannerError(f"{p}: cannot write: {exc.strerror or exc.__class__.__name__}") from None
         temps = []
     finally:
         for tmp in temps:

@@ -115,6 +115,10 @@ def test_failed_solve_writes_no_plan(tmp_path, examples_dir):
         (["--idt-only", "--power-only"], "exclude each other"),
         (["--buffer-layers", "5000"], "nothing left to plan"),
         (["--order", "a,b"], "--order"),
+        # IPOPT failed on an infinite gradient (exit 3 and CasADi warnings): now refused up front
+        (["--weights", "track=inf"], "--weights 'track=inf': track must be a finite number >= 0"),
+        # a part the plate does not have was silently ignored
+        (["--t-ref", "nope=620C"], "--t-ref nope=...: no part 'nope' in layers.csv (parts: inverted_pyramid)"),
     ],
 )
 def test_bad_options(tmp_path, examples_dir, args, words):
@@ -123,9 +127,36 @@ def test_bad_options(tmp_path, examples_dir, args, words):
     res = run("optimize", "--work", work, *args)
     assert res.exit_code == 2
     assert words in res.output
+    assert len(res.output.strip().splitlines()) == 1 and not (work / "plan.csv").exists()
 
 
 def test_optimize_needs_a_layer_table(tmp_path):
     res = run("optimize", "--work", tmp_path / "empty")
     assert res.exit_code == 2
     assert "layers.csv: not found; run `planner slice PART.stl` first" in res.output
+
+
+@pytest.mark.parametrize("damage, words", [
+    # a truncated layers.csv / plan.csv raised IndexError (a traceback) in from_csv
+    (lambda w: (w / "layers.csv").write_text((w / "layers.csv").read_text()[:3000]),
+     "layers.csv: line 22: 11 fields, the header has 17 (truncated or damaged; rerun `planner slice`)"),
+    (lambda w: (w / "plan.csv").write_text((w / "plan.csv").read_text()[:3000]),
+     "plan.csv: line 38: 1 fields, the header has 9 (truncated or damaged; rerun `planner optimize`)"),
+    # a NaN area was planned around silently
+    (lambda w: (w / "layers.csv").write_text((w / "layers.csv").read_text().replace(",17.724100,", ",nan,", 1)),
+     "layers.csv: line 5: area_mm2 = nan: expected a finite number >= 0"),
+    # a dwell of 1e9 s in plan.csv ran the open-loop build for ever on the virtual machine
+    (lambda w: (w / "plan.csv").write_text((w / "plan.csv").read_text().replace(
+        "inverted_pyramid,4,150.0000,0.0000,", "inverted_pyramid,4,150.0000,1e9,", 1)),
+     "plan.csv: part inverted_pyramid, layer 4: idt_s = 1e+09: expected 0..600 s (machine.max_idt_s)"),
+])
+def test_damaged_layer_table_or_plan_is_one_line_error(tmp_path, examples_dir, damage, words):
+    work = tmp_path / "w"
+    assert run("slice", examples_dir / "inverted_pyramid.stl", "--work", work).exit_code == 0
+    assert run("optimize", "--work", work, "--idt-only").exit_code == 0
+    assert "inverted_pyramid,4,150.0000,0.0000," in (work / "plan.csv").read_text()
+    damage(work)
+    res = run("run", "--open-loop", "--work", work)
+    assert res.exit_code == 2 and words in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1
+    assert not (work / "runs").exists() or not any((work / "runs").iterdir())

@@ -97,6 +97,23 @@ def test_layer_thicker_than_part(tmp_path):
     assert "less than half a layer" in res.output
 
 
+def test_layer_far_too_thin_is_refused_before_slicing(tmp_path):
+    """layer_thickness_mm = 1e-9 (a unit slip) sliced 3e9 layers until the kernel killed the
+    process (out of memory); now one line naming the layer count and the key."""
+    import trimesh
+
+    m = trimesh.creation.box(extents=(5, 5, 3))
+    m.apply_translation((0, 0, 1.5))
+    m.export(tmp_path / "box.stl")
+    (tmp_path / "w").mkdir()
+    (tmp_path / "w" / "config.toml").write_text("[process]\nlayer_thickness_mm = 1e-9\n")
+    res = run("slice", tmp_path / "box.stl", "--work", tmp_path / "w", "--json")
+    assert res.exit_code == 2
+    assert "3000000000 layers at process.layer_thickness_mm = 1e-09, more than the 100000" in res.output
+    assert len(res.output.strip().splitlines()) == 1
+    assert not (tmp_path / "w" / "layers.csv").exists()
+
+
 def test_bad_config_value_is_named(tmp_path, examples_dir):
     cfg = tmp_path / "c.toml"
     cfg.write_text("[process]\npower_min_w = 210.0\n")

@@ -72,3 +72,43 @@ def test_predict_options(work):
     assert "must be >= 0" in run("predict", "--work", work, "--idt", "-1").output
     assert "outside the process window" in run("predict", "--work", work, "--power", "250").output
     assert "expected a number with a unit" in run("predict", "--work", work, "--t-ref", "650").output
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("specific_heat_j_per_kg_k", "nan", "constants.specific_heat_j_per_kg_k = 'nan': expected a finite number"),
+    ("specific_heat_j_per_kg_k", 0, "constants.specific_heat_j_per_kg_k = 0: expected a number > 0"),
+    ("absorptivity", 5, "constants.absorptivity = 5: expected a number > 0 and <= 1"),
+    ("recoat_s", None, "thermal constant(s) recoat_s missing"),
+])
+def test_model_file_with_bad_constants_is_one_line_error(work, tmp_path, key, value, message):
+    """A model.json whose constants are NaN, zero, out of range or missing used to predict NaN
+    ILTs into a prediction.csv that looked complete (and IPOPT to fail on NaN); now refused."""
+    from planner.thermal.modelfile import DEFAULT_MODEL
+
+    data = json.loads(DEFAULT_MODEL.read_text())
+    if value is None:
+        del data["constants"][key]
+    else:
+        data["constants"][key] = value
+    path = tmp_path / "model.json"
+    path.write_text(json.dumps(data))
+    before = (work / "prediction.csv").read_bytes() if (work / "prediction.csv").exists() else None
+    res = run("predict", "--work", work, "--model", path)
+    assert res.exit_code == 2 and message in res.output and str(path) in res.output
+    assert len(res.output.strip().splitlines()) == 1
+    after = (work / "prediction.csv").read_bytes() if (work / "prediction.csv").exists() else None
+    assert after == before
+
+
+def test_output_path_that_is_a_folder_is_one_line_error(work, tmp_path):
+    """`identify --out FOLDER` (and any artefact whose path is a folder) crashed with
+    IsADirectoryError from the atomic rename; now one line naming the path."""
+    ws = tmp_path / "w"
+    ws.mkdir()
+    for name in ("layers.csv", "layers.json"):
+        (ws / name).write_bytes((work / name).read_bytes())
+    (ws / "prediction.csv").mkdir()
+    res = run("predict", "--work", ws)
+    assert res.exit_code == 2 and f"{ws / 'prediction.csv'}: is a folder, expected a file to write" in res.output
+    assert len(res.output.strip().splitlines()) == 1
+    assert not (ws / "prediction.json").exists()  # the pair's sidecar was not written either

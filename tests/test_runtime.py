@@ -162,3 +162,24 @@ def test_the_latest_run_is_the_one_started_last_whatever_its_id(tmp_path, exampl
     assert resolve_run(ws, None) == Path(later["journal"])
     res = run("export", "--work", tmp_path)
     assert res.exit_code == 0 and later["run"] in res.output, res.output
+
+
+@pytest.mark.parametrize("args, message", [
+    # numpy's SeedSequence raised ValueError (a traceback) and left an empty run folder
+    (["--uncontrolled", "--seed", "-1"], "--seed -1: expected a whole number >= 0"),
+    # a dwell of 1e9 s every layer ran for ever on the virtual machine; inf failed inside it
+    (["--static-idt", "1e9"], "--static-idt 1000000000.0: expected a dwell in [0, 600] seconds (machine.max_idt_s)"),
+    (["--static-idt", "inf"], "--static-idt inf: expected a dwell in [0, 600] seconds"),
+    # the run id is a folder name: '..' put the journal in the workspace, 'a/b' a nested folder
+    (["--uncontrolled", "--id", ".."], "--id '..': expected a folder name"),
+    (["--uncontrolled", "--id", "a/b"], "--id 'a/b': expected a folder name"),
+    # a part the plate does not have was silently ignored
+    (["--closed-loop", "--t-ref", "nope=620C"], "--t-ref nope=...: no part 'nope' in layers.csv (parts: inverted_pyramid)"),
+])
+def test_bad_run_options_are_one_line_errors(tmp_path, examples_dir, args, message):
+    assert run("slice", examples_dir / "inverted_pyramid.stl", "--work", tmp_path).exit_code == 0
+    res = run("run", *args, "--work", tmp_path)
+    assert res.exit_code == 2 and message in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1
+    assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
+    assert not (tmp_path / "journal.sqlite").exists()

@@ -78,7 +78,9 @@ def test_the_figure_has_a_column_per_case(study):
 
 
 @pytest.mark.parametrize("args, message", [(["--mismatch", "1.5"], "--mismatch 1.5"),
-                                           (["--mpc-horizon", "1"], "--mpc-horizon 1")])
+                                           (["--mpc-horizon", "1"], "--mpc-horizon 1"),
+                                           # numpy's SeedSequence raised ValueError: a traceback
+                                           (["--seed", "-1"], "--seed -1: expected a whole number >= 0")])
 def test_bad_options_are_one_line_errors(tmp_path, examples_dir, args, message):
     res = runner.invoke(app, ["study", "control", str(examples_dir / "inverted_pyramid.stl"), *args,
                               "--work", str(tmp_path)])

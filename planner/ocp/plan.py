@@ -64,6 +64,12 @@ class Plan:
         missing = [c for c in COLUMNS if c not in header]
         if missing:
             raise PlannerError(f"{path}: missing column(s) {', '.join(missing)}")
+        for line, r in enumerate(body, start=2):
+            if len(r) != len(header):
+                raise PlannerError(f"{path}: line {line}: {len(r)} fields, the header has {len(header)} "
+                                   f"(truncated or damaged; rerun `planner optimize`)")
+        if not body:
+            raise PlannerError(f"{path}: header but no rows (truncated or damaged; rerun `planner optimize`)")
         data = {}
         for name in COLUMNS:
             j = header.index(name)

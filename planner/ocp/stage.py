@@ -245,6 +245,10 @@ def run_optimize(workspace: Workspace, cfg: Config, config_source: str, model: M
         raise PlannerError(
             f"--buffer-layers {opts.buffer_layers}: the plate has only {plate.shape[1]} layers; nothing left to plan"
         )
+    unknown = sorted(p for p in opts.t_ref_k if p and p not in plate.parts)
+    if unknown:
+        raise PlannerError(f"--t-ref {unknown[0]}=...: no part {unknown[0]!r} in layers.csv "
+                           f"(parts: {', '.join(plate.parts)})")
     data = plate_data(plate, model, cfg, opts)
     x0 = _warm_start(workspace, plate, data, cfg) if opts.warm_start else None
     sol = _solve(plate, data, model, cfg, opts, x0)

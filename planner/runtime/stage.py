@@ -103,6 +103,14 @@ def _plan_grid(workspace: Workspace, ctx: RunContext):
         if len(mine) != ctx.n_layers[p]:
             raise PlannerError(f"plan.csv has {len(mine)} layers of part {p}, the layer table {ctx.n_layers[p]}: "
                                "run `planner optimize` again")
+        for name, values, lo, hi, unit in (("idt_s", mine.idt_s, 0.0, ctx.max_idt_s, "s (machine.max_idt_s)"),
+                                            ("power_w", mine.power_w, ctx.power_min_w - 1e-6, ctx.power_max_w + 1e-6,
+                                             "W (the process window)")):
+            bad = np.flatnonzero((values < lo) | (values > hi))
+            if bad.size:
+                k = bad[0]
+                raise PlannerError(f"plan.csv: part {p}, layer {int(mine.layer[k])}: {name} = {values[k]:g}: expected "
+                                   f"{max(lo, 0.0):g}..{hi:g} {unit}; run `planner optimize` again")
         grid = np.full(n, float(mine.power_w[-1]))
         grid[mine.layer - 1] = mine.power_w
         power[p] = grid
@@ -143,6 +151,9 @@ def new_run_id(workspace: Workspace, mode: str) -> str:
 
 def _t_ref(opts: RunOptions, cfg: Config, parts: list[str]) -> dict[str, float]:
     given = opts.t_ref_k or {}
+    unknown = sorted(p for p in given if p and p not in parts)
+    if unknown:
+        raise PlannerError(f"--t-ref {unknown[0]}=...: no part {unknown[0]!r} in layers.csv (parts: {', '.join(parts)})")
     default = given.get("", cfg.optimize.t_ref_k)
     return {p: float(given.get(p, default)) for p in parts}
 

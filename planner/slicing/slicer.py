@@ -81,6 +81,11 @@ def _scan_figures(sections: Sections | Outline, hatch_mm: np.ndarray, vectors: n
     return dict(scan_mm=scan_mm, exposure_s=exposure_s)
 
 
+# More layers than any real build (a 500 mm tall part at 5 um): a thickness or unit mistake,
+# and the slicer's arrays for it would not fit in memory.
+MAX_LAYERS = 100_000
+
+
 def slice_part(part: Part, cfg: Config, supports=None) -> SlicedPart:
     """Slice one placed part (and its supports' volume, a manifold3d.Manifold, if any)."""
     t = cfg.process.layer_thickness_mm
@@ -90,6 +95,11 @@ def slice_part(part: Part, cfg: Config, supports=None) -> SlicedPart:
         raise PlannerError(
             f"{part.source}: part is {height:.4g} mm tall, less than half a layer "
             f"(process.layer_thickness_mm = {t:g})"
+        )
+    if n > MAX_LAYERS:
+        raise PlannerError(
+            f"{part.source}: part is {height:.4g} mm tall, {n} layers at process.layer_thickness_mm = {t:g}, "
+            f"more than the {MAX_LAYERS} layers a build can have; check the layer thickness (mm) and --units"
         )
     z = mid_planes_mm(n, t)
     angles = hatch_angles_rad(n, cfg)

@@ -126,6 +126,12 @@ class LayerTable:
         missing = [c for c in COLUMNS if c not in header]
         if missing:
             raise PlannerError(f"{path}: missing column(s) {', '.join(missing)}")
+        for line, r in enumerate(body, start=2):
+            if len(r) != len(header):
+                raise PlannerError(f"{path}: line {line}: {len(r)} fields, the header has {len(header)} "
+                                   f"(truncated or damaged; rerun `planner slice`)")
+        if not body:
+            raise PlannerError(f"{path}: header but no rows (truncated or damaged; rerun `planner slice`)")
         idx = {c: header.index(c) for c in COLUMNS}
         data = {}
         for name in COLUMNS:
@@ -137,6 +143,10 @@ class LayerTable:
                 arr = np.array(values, dtype=float)
             except ValueError:
                 raise PlannerError(f"{path}: column {name} has a non-numeric value") from None
+            bad = np.flatnonzero(~np.isfinite(arr) | ((arr < 0) if name != "hatch_angle_deg" else False))
+            if bad.size:
+                raise PlannerError(f"{path}: line {bad[0] + 2}: {name} = {values[bad[0]]}: expected a finite number >= 0 "
+                                   "(damaged; rerun `planner slice`)")
             data[name] = arr.astype(np.int64) if name in _INT else arr
         return LayerTable(**data)
 

@@ -201,10 +201,20 @@ class ThermalConstants:
         unknown = set(data) - known
         if unknown:
             raise PlannerError(f"{source}: unknown thermal constant(s) {', '.join(sorted(unknown))}")
-        try:
-            return cls(**{k: float(v) for k, v in data.items()})
-        except (TypeError, ValueError):
-            raise PlannerError(f"{source}: thermal constants must be numbers") from None
+        missing = [name for name in known if name not in data]
+        if missing:
+            raise PlannerError(f"{source}: thermal constant(s) {', '.join(sorted(missing))} missing")
+        values = {}
+        for f in fields(cls):
+            v = data[f.name]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise PlannerError(f"{source}: constants.{f.name} = {v!r}: expected a finite number")
+            lo, lo_open, hi = _CONSTANT_RANGES[f.name]
+            if v < lo or (lo_open and v == lo) or (hi is not None and v > hi):
+                want = f"{'>' if lo_open else '>='} {lo:g}" + (f" and <= {hi:g}" if hi is not None else "")
+                raise PlannerError(f"{source}: constants.{f.name} = {v!r}: expected a number {want}")
+            values[f.name] = float(v)
+        return cls(**values)
 
     def differences(self, other: "ThermalConstants", rtol: float = 1e-9) -> list[str]:
         """Names of the constants that differ (a model is only valid with the constants it was fitted with)."""
@@ -215,6 +225,19 @@ class ThermalConstants:
                 out.append(f"{f.name} ({a:g} vs {b:g})")
         return out
 
+
+# Allowed range of each constant read from a model file (lo, lo exclusive, hi), as in the config.
+_CONSTANT_RANGES = {
+    "specific_heat_j_per_kg_k": (0.0, True, None),
+    "density_kg_per_m3": (0.0, True, None),
+    "convection_w_per_m2_k": (0.0, False, None),
+    "absorptivity": (0.0, True, 1.0),
+    "plate_temperature_k": (0.0, True, None),
+    "ambient_temperature_k": (0.0, True, None),
+    "element_height_m": (0.0, True, None),
+    "initial_temperature_k": (0.0, True, None),
+    "recoat_s": (0.0, False, None),
+}
 
 _KINDS = ("constant", "area", "linear")
 # The parameters of each kind, and their units (A in m^2).
