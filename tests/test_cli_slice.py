@@ -48,6 +48,16 @@ def test_json_output_is_one_object_on_stdout(tmp_path, examples_dir):
     assert json.loads(lines[0])["layers_max"] == 333
 
 
+def _binary_box() -> bytes:
+    import io
+
+    import trimesh
+
+    buf = io.BytesIO()
+    trimesh.creation.box(extents=(5, 5, 5)).export(buf, file_type="stl")
+    return buf.getvalue()
+
+
 def _write(path, data):
     path.write_bytes(data)
     return path
@@ -59,6 +69,8 @@ def _write(path, data):
         (lambda d: d / "missing.stl", "missing.stl: file not found"),
         (lambda d: _write(d / "empty.stl", b""), "empty.stl: file is empty"),
         (lambda d: _write(d / "junk.stl", b"\x00junk" * 40), "junk.stl"),
+        (lambda d: _write(d / "cut.stl", _binary_box()[:400]),
+         "cut.stl: truncated binary STL: its header says 12 triangles (684 bytes), the file has 400 bytes"),
     ],
 )
 def test_bad_input_one_line_nonzero_no_table(tmp_path, setup, words):
@@ -155,3 +167,19 @@ def test_help_starts_fast():
         capture_output=True, text=True,
     )
     assert proc.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("args, name", [(["--id", "a=b"], "'a=b'"), (["--id", "a,b"], "'a,b'"),
+                                        (["--id", "a/b"], "'a/b'"), (["--id", " a"], "' a'"), (None, "'x=1'")])
+def test_part_ids_that_would_break_t_ref_or_order_are_refused(tmp_path, examples_dir, args, name):
+    """A part id is how --t-ref PART=T, --order A,B and the journal name a part: one holding
+    '=', ',', '/' or padding spaces (given with --id, or a file's stem) is a one-line error."""
+    import shutil
+
+    stl = examples_dir / "inverted_pyramid.stl"
+    if args is None:
+        stl = shutil.copyfile(stl, tmp_path / "x=1.stl")
+    res = run("slice", stl, *(args or []), "--work", tmp_path / "w")
+    assert res.exit_code != 0 and f"part id {name}" in res.output and "give --id NAME" in res.output
+    assert len(res.output.strip().splitlines()) == 1
+    assert not (tmp_path / "w" / "layers.csv").exists()

@@ -97,6 +97,26 @@ def _looks_like(extents_mm: np.ndarray) -> str | None:
     return None
 
 
+def _check_binary_stl_size(path: Path) -> None:
+    """A binary STL is an 80-byte header, a triangle count n and 50 bytes per triangle: one
+    shorter than its count says was cut off (a copy or download that stopped); a text file (an
+    ASCII STL) is left to the reader."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(84)
+    if len(head) < 84:
+        return
+    n = int.from_bytes(head[80:84], "little")
+    expected = 84 + 50 * n
+    if size == expected:
+        return
+    if all(32 <= b < 127 or b in (9, 10, 13) for b in head.lstrip(b"\xef\xbb\xbf")):
+        return  # text: an ASCII STL (its 'count' bytes are characters)
+    if 0 < n and size < expected:
+        raise PlannerError(f"{path}: truncated binary STL: its header says {n} triangles ({expected} bytes), "
+                           f"the file has {size} bytes")
+
+
 def load_part(
     path: Path,
     part_id: str | None = None,
@@ -124,6 +144,8 @@ def load_part(
 
     notes: list[str] = []
     file_type = path.suffix.lower().lstrip(".") or "stl"
+    if file_type == "stl":
+        _check_binary_stl_size(path)
     try:
         mesh = trimesh.load(path, file_type=file_type, force="mesh", process=True)
     except Exception as exc:  # trimesh raises many kinds for garbage input

@@ -34,6 +34,9 @@ def parse_offset(text: str) -> tuple[float, float]:
     return x, y
 
 
+_ID_SEPARATORS = ("=", ",", "/", "\\")
+
+
 def unique_ids(specs: list[PartSpec]) -> list[str]:
     """Part ids: as given, else the file's stem; repeats get -2, -3, ..."""
     ids, seen = [], {}
@@ -70,6 +73,13 @@ def run_slice(
             raise PlannerError(f"--supports {supports}: expected 'none', 'lines' or an existing STL file")
 
     ids = unique_ids(specs)
+    for spec, part_id in zip(specs, ids):
+        bad = sorted({c for c in part_id if c in _ID_SEPARATORS})
+        if not part_id.strip() or bad or part_id != part_id.strip():
+            given = "--id" if spec.part_id else f"the file name of {spec.path}"
+            raise PlannerError(f"part id {part_id!r} (from {given}): a part id cannot be empty, start or end with a "
+                               f"space, or hold {' '.join(repr(c) for c in _ID_SEPARATORS)} (they separate parts in "
+                               "--t-ref PART=T and --order A,B); give --id NAME")
     parts = []
     for spec, part_id in zip(specs, ids):
         part = load_part(spec.path, part_id, units, spec.offset_mm, cfg.slicing.max_memory_fraction)
