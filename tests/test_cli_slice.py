@@ -183,3 +183,17 @@ def test_part_ids_that_would_break_t_ref_or_order_are_refused(tmp_path, examples
     assert res.exit_code != 0 and f"part id {name}" in res.output and "give --id NAME" in res.output
     assert len(res.output.strip().splitlines()) == 1
     assert not (tmp_path / "w" / "layers.csv").exists()
+
+
+def test_a_surface_without_volume_says_why_it_is_not_watertight(tmp_path):
+    """A flat, two-sided square has no open edge; the message says what is wrong instead of
+    '0 open edges'."""
+    import trimesh
+
+    flat = trimesh.Trimesh(vertices=[[0, 0, 0], [10, 0, 0], [10, 10, 0], [0, 10, 0]],
+                           faces=[[0, 1, 2], [0, 2, 3], [0, 2, 1], [0, 3, 2]], process=False)
+    path = tmp_path / "flat.stl"
+    flat.export(path)
+    res = run("slice", path, "--work", tmp_path / "w")
+    assert res.exit_code != 0 and "no open edges, but edges shared by more than two triangles" in res.output
+    assert "0 open edges" not in res.output and len(res.output.strip().splitlines()) == 1

@@ -112,3 +112,18 @@ def test_output_path_that_is_a_folder_is_one_line_error(work, tmp_path):
     assert res.exit_code == 2 and f"{ws / 'prediction.csv'}: is a folder, expected a file to write" in res.output
     assert len(res.output.strip().splitlines()) == 1
     assert not (ws / "prediction.json").exists()  # the pair's sidecar was not written either
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--t-ref", ""], "--t-ref = '': expected a number with a unit"),
+    (["--power", "nan"], "--power nan: must be a finite number of watts >= 0"),
+    (["--power", "-5"], "--power -5.0: must be a finite number of watts >= 0"),
+    (["--idt", "inf"], "--idt inf: must be a finite number of seconds >= 0"),
+])
+def test_predict_bad_options_are_one_line_errors(work, args, message):
+    before = (work / "prediction.csv").read_bytes() if (work / "prediction.csv").exists() else None
+    res = run("predict", "--work", work, *args)
+    assert res.exit_code != 0 and message in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1
+    after = (work / "prediction.csv").read_bytes() if (work / "prediction.csv").exists() else None
+    assert after == before  # nothing written

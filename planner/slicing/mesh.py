@@ -166,8 +166,10 @@ def load_part(
         before = len(mesh.faces)
         trimesh.repair.fill_holes(mesh)
         if not mesh.is_watertight:
+            why = (f"{open_edges} open edges" if open_edges else
+                   "no open edges, but edges shared by more than two triangles or a surface without volume")
             raise PlannerError(
-                f"{path}: mesh is not watertight ({open_edges} open edges) and filling holes did not close it; "
+                f"{path}: mesh is not watertight ({why}) and filling holes did not close it; "
                 "repair it in CAD or a mesh tool"
             )
         notes.append(f"mesh was not watertight ({open_edges} open edges); repaired by adding {len(mesh.faces) - before} triangles")
