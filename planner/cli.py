@@ -347,9 +347,9 @@ def predict_cmd(
     if plan and (power is not None or idt is not None):
         raise PlannerError("--plan takes power and dwell from plan.csv; drop --power/--idt")
     if idt is not None and not 0 <= idt < float("inf"):
-        raise PlannerError(f"--idt {idt}: must be a finite number of seconds >= 0")
+        raise PlannerError(f"--idt {idt}: must be >= 0 seconds and finite")
     if power is not None and not 0 <= power < float("inf"):
-        raise PlannerError(f"--power {power}: must be a finite number of watts >= 0")
+        raise PlannerError(f"--power {power}: must be >= 0 W and finite")
     t_ref_k = parse_temperature(t_ref, "--t-ref") if t_ref is not None else cfg.optimize.t_ref_k
     summary = run_predict(Workspace(work), cfg, source, load_model(work, model), t_ref_k, power, idt, plan)
     if not as_json:

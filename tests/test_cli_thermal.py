@@ -116,9 +116,9 @@ def test_output_path_that_is_a_folder_is_one_line_error(work, tmp_path):
 
 @pytest.mark.parametrize("args, message", [
     (["--t-ref", ""], "--t-ref = '': expected a number with a unit"),
-    (["--power", "nan"], "--power nan: must be a finite number of watts >= 0"),
-    (["--power", "-5"], "--power -5.0: must be a finite number of watts >= 0"),
-    (["--idt", "inf"], "--idt inf: must be a finite number of seconds >= 0"),
+    (["--power", "nan"], "--power nan: must be >= 0 W and finite"),
+    (["--power", "-5"], "--power -5.0: must be >= 0 W and finite"),
+    (["--idt", "inf"], "--idt inf: must be >= 0 seconds and finite"),
 ])
 def test_predict_bad_options_are_one_line_errors(work, args, message):
     before = (work / "prediction.csv").read_bytes() if (work / "prediction.csv").exists() else None
