@@ -281,3 +281,23 @@ def test_study_supports_end_to_end(tmp_path, examples_dir):
     again = cli_json("study", "supports", examples_dir / "inverted_pyramid.stl", "--t-ref", "620C",
                      "--work", tmp_path)
     assert again["columns"][0]["layers_within_1pct"] == unsup["layers_within_1pct"]  # same seed: same build
+
+
+def test_all_skips_an_unreadable_journal_and_says_so(work, tmp_path):
+    """`report --all` reports the runs it can read and names the one it cannot (a journal cut
+    short by a full disk, say); asked for by name, that run is a one-line error."""
+    import shutil
+
+    w = tmp_path / "w"
+    shutil.copytree(work, w)
+    bad = w / "runs" / "e-broken"
+    bad.mkdir()
+    good = (w / "runs" / "a-uncontrolled" / "journal.sqlite").read_bytes()
+    (bad / "journal.sqlite").write_bytes(good[: len(good) // 3])
+    summary = cli_json("report", "--all", "--work", w, "--out", tmp_path / "r")
+    assert summary["runs"] == ["a-uncontrolled", "b-static15", "c-switched", "d-openloop"]
+    assert any(n.startswith("skipped: ") and "e-broken" in n and "not a readable run journal" in n
+               for n in summary["notes"])
+    res = CliRunner().invoke(app, ["report", "e-broken", "--work", str(w), "--out", str(tmp_path / "r2")])
+    assert res.exit_code == 2 and "not a readable run journal" in res.output
+    assert len(res.output.strip().splitlines()) == 1

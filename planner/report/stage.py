@@ -40,8 +40,15 @@ def run_report(workspace: Workspace, cfg: Config, runs: list[str] | None = None,
     t0 = time.perf_counter()
     paths = resolve_runs(workspace, runs, all_runs)
     cache: dict = {}
-    loaded = [load_run(p, cache) for p in paths]
-    notes = [n for r in loaded for n in r.notes]
+    loaded, skipped = [], []
+    for p in paths:
+        try:
+            loaded.append(load_run(p, cache))
+        except PlannerError as exc:
+            if not all_runs:  # a run asked for by name (or the latest) must be readable
+                raise
+            skipped.append(f"skipped: {exc}")  # --all reports what it can read
+    notes = skipped + [n for r in loaded for n in r.notes]
     loaded = [r for r in loaded if r.parts]
     if not loaded:
         names = ", ".join(p.parent.name for p in paths)

@@ -78,6 +78,20 @@ class LayerRecord:
         self.events.append((time_s, "warning", message))
 
 
+def _reads(method):
+    """A journal read that meets a damaged database says so in one line, naming the file."""
+    import functools
+
+    @functools.wraps(method)
+    def read(self, *args, **kwargs):
+        try:
+            return method(self, *args, **kwargs)
+        except sqlite3.DatabaseError as exc:
+            raise PlannerError(f"{self.path}: not a readable run journal ({exc})") from None
+
+    return read
+
+
 class Journal:
     """A run's journal, open for writing (or reading)."""
 
@@ -164,25 +178,30 @@ class Journal:
     def _tx(self):
         return Journal._Tx(self.db)
 
-    # -- reading ---------------------------------------------------------------------------
+    # -- reading (a damaged file, e.g. cut short by a full disk, is a PlannerError: _reads) ----
 
+    @_reads
     def meta(self) -> dict:
         return {k: json.loads(v) for k, v in self.db.execute("SELECT key, value FROM meta")}
 
+    @_reads
     def last_layer(self) -> int:
         row = self.db.execute("SELECT MAX(layer) FROM layers").fetchone()
         return int(row[0]) if row and row[0] is not None else 0
 
+    @_reads
     def last_state(self) -> tuple[int, bytes | None, dict | None]:
         row = self.db.execute("SELECT layer, machine, controller FROM state ORDER BY layer DESC LIMIT 1").fetchone()
         if row is None:
             return 0, None, None
         return int(row[0]), row[1], (json.loads(row[2]) if row[2] is not None else None)
 
+    @_reads
     def layers(self) -> dict[str, np.ndarray]:
         cur = self.db.execute("SELECT * FROM layers ORDER BY layer")
         return _columns(cur)
 
+    @_reads
     def part_layers(self, part: str | None = None) -> dict[str, np.ndarray]:
         if part is None:
             cur = self.db.execute("SELECT * FROM part_layers ORDER BY part, layer")
@@ -190,9 +209,11 @@ class Journal:
             cur = self.db.execute("SELECT * FROM part_layers WHERE part = ? ORDER BY layer", (part,))
         return _columns(cur)
 
+    @_reads
     def snapshots(self) -> dict[str, np.ndarray]:
         return _columns(self.db.execute("SELECT * FROM snapshots ORDER BY layer, seq, part"))
 
+    @_reads
     def policy_layers(self) -> dict[int, dict]:
         """layer -> the policy's record of it (empty for policies that keep none, or old journals)."""
         try:
@@ -201,9 +222,11 @@ class Journal:
             return {}
         return {int(k): json.loads(v) for k, v in rows}
 
+    @_reads
     def events(self) -> list[tuple]:
         return list(self.db.execute("SELECT layer, time_s, level, message FROM events ORDER BY rowid"))
 
+    @_reads
     def dump(self) -> dict:
         """Everything but the state blobs, for comparing two runs."""
         return {
