@@ -124,6 +124,34 @@ def csv_text(columns: dict[str, list], formats: dict[str, str] | None = None) ->
     return buf.getvalue()
 
 
+def read_csv_rows(path: Path, columns, what: str, make: str, rerun: str) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of an artefact CSV that must hold ``columns``, every row as wide as the
+    header and at least one row; anything else is a one-line PlannerError naming the file.
+    ``what`` names the artefact ("layer table"), ``make`` the command line that writes it
+    (for a missing file), ``rerun`` the command (for a damaged one)."""
+    path = Path(path)
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            rows = list(csv.reader(fh))
+    except FileNotFoundError:
+        raise PlannerError(f"{path}: not found; run `{make}` first") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise PlannerError(f"{path}: cannot read {what} ({exc.__class__.__name__})") from None
+    if not rows:
+        raise PlannerError(f"{path}: empty {what}")
+    header, body = rows[0], rows[1:]
+    missing = [c for c in columns if c not in header]
+    if missing:
+        raise PlannerError(f"{path}: missing column(s) {', '.join(missing)}")
+    for line, r in enumerate(body, start=2):
+        if len(r) != len(header):
+            raise PlannerError(f"{path}: line {line}: {len(r)} fields, the header has {len(header)} "
+                               f"(truncated or damaged; rerun `{rerun}`)")
+    if not body:
+        raise PlannerError(f"{path}: header but no rows (truncated or damaged; rerun `{rerun}`)")
+    return header, body
+
+
 def sidecar(kind: str, units: dict[str, str], **extra) -> dict:
     """The common head of every JSON sidecar."""
     return {"artefact": kind, "planner_version": planner.__version__, "units": units, **extra}

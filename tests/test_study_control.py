@@ -17,15 +17,30 @@ runner = CliRunner()
 T_REF_K = 893.15
 
 
-@pytest.fixture(scope="module")
-def study(tmp_path_factory):
+def _small_pyramid(folder, top_half_mm: float, height_mm: float):
+    """An inverted square pyramid, 3 x 3 mm at the plate, 2 top_half_mm wide at height_mm."""
     import trimesh
 
-    tmp = tmp_path_factory.mktemp("control")
-    # a small inverted pyramid: 3 x 3 mm at the plate, 12 x 12 mm at the top, 4.53 mm (151 layers)
-    pts = [[x * s, y * s, z] for z, s in ((0.0, 1.5), (4.53, 6.0)) for x in (-1, 1) for y in (-1, 1)]
-    stl = tmp / "small.stl"
+    pts = [[x * s, y * s, z] for z, s in ((0.0, 1.5), (height_mm, top_half_mm)) for x in (-1, 1) for y in (-1, 1)]
+    stl = folder / "small.stl"
     trimesh.convex.convex_hull(np.array(pts)).export(stl)
+    return stl
+
+
+def _study_cli(tmp_path, stl, *args):
+    """`planner study control` on stl in tmp_path/w (30 buffer layers, a 40-layer window), --json."""
+    (tmp_path / "w").mkdir()
+    (tmp_path / "w" / "config.toml").write_text("[controller]\nbuffer_layers = 30\n")
+    res = runner.invoke(app, ["study", "control", str(stl), "--t-ref", "620C", "--mpc-horizon", "40", *args,
+                              "--work", str(tmp_path / "w"), "--json"])
+    assert res.exit_code == 0, res.output
+    return json.loads(res.output)
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("control")
+    stl = _small_pyramid(tmp, 6.0, 4.53)  # 12 x 12 mm at the top, 151 layers
     cfg = Config().replace("controller", buffer_layers=30)
     return run_control_study(stl, Workspace(tmp / "w"), cfg, "defaults", t_ref_k=T_REF_K, mismatch_rel=0.3,
                              horizon=60), cfg
@@ -91,17 +106,7 @@ def test_bad_options_are_one_line_errors(tmp_path, examples_dir, args, message):
 def test_seeds_repeat_every_build_and_give_the_paired_spread(tmp_path):
     """`--seeds 2`: twelve builds through the CLI; the second seed's builds are other noise
     draws, and the spread of MPC + online minus switched is recomputed from the CSV."""
-    import trimesh
-
-    pts = [[x * s, y * s, z] for z, s in ((0.0, 1.5), (2.43, 4.0)) for x in (-1, 1) for y in (-1, 1)]
-    stl = tmp_path / "small.stl"
-    trimesh.convex.convex_hull(np.array(pts)).export(stl)
-    (tmp_path / "w").mkdir()
-    (tmp_path / "w" / "config.toml").write_text("[controller]\nbuffer_layers = 30\n")
-    res = runner.invoke(app, ["study", "control", str(stl), "--t-ref", "620C", "--mpc-horizon", "40",
-                              "--seeds", "2", "--seed", "3", "--work", str(tmp_path / "w"), "--json"])
-    assert res.exit_code == 0, res.output
-    s = json.loads(res.output)
+    s = _study_cli(tmp_path, _small_pyramid(tmp_path, 4.0, 2.43), "--seeds", "2", "--seed", "3")
     assert s["seeds"] == 2
     with open(s["csv"], newline="") as f:
         table = list(csv.DictReader(f))
@@ -136,17 +141,7 @@ def test_seeds_must_be_positive(tmp_path, examples_dir):
 def test_supports_lines_builds_the_supported_part(tmp_path):
     """`--supports lines`: the study slices the part with generated line supports into
     <part>-supported/, and their exposure counts in every build's energy."""
-    import trimesh
-
-    pts = [[x * s, y * s, z] for z, s in ((0.0, 1.5), (2.43, 5.0)) for x in (-1, 1) for y in (-1, 1)]
-    stl = tmp_path / "small.stl"
-    trimesh.convex.convex_hull(np.array(pts)).export(stl)
-    (tmp_path / "w").mkdir()
-    (tmp_path / "w" / "config.toml").write_text("[controller]\nbuffer_layers = 30\n")
-    res = runner.invoke(app, ["study", "control", str(stl), "--t-ref", "620C", "--mpc-horizon", "40",
-                              "--supports", "lines", "--work", str(tmp_path / "w"), "--json"])
-    assert res.exit_code == 0, res.output
-    s = json.loads(res.output)
+    s = _study_cli(tmp_path, _small_pyramid(tmp_path, 5.0, 2.43), "--supports", "lines")
     assert s["study"].endswith("small-supported")
     assert any(n.startswith("supports: lines") for n in s["notes"])
     with open(tmp_path / "w" / "study-control" / "small-supported" / "layers.csv", newline="") as f:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,26 +49,9 @@ class Plan:
 
     @staticmethod
     def from_csv(path: Path) -> "Plan":
-        path = Path(path)
-        try:
-            with open(path, newline="", encoding="utf-8") as fh:
-                rows = list(csv.reader(fh))
-        except FileNotFoundError:
-            raise PlannerError(f"{path}: not found; run `planner optimize` first") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise PlannerError(f"{path}: cannot read plan ({exc.__class__.__name__})") from None
-        if not rows:
-            raise PlannerError(f"{path}: empty plan")
-        header, body = rows[0], rows[1:]
-        missing = [c for c in COLUMNS if c not in header]
-        if missing:
-            raise PlannerError(f"{path}: missing column(s) {', '.join(missing)}")
-        for line, r in enumerate(body, start=2):
-            if len(r) != len(header):
-                raise PlannerError(f"{path}: line {line}: {len(r)} fields, the header has {len(header)} "
-                                   f"(truncated or damaged; rerun `planner optimize`)")
-        if not body:
-            raise PlannerError(f"{path}: header but no rows (truncated or damaged; rerun `planner optimize`)")
+        from planner.workspace import read_csv_rows
+
+        header, body = read_csv_rows(path, COLUMNS, "plan", "planner optimize", "planner optimize")
         data = {}
         for name in COLUMNS:
             j = header.index(name)

@@ -319,20 +319,24 @@ def _acceptance(rows: list[dict]) -> dict:
             for case, seeds in by_seed.items()}
 
 
-def _acceptance_by_seed(rows: list[dict]) -> dict:
-    """{case: {seed: the three tests}} of MPC + online model against the switched controller."""
-    out: dict = {}
+def _pairs(rows: list[dict]):
+    """(case, seed, switched row, MPC + online row) for every case and seed that has both."""
     for case in sorted({r["case"] for r in rows}):
         for seed in sorted({r["seed"] for r in rows if r["case"] == case}):
             by = {r["controller"]: r for r in rows if r["case"] == case and r["seed"] == seed}
-            a, b = by.get("switched"), by.get("mpc-online")
-            if a is None or b is None:
-                continue
-            rise_ok = b["rise_time_layers"] is not None and (a["rise_time_layers"] is None
-                                                           or b["rise_time_layers"] <= a["rise_time_layers"])
-            out.setdefault(case, {})[seed] = {
-                "within_1pct_at_least_as_many": b["layers_within_1pct"] >= a["layers_within_1pct"],
-                "rise_no_later": bool(rise_ok), "dwell_no_more": b["total_idt_min"] <= a["total_idt_min"] + 1e-9}
+            if "switched" in by and "mpc-online" in by:
+                yield case, seed, by["switched"], by["mpc-online"]
+
+
+def _acceptance_by_seed(rows: list[dict]) -> dict:
+    """{case: {seed: the three tests}} of MPC + online model against the switched controller."""
+    out: dict = {}
+    for case, seed, a, b in _pairs(rows):
+        rise_ok = b["rise_time_layers"] is not None and (a["rise_time_layers"] is None
+                                                       or b["rise_time_layers"] <= a["rise_time_layers"])
+        out.setdefault(case, {})[seed] = {
+            "within_1pct_at_least_as_many": b["layers_within_1pct"] >= a["layers_within_1pct"],
+            "rise_no_later": bool(rise_ok), "dwell_no_more": b["total_idt_min"] <= a["total_idt_min"] + 1e-9}
     return out
 
 
@@ -340,15 +344,10 @@ def _paired(rows: list[dict]) -> dict:
     """{case: {key: [MPC + online minus switched, one per seed]}} for the acceptance's numbers
     (None where a rise time is missing)."""
     out: dict = {}
-    for case in sorted({r["case"] for r in rows}):
-        for seed in sorted({r["seed"] for r in rows if r["case"] == case}):
-            by = {r["controller"]: r for r in rows if r["case"] == case and r["seed"] == seed}
-            a, b = by.get("switched"), by.get("mpc-online")
-            if a is None or b is None:
-                continue
-            for key, _, _ in PAIRED:
-                d = None if a[key] is None or b[key] is None else b[key] - a[key]
-                out.setdefault(case, {}).setdefault(key, []).append(d)
+    for case, _, a, b in _pairs(rows):
+        for key, _, _ in PAIRED:
+            d = None if a[key] is None or b[key] is None else b[key] - a[key]
+            out.setdefault(case, {}).setdefault(key, []).append(d)
     return out
 
 

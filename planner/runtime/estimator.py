@@ -61,6 +61,15 @@ _DG_REL = 1e-4
 _DETA = 1e-3  # step in eta (the map is linear in it: any step is exact)
 
 
+def _g_and_steps(g: float) -> tuple[np.ndarray, float]:
+    """[g, g - dG, g + dG] (kept >= 0) and the span 2 dG [W/K]: one kernel call evaluates the
+    map at g and its central difference in G."""
+    dg = max(abs(g) * _DG_REL, 1e-8)
+    lo = max(g - dg, 0.0)
+    hi = lo + 2 * dg
+    return np.array([g, lo, hi]), hi - lo
+
+
 @dataclass(frozen=True)
 class EstimatorParams:
     forgetting: float = 0.98  # lambda: memory of ~1 / (1 - lambda) = 50 layers
@@ -207,12 +216,21 @@ class ConductanceEstimator:
                 h = np.append(h, (t1 - t_hat) / _DETA)
             y = ilt_next_k - t_hat + h @ self.theta
             r = self.p.noise_k ** 2
-        lam = self.p.forgetting
+        self._rls(h, y, r, self.p.forgetting)
+        self._settle(area_m2)
+        self.updates += 1
+        return True
+
+    def _rls(self, h: np.ndarray, y: float, r: float, lam: float = 1.0) -> None:
+        """One recursive-least-squares step: measurement y = h . theta with noise variance r,
+        forgetting factor lam (1: none)."""
         ph = self.cov @ h
-        s = lam * r + h @ ph
-        gain = ph / s
+        gain = ph / (lam * r + h @ ph)
         self.theta = self.theta + gain * (y - h @ self.theta)
         self.cov = (self.cov - np.outer(gain, ph)) / lam
+
+    def _settle(self, area_m2: float) -> None:
+        """After a layer's updates: the covariance symmetric and capped, the area seen, the box."""
         self.cov = 0.5 * (self.cov + self.cov.T)
         # Forgetting inflates the covariance in directions the data do not excite; cap it at
         # the prior so a long run of uninformative layers cannot blow it up.
@@ -221,8 +239,6 @@ class ConductanceEstimator:
             self.cov /= over
         self.area_seen = [min(self.area_seen[0], area_m2), max(self.area_seen[1], area_m2)]
         self._project()
-        self.updates += 1
-        return True
 
     def update_curve(self, times_s, ilt_k, area_m2: float, forget: bool = False) -> int:
         """One dwell's cooling curve: camera readings ilt_k [K] at times_s [s] with the laser off
@@ -250,12 +266,9 @@ class ConductanceEstimator:
         mat = self.constants()
         phi = self._phi(area_m2)
         g_now = max(float(phi @ self.theta[: self.n_g]), 0.0)
-        dg = max(abs(g_now) * _DG_REL, 1e-8)
-        lo = max(g_now - dg, 0.0)
-        hi = lo + 2 * dg
-        g3 = np.array([g_now, lo, hi])[:, None]
-        f = phase_end(start[None, :], area_m2, 0.0, dt[None, :], g3, mat)  # (3, n)
-        t_hat, dtdg = f[0], (f[2] - f[1]) / (hi - lo)
+        g3, step = _g_and_steps(g_now)
+        f = phase_end(start[None, :], area_m2, 0.0, dt[None, :], g3[:, None], mat)  # (3, n)
+        t_hat, dtdg = f[0], (f[2] - f[1]) / step
         cap = mat.heat_capacity_j_per_m2_k * area_m2
         decay = np.exp(-(g_now + mat.convection_w_per_m2_k * area_m2) * dt / cap)
         theta0 = self.theta.copy()
@@ -265,18 +278,8 @@ class ConductanceEstimator:
             h = dtdg[n] * phi
             if self.estimates_eta:
                 h = np.append(h, 0.0)  # no laser in the off phase
-            y = end[n] - t_hat[n] + h @ theta0
-            r = self.p.noise_k ** 2 * (1.0 + decay[n] ** 2)
-            ph = self.cov @ h
-            gain = ph / (r + h @ ph)
-            self.theta = self.theta + gain * (y - h @ self.theta)
-            self.cov = self.cov - np.outer(gain, ph)
-        self.cov = 0.5 * (self.cov + self.cov.T)
-        over = np.max(np.diag(self.cov) / (100.0 * self.prior_var))  # the cap of update()
-        if over > 1.0:
-            self.cov /= over
-        self.area_seen = [min(self.area_seen[0], area_m2), max(self.area_seen[1], area_m2)]
-        self._project()
+            self._rls(h, end[n] - t_hat[n] + h @ theta0, self.p.noise_k ** 2 * (1.0 + decay[n] ** 2))
+        self._settle(area_m2)
         self.curve_updates += int(dt.size)
         return int(dt.size)
 
@@ -287,11 +290,9 @@ class ConductanceEstimator:
     def _map_and_slope(ilt_k, area_m2, power_w, exposure_s, off_s, g, mat: ThermalConstants) -> tuple[float, float]:
         """The layer map's ILT_k+1 [K] at G = g [W/K] and its slope in G [K/(W/K)] (a central
         difference), from one evaluation of the map over the three conductances."""
-        dg = max(abs(g) * _DG_REL, 1e-8)
-        lo = max(g - dg, 0.0)
-        hi = lo + 2 * dg
-        f = layer_map(ilt_k, area_m2, power_w, exposure_s, off_s, np.array([g, lo, hi]), mat)
-        return float(f[0]), float((f[2] - f[1]) / (hi - lo))
+        g3, step = _g_and_steps(g)
+        f = layer_map(ilt_k, area_m2, power_w, exposure_s, off_s, g3, mat)
+        return float(f[0]), float((f[2] - f[1]) / step)
 
     # -- resume ----------------------------------------------------------------------------
 

@@ -23,6 +23,7 @@ Tables (times in s since the run's start, temperatures in K, powers in W):
 
 from __future__ import annotations
 
+import functools
 import json
 import sqlite3
 from dataclasses import dataclass, field
@@ -80,8 +81,6 @@ class LayerRecord:
 
 def _reads(method):
     """A journal read that meets a damaged database says so in one line, naming the file."""
-    import functools
-
     @functools.wraps(method)
     def read(self, *args, **kwargs):
         try:

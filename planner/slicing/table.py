@@ -7,7 +7,6 @@ name); times in s, energies in J.
 
 from __future__ import annotations
 
-import csv
 from dataclasses import dataclass, fields
 from functools import cached_property
 from pathlib import Path
@@ -112,26 +111,9 @@ class LayerTable:
 
     @staticmethod
     def from_csv(path: Path) -> "LayerTable":
-        path = Path(path)
-        try:
-            with open(path, newline="", encoding="utf-8") as fh:
-                rows = list(csv.reader(fh))
-        except FileNotFoundError:
-            raise PlannerError(f"{path}: not found; run `planner slice PART.stl` first") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise PlannerError(f"{path}: cannot read layer table ({exc.__class__.__name__})") from None
-        if not rows:
-            raise PlannerError(f"{path}: empty layer table")
-        header, body = rows[0], rows[1:]
-        missing = [c for c in COLUMNS if c not in header]
-        if missing:
-            raise PlannerError(f"{path}: missing column(s) {', '.join(missing)}")
-        for line, r in enumerate(body, start=2):
-            if len(r) != len(header):
-                raise PlannerError(f"{path}: line {line}: {len(r)} fields, the header has {len(header)} "
-                                   f"(truncated or damaged; rerun `planner slice`)")
-        if not body:
-            raise PlannerError(f"{path}: header but no rows (truncated or damaged; rerun `planner slice`)")
+        from planner.workspace import read_csv_rows
+
+        header, body = read_csv_rows(path, COLUMNS, "layer table", "planner slice PART.stl", "planner slice")
         idx = {c: header.index(c) for c in COLUMNS}
         data = {}
         for name in COLUMNS:
