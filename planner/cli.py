@@ -146,15 +146,15 @@ def _print_slice(console, summary: dict) -> None:
 
 def _t_ref_map(values: Optional[list[str]], default_k: float) -> dict[str, float]:
     """``--t-ref 650C`` (every part) or ``--t-ref PART=620C`` (repeatable) -> {part: kelvin}."""
-    from planner.units import parse_temperature
+    from planner.units import parse_t_ref
 
     out = {"": default_k}
     for v in values or []:
         if "=" in v:
             part, temp = v.split("=", 1)
-            out[part.strip()] = parse_temperature(temp, f"--t-ref {part.strip()}")
+            out[part.strip()] = parse_t_ref(temp, f"--t-ref {part.strip()}")
         else:
-            out[""] = parse_temperature(v, "--t-ref")
+            out[""] = parse_t_ref(v)
     return out
 
 
@@ -340,7 +340,7 @@ def predict_cmd(
     """Predict the ILT of every layer and the dwell each needs to cool to T_ref: prediction.csv."""
     from planner.thermal.modelfile import load_model
     from planner.thermal.stage import run_predict
-    from planner.units import parse_temperature
+    from planner.units import parse_t_ref
     from planner.workspace import Workspace
 
     cfg, source = _load(work, config)
@@ -350,7 +350,7 @@ def predict_cmd(
         raise PlannerError(f"--idt {idt}: must be >= 0 seconds and finite")
     if power is not None and not 0 <= power < float("inf"):
         raise PlannerError(f"--power {power}: must be >= 0 W and finite")
-    t_ref_k = parse_temperature(t_ref, "--t-ref") if t_ref is not None else cfg.optimize.t_ref_k
+    t_ref_k = parse_t_ref(t_ref) if t_ref is not None else cfg.optimize.t_ref_k
     summary = run_predict(Workspace(work), cfg, source, load_model(work, model), t_ref_k, power, idt, plan)
     if not as_json:
         console = _console()
@@ -670,12 +670,12 @@ def study_supports_cmd(
     """Supports against dwell: slice with and without line supports, run both closed-loop, compare."""
     from planner.report.study import run_supports_study
     from planner.report.tables import table_rows
-    from planner.units import parse_temperature
+    from planner.units import parse_t_ref
     from planner.workspace import Workspace
 
     cfg, source = _load(work, config)
     _check_seed(seed)
-    t_ref_k = parse_temperature(t_ref, "--t-ref") if t_ref else None
+    t_ref_k = parse_t_ref(t_ref) if t_ref is not None else None
     console = _console()
     notify = _notifier(console, as_json)
     with _progress(console, as_json) as progress:
@@ -705,12 +705,12 @@ def study_control_cmd(
 ):
     """Switched vs switched + MPC vs switched + MPC + online model, on the virtual machine and a mismatched one."""
     from planner.report.study import run_control_study
-    from planner.units import parse_temperature
+    from planner.units import parse_t_ref
     from planner.workspace import Workspace
 
     cfg, source = _load(work, config)
     _check_seed(seed)
-    t_ref_k = parse_temperature(t_ref, "--t-ref") if t_ref else None
+    t_ref_k = parse_t_ref(t_ref) if t_ref is not None else None
     console = _console()
     notify = _notifier(console, as_json)
     with _progress(console, as_json) as progress:

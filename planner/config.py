@@ -93,11 +93,17 @@ class Slicing:
     )
 
 
+# A reference ILT [K] (optimize.t_ref_k, --t-ref) must lie in this range: at 0 C the plate
+# (200 C) and the chamber are already warmer, and 2000 K is above the liquidus of every alloy
+# built by LPBF here (316L ~1700 K, IN718 ~1610 K, Ti-6Al-4V ~1930 K): the part would be molten.
+T_REF_MIN_K, T_REF_MAX_K = 273.15, 2000.0
+
+
 @dataclass(frozen=True)
 class Optimize:
     """The feed-forward plan (planner optimize): objective weights and solver limits."""
 
-    t_ref_k: float = _key(923.15, "reference ILT (650 C, the totem's); --t-ref overrides", 273.15, 2000.0)
+    t_ref_k: float = _key(923.15, "reference ILT (650 C, the totem's); --t-ref overrides", T_REF_MIN_K, T_REF_MAX_K)
     buffer_layers: int = _key(100, "first layers at nominal power, no dwell, not tracked", 0, 100000)
     weight_track: float = _key(1.0, "weight of (ILT error / 1 %)^2 per tracked layer", 0.0, None)
     weight_idt_per_s: float = _key(1e-2, "weight of each second of dwell", 0.0, None)

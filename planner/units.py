@@ -26,6 +26,21 @@ def parse_temperature(text: str, what: str = "temperature") -> float:
     return kelvin
 
 
+def parse_t_ref(text: str, what: str = "--t-ref") -> float:
+    """Kelvin for a reference ILT typed by the user (``--t-ref``): a temperature with a unit in
+    the range optimize.t_ref_k allows (config.T_REF_MIN_K .. T_REF_MAX_K, why there)."""
+    from planner.config import T_REF_MAX_K, T_REF_MIN_K
+
+    kelvin = parse_temperature(text, what)
+    if not T_REF_MIN_K <= kelvin <= T_REF_MAX_K:
+        where = "above the melting range of LPBF alloys" if kelvin > T_REF_MAX_K else "colder than the chamber and the plate"
+        raise PlannerError(
+            f"{what} = {text!r}: {kelvin:.6g} K is {where}; expected a reference ILT in "
+            f"[{T_REF_MIN_K:g}, {T_REF_MAX_K:g}] K ({T_REF_MIN_K - 273.15:g} to {T_REF_MAX_K - 273.15:g} °C)"
+        )
+    return kelvin
+
+
 def parse_layer_range(text: str, what: str = "--layers") -> tuple[int, int]:
     """``'100:300'`` -> (100, 300), both inclusive, 1-based layer numbers."""
     match = re.match(r"^\s*(\d+)\s*:\s*(\d+)\s*$", str(text))
