@@ -218,6 +218,7 @@ def optimize_cmd(
     ] = None,
 ):
     """Plan the laser power and dwell of every layer (CasADi + IPOPT): plan.csv, plan.json."""
+    from planner.config import MAX_IDT_LIMIT_S
     from planner.ocp.stage import OptimizeOptions, run_optimize
     from planner.thermal.modelfile import load_model
     from planner.workspace import Workspace
@@ -227,8 +228,9 @@ def optimize_cmd(
         raise PlannerError("--idt-only and --power-only exclude each other")
     o = cfg.optimize
     max_idt_s = cfg.machine.max_idt_s if max_idt is None else max_idt
-    if not max_idt_s >= 0:
-        raise PlannerError(f"--max-idt {max_idt}: must be >= 0 seconds")
+    if not 0 <= max_idt_s <= MAX_IDT_LIMIT_S:
+        raise PlannerError(f"--max-idt {max_idt}: must be >= 0 seconds and at most {MAX_IDT_LIMIT_S:g} "
+                           "(as machine.max_idt_s)")
     if buffer_layers is not None and buffer_layers < 0:
         raise PlannerError(f"--buffer-layers {buffer_layers}: must be >= 0")
     if time_limit is not None and not time_limit > 0:

@@ -20,11 +20,12 @@ from typing import Any
 from planner.errors import PlannerError
 
 
-def _key(default, doc: str, lo=None, hi=None, lo_open=False, hi_open=False, choices=None):
-    """A config field with its documentation and allowed range (inclusive unless *_open)."""
+def _key(default, doc: str, lo=None, hi=None, lo_open=False, hi_open=False, choices=None, why=None):
+    """A config field with its documentation and allowed range (inclusive unless *_open);
+    ``why`` says what a value outside the range would mean (it ends the error message)."""
     return field(
         default=default,
-        metadata=dict(doc=doc, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open, choices=choices),
+        metadata=dict(doc=doc, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open, choices=choices, why=why),
     )
 
 
@@ -59,15 +60,28 @@ class Process:
     support_power_w: float = _key(150.0, "fixed laser power on supports", 0.0, None, lo_open=True)
 
 
+# Upper bound on a layer's dwell [s] (machine.max_idt_s, optimize --max-idt): a layer's top
+# element cools to within a kelvin of the plate in minutes (c_p rho dl / G is seconds to minutes),
+# so a longer cap is a typo, and in closed loop one that holds every layer for ever.
+MAX_IDT_LIMIT_S = 3600.0
+
+
 @dataclass(frozen=True)
 class Machine:
     """Timings of the machine (domain.md, "Runtime")."""
 
-    recoat_s: float = _key(10.5, "recoating time tau_c", 0.0, None)
-    snapshot_s: float = _key(0.8, "thermal camera snapshot cycle", 0.0, None, lo_open=True)
-    controller_pause_s: float = _key(2.0, "pause to upload a new power and restart", 0.0, None)
-    max_idt_s: float = _key(600.0, "cap on the dwell of one layer", 0.0, None)
-    plate_size_mm: float = _key(400.0, "side of the square build plate", 0.0, None, lo_open=True)
+    recoat_s: float = _key(10.5, "recoating time tau_c", 0.0, 3600.0,
+                           why="a recoat takes seconds; more than an hour is a typo (minutes? milliseconds?)")
+    # A cooling dwell takes a snapshot every snapshot_s up to max_idt_s: the lower bound keeps
+    # that loop finite (a real camera cycle is 0.1..2 s).
+    snapshot_s: float = _key(0.8, "thermal camera snapshot cycle", 0.01, 60.0,
+                             why="a thermal camera cycles in 0.01..60 s")
+    controller_pause_s: float = _key(2.0, "pause to upload a new power and restart", 0.0, 3600.0,
+                                     why="uploading a power takes seconds; more than an hour is a typo")
+    max_idt_s: float = _key(600.0, "cap on the dwell of one layer", 0.0, MAX_IDT_LIMIT_S, lo_open=True,
+                            why="0 would allow no dwell, and no layer needs more than an hour to cool to the plate (a typo?)")
+    plate_size_mm: float = _key(400.0, "side of the square build plate", 1.0, 5000.0,
+                                why="LPBF build plates are 50..800 mm across")
 
 
 @dataclass(frozen=True)
@@ -212,7 +226,8 @@ def _check_value(source: str, section: str, f: dataclasses.Field, value: Any) ->
         too_low = lo is not None and (value <= lo if meta["lo_open"] else value < lo)
         too_high = hi is not None and (value >= hi if meta["hi_open"] else value > hi)
         if too_low or too_high:
-            raise PlannerError(f"{source}: {key} = {value!r} is outside the allowed range {_range_text(meta)}")
+            why = f": {meta['why']}" if meta.get("why") else ""
+            raise PlannerError(f"{source}: {key} = {value!r} is outside the allowed range {_range_text(meta)}{why}")
     return value
 
 

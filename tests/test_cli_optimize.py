@@ -119,6 +119,9 @@ def test_failed_solve_writes_no_plan(tmp_path, examples_dir):
         (["--weights", "track=inf"], "--weights 'track=inf': track must be a finite number >= 0"),
         # a part the plate does not have was silently ignored
         (["--t-ref", "nope=620C"], "--t-ref nope=...: no part 'nope' in layers.csv (parts: inverted_pyramid)"),
+        # an infinite dwell cap was planned with
+        (["--max-idt", "inf"], "--max-idt inf: must be >= 0 seconds and at most 3600 (as machine.max_idt_s)"),
+        (["--max-idt", "-1"], "--max-idt -1.0: must be >= 0 seconds"),
     ],
 )
 def test_bad_options(tmp_path, examples_dir, args, words):

@@ -29,6 +29,17 @@ def test_defaults_are_the_papers():
         ({"process": {"power_nominal_w": "150"}}, ["expected a number"]),
         ({"material": {"absorptivity": 1.2}}, ["material.absorptivity = 1.2"]),
         ({"process": {"power_nominal_w": 139.0}}, ["power_nominal_w = 139", "outside the window"]),
+        # no upper bound: a closed-loop run with an unreachable T_ref held a layer for 1e12 s (for ever)
+        ({"machine": {"max_idt_s": 1e12}}, ["machine.max_idt_s = 1000000000000.0 is outside the allowed range "
+                                            "(0.0, 3600.0]: 0 would allow no dwell, and no layer needs more than "
+                                            "an hour to cool to the plate (a typo?)"]),
+        ({"machine": {"max_idt_s": 0}}, ["machine.max_idt_s = 0.0", "(0.0, 3600.0]"]),
+        ({"machine": {"max_idt_s": float("inf")}}, ["machine.max_idt_s = inf: expected a finite number"]),
+        # a 1 ns camera cycle made a cooling dwell take 6e11 snapshots
+        ({"machine": {"snapshot_s": 1e-9}}, ["machine.snapshot_s = 1e-09", "[0.01, 60.0]", "a thermal camera cycles"]),
+        ({"machine": {"recoat_s": 1e9}}, ["machine.recoat_s = 1000000000.0", "[0.0, 3600.0]"]),
+        ({"machine": {"controller_pause_s": 1e9}}, ["machine.controller_pause_s", "[0.0, 3600.0]"]),
+        ({"machine": {"plate_size_mm": 1e-300}}, ["machine.plate_size_mm = 1e-300", "[1.0, 5000.0]"]),
     ],
 )
 def test_bad_values_name_key_value_and_range(data, words):
@@ -39,6 +50,26 @@ def test_bad_values_name_key_value_and_range(data, words):
     assert "\n" not in msg
     for w in words:
         assert w in msg
+
+
+def test_machine_timings_of_real_machines_pass():
+    cfg = config_from_dict({"machine": {"max_idt_s": 3600.0, "recoat_s": 30.0, "snapshot_s": 0.04,
+                                        "controller_pause_s": 0.0, "plate_size_mm": 800.0}})
+    assert cfg.machine.max_idt_s == 3600.0 and cfg.machine.snapshot_s == 0.04
+
+
+def test_bad_machine_number_in_a_config_file_is_one_line_cli_error(tmp_path):
+    from typer.testing import CliRunner
+
+    from planner.cli import app
+
+    p = tmp_path / "planner.toml"
+    p.write_text("[machine]\nmax_idt_s = 1e12\n")
+    res = CliRunner().invoke(app, ["config", "show", "--config", str(p)])
+    assert res.exit_code == 2
+    assert res.output.strip() == (f"planner: {p}: machine.max_idt_s = 1000000000000.0 is outside the allowed range "
+                                  "(0.0, 3600.0]: 0 would allow no dwell, and no layer needs more than an hour to "
+                                  "cool to the plate (a typo?)")
 
 
 def test_template_parses_back_to_defaults(tmp_path):
