@@ -152,6 +152,20 @@ def read_csv_rows(path: Path, columns, what: str, make: str, rerun: str) -> tupl
     return header, body
 
 
+def whole_numbers(path: Path, name: str, values: list[str], arr, rerun: str):
+    """Column ``name`` of an artefact CSV (its text ``values``, parsed as floats in ``arr``) as
+    int64: a layer number or a count with a fraction is refused (astype would truncate 1.5 to 1),
+    naming the file, the line and the column."""
+    import numpy as np
+
+    bad = np.flatnonzero(~np.isfinite(arr) | (arr != np.round(arr)) | (np.abs(arr) > 2.0**53))
+    if bad.size:
+        i = bad[0]
+        raise PlannerError(f"{path}: line {i + 2}: {name} = {values[i]}: expected a whole number "
+                           f"(damaged; rerun `{rerun}`)")
+    return arr.astype(np.int64)
+
+
 def sidecar(kind: str, units: dict[str, str], **extra) -> dict:
     """The common head of every JSON sidecar."""
     return {"artefact": kind, "planner_version": planner.__version__, "units": units, **extra}

@@ -152,6 +152,16 @@ def test_optimize_needs_a_layer_table(tmp_path):
     (lambda w: (w / "plan.csv").write_text((w / "plan.csv").read_text().replace(
         "inverted_pyramid,4,150.0000,0.0000,", "inverted_pyramid,4,150.0000,1e9,", 1)),
      "plan.csv: part inverted_pyramid, layer 4: idt_s = 1e+09: expected 0..600 s (machine.max_idt_s)"),
+    # integer columns were truncated: layer 1.5 read as 1 (then 'appears more than once'), 40.7 vectors as 40
+    (lambda w: (w / "layers.csv").write_text((w / "layers.csv").read_text().replace(
+        "inverted_pyramid,2,0.0450,", "inverted_pyramid,1.5,0.0450,", 1)),
+     "layers.csv: line 3: layer = 1.5: expected a whole number (damaged; rerun `planner slice`)"),
+    (lambda w: (w / "layers.csv").write_text((w / "layers.csv").read_text().replace(
+        ",161.200000,40,0.000,", ",161.200000,40.7,0.000,", 1)),
+     "layers.csv: line 2: hatch_vectors = 40.7: expected a whole number (damaged; rerun `planner slice`)"),
+    (lambda w: (w / "plan.csv").write_text((w / "plan.csv").read_text().replace(
+        "inverted_pyramid,4,150.0000,0.0000,", "inverted_pyramid,4.5,150.0000,0.0000,", 1)),
+     "plan.csv: line 5: layer = 4.5: expected a whole number (damaged; rerun `planner optimize`)"),
 ])
 def test_damaged_layer_table_or_plan_is_one_line_error(tmp_path, examples_dir, damage, words):
     work = tmp_path / "w"

@@ -49,7 +49,7 @@ class Plan:
 
     @staticmethod
     def from_csv(path: Path) -> "Plan":
-        from planner.workspace import read_csv_rows
+        from planner.workspace import read_csv_rows, whole_numbers
 
         header, body = read_csv_rows(path, COLUMNS, "plan", "planner optimize", "planner optimize")
         data = {}
@@ -65,7 +65,7 @@ class Plan:
                 raise PlannerError(f"{path}: column {name} has a non-numeric value") from None
             if not np.all(np.isfinite(arr)):
                 raise PlannerError(f"{path}: column {name} has a missing or infinite value")
-            data[name] = arr.astype(np.int64) if name == "layer" else arr
+            data[name] = whole_numbers(path, name, values, arr, "planner optimize") if name == "layer" else arr
         return Plan(**data)
 
     def of_part(self, part: str) -> "Plan":

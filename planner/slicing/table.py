@@ -111,7 +111,7 @@ class LayerTable:
 
     @staticmethod
     def from_csv(path: Path) -> "LayerTable":
-        from planner.workspace import read_csv_rows
+        from planner.workspace import read_csv_rows, whole_numbers
 
         header, body = read_csv_rows(path, COLUMNS, "layer table", "planner slice PART.stl", "planner slice")
         idx = {c: header.index(c) for c in COLUMNS}
@@ -129,7 +129,7 @@ class LayerTable:
             if bad.size:
                 raise PlannerError(f"{path}: line {bad[0] + 2}: {name} = {values[bad[0]]}: expected a finite number >= 0 "
                                    "(damaged; rerun `planner slice`)")
-            data[name] = arr.astype(np.int64) if name in _INT else arr
+            data[name] = whole_numbers(path, name, values, arr, "planner slice") if name in _INT else arr
         return LayerTable(**data)
 
     def units(self) -> dict[str, str]:
