@@ -29,18 +29,38 @@ def _key(default, doc: str, lo=None, hi=None, lo_open=False, hi_open=False, choi
     )
 
 
+# Every temperature of a build (the plate, the chamber, the ILT and its reference: the
+# material.*_temperature_k keys, optimize.t_ref_k, --t-ref) lies in this range [K]: nothing in an
+# LPBF machine is below 0 C, and 2000 K is above the liquidus of the alloys it builds (316L
+# ~1700 K, IN718 ~1610 K, Ti-6Al-4V ~1930 K): the part would be molten.
+BUILD_T_MIN_K, BUILD_T_MAX_K = 273.15, 2000.0
+_BUILD_T_WHY = "a build's temperatures lie between 0 C and 2000 K (above the melting range of LPBF alloys)"
+
+
 @dataclass(frozen=True)
 class Material:
     """Lumped top-element model constants (domain.md, "Planning model"), 316L."""
 
-    specific_heat_j_per_kg_k: float = _key(468.0, "specific heat c_p", 0.0, None, lo_open=True)
-    density_kg_per_m3: float = _key(8000.0, "density rho", 0.0, None, lo_open=True)
-    convection_w_per_m2_k: float = _key(15.0, "top-surface convection coefficient h", 0.0, None)
+    # The bounds keep c_p rho dl (the element's heat capacity) and h in what metals and a gas
+    # flow can have, so that the model's exponentials neither overflow nor lose every digit.
+    specific_heat_j_per_kg_k: float = _key(468.0, "specific heat c_p", 50.0, 5000.0,
+                                           why="metals built by LPBF have 130 (W) .. 1000 (Al, Mg) J/(kg K)")
+    density_kg_per_m3: float = _key(8000.0, "density rho", 500.0, 25000.0,
+                                    why="metals built by LPBF have 1700 (Mg) .. 19300 (W) kg/m^3")
+    convection_w_per_m2_k: float = _key(15.0, "top-surface convection coefficient h", 0.0, 1000.0,
+                                        why="the shielding gas flow gives 5..100 W/(m^2 K)")
     absorptivity: float = _key(0.4, "laser absorptivity eta (planning model)", 0.0, 1.0, lo_open=True)
-    plate_temperature_k: float = _key(473.15, "heated build plate T_s (200 C)", 0.0, None, lo_open=True)
-    ambient_temperature_k: float = _key(293.15, "chamber gas T_e", 0.0, None, lo_open=True)
-    element_height_m: float = _key(0.0006, "lumped element height dl", 0.0, None, lo_open=True)
-    initial_temperature_k: float = _key(473.15, "ILT before the first layer T0", 0.0, None, lo_open=True)
+    plate_temperature_k: float = _key(473.15, "heated build plate T_s (200 C)", BUILD_T_MIN_K, BUILD_T_MAX_K,
+                                      why=_BUILD_T_WHY)
+    ambient_temperature_k: float = _key(293.15, "chamber gas T_e", BUILD_T_MIN_K, BUILD_T_MAX_K, why=_BUILD_T_WHY)
+    element_height_m: float = _key(0.0006, "lumped element height dl", 1e-6, 0.1,
+                                   why="the lumped top element is a few layers to a few mm deep (the key is in metres)")
+    initial_temperature_k: float = _key(473.15, "ILT before the first layer T0", BUILD_T_MIN_K, BUILD_T_MAX_K,
+                                        why=_BUILD_T_WHY)
+
+
+MAX_POWER_W = 20000.0  # one LPBF laser delivers up to a few kW
+_POWER_WHY = "an LPBF laser delivers up to a few kW"
 
 
 @dataclass(frozen=True)
@@ -48,16 +68,17 @@ class Process:
     """Scan strategy and process window (domain.md, "Process parameters")."""
 
     layer_thickness_mm: float = _key(0.03, "powder layer thickness", 0.0, 1.0, lo_open=True)
-    hatch_spacing_mm: float = _key(0.1, "distance between hatch vectors", 0.0, 10.0, lo_open=True)
+    hatch_spacing_mm: float = _key(0.1, "distance between hatch vectors", 0.001, 10.0,
+                                   why="LPBF hatches are 0.02..0.5 mm apart (a spacing near 0 fills a layer with vectors)")
     hatch_angle_deg: float = _key(0.0, "hatch angle of layer 1", -360.0, 360.0)
     hatch_rotation_deg: float = _key(90.0, "hatch angle added each layer", -360.0, 360.0)
     scan_speed_mm_per_s: float = _key(800.0, "scan speed v (hatch and contour)", 0.0, None, lo_open=True)
     contour_passes: int = _key(1, "contour scans around each loop per layer", 0, 10)
     vector_delay_s: float = _key(0.0, "extra time per vector (jump, skywriting)", 0.0, 1.0)
-    power_nominal_w: float = _key(150.0, "nominal laser power", 0.0, None, lo_open=True)
-    power_min_w: float = _key(140.0, "process window, lower bound P_low", 0.0, None, lo_open=True)
-    power_max_w: float = _key(200.0, "process window, upper bound P_high", 0.0, None, lo_open=True)
-    support_power_w: float = _key(150.0, "fixed laser power on supports", 0.0, None, lo_open=True)
+    power_nominal_w: float = _key(150.0, "nominal laser power", 0.0, MAX_POWER_W, lo_open=True, why=_POWER_WHY)
+    power_min_w: float = _key(140.0, "process window, lower bound P_low", 0.0, MAX_POWER_W, lo_open=True, why=_POWER_WHY)
+    power_max_w: float = _key(200.0, "process window, upper bound P_high", 0.0, MAX_POWER_W, lo_open=True, why=_POWER_WHY)
+    support_power_w: float = _key(150.0, "fixed laser power on supports", 0.0, MAX_POWER_W, lo_open=True, why=_POWER_WHY)
 
 
 # Upper bound on a layer's dwell [s] (machine.max_idt_s, optimize --max-idt): a layer's top
@@ -88,8 +109,11 @@ class Machine:
 class Supports:
     """Breakaway line supports (domain.md, "Test geometries")."""
 
-    wall_mm: float = _key(0.4, "thickness of one support wall", 0.0, 10.0, lo_open=True)
-    gap_mm: float = _key(0.8, "free gap between neighbouring walls", 0.0, 50.0, lo_open=True)
+    # Walls or gaps near 0 would fill the area under an overhang with ever more walls.
+    wall_mm: float = _key(0.4, "thickness of one support wall", 0.01, 10.0,
+                          why="line supports have walls of 0.05..1 mm")
+    gap_mm: float = _key(0.8, "free gap between neighbouring walls", 0.01, 50.0,
+                         why="line supports have gaps of 0.2..2 mm")
     overhang_deg: float = _key(
         50.0, "faces flatter than this (from the horizontal) get supports", 0.0, 90.0, lo_open=True
     )
@@ -107,17 +131,12 @@ class Slicing:
     )
 
 
-# A reference ILT [K] (optimize.t_ref_k, --t-ref) must lie in this range: at 0 C the plate
-# (200 C) and the chamber are already warmer, and 2000 K is above the liquidus of every alloy
-# built by LPBF here (316L ~1700 K, IN718 ~1610 K, Ti-6Al-4V ~1930 K): the part would be molten.
-T_REF_MIN_K, T_REF_MAX_K = 273.15, 2000.0
-
-
 @dataclass(frozen=True)
 class Optimize:
     """The feed-forward plan (planner optimize): objective weights and solver limits."""
 
-    t_ref_k: float = _key(923.15, "reference ILT (650 C, the totem's); --t-ref overrides", T_REF_MIN_K, T_REF_MAX_K)
+    t_ref_k: float = _key(923.15, "reference ILT (650 C, the totem's); --t-ref overrides", BUILD_T_MIN_K, BUILD_T_MAX_K,
+                          why=_BUILD_T_WHY)
     buffer_layers: int = _key(100, "first layers at nominal power, no dwell, not tracked", 0, 100000)
     weight_track: float = _key(1.0, "weight of (ILT error / 1 %)^2 per tracked layer", 0.0, None)
     weight_idt_per_s: float = _key(1e-2, "weight of each second of dwell", 0.0, None)
@@ -221,14 +240,22 @@ def _check_value(source: str, section: str, f: dataclasses.Field, value: Any) ->
             raise PlannerError(f"{source}: {key} = {value!r}: expected a string")
     if meta.get("choices") and value not in meta["choices"]:
         raise PlannerError(f"{source}: {key} = {value!r}: expected one of {', '.join(meta['choices'])}")
-    lo, hi = meta.get("lo"), meta.get("hi")
-    if lo is not None or hi is not None:
-        too_low = lo is not None and (value <= lo if meta["lo_open"] else value < lo)
-        too_high = hi is not None and (value >= hi if meta["hi_open"] else value > hi)
-        if too_low or too_high:
-            why = f": {meta['why']}" if meta.get("why") else ""
-            raise PlannerError(f"{source}: {key} = {value!r} is outside the allowed range {_range_text(meta)}{why}")
+    outside = out_of_range(meta, value)
+    if outside:
+        raise PlannerError(f"{source}: {key} = {value!r} {outside}")
     return value
+
+
+def out_of_range(meta, value) -> str | None:
+    """'is outside the allowed range ...: why' if ``value`` breaks the range in a config field's
+    metadata (see _key), else None. model.json's constants are held to the same ranges."""
+    lo, hi = meta.get("lo"), meta.get("hi")
+    too_low = lo is not None and (value <= lo if meta["lo_open"] else value < lo)
+    too_high = hi is not None and (value >= hi if meta["hi_open"] else value > hi)
+    if not (too_low or too_high):
+        return None
+    why = f": {meta['why']}" if meta.get("why") else ""
+    return f"is outside the allowed range {_range_text(meta)}{why}"
 
 
 def _range_text(meta) -> str:

@@ -28,15 +28,15 @@ def parse_temperature(text: str, what: str = "temperature") -> float:
 
 def parse_t_ref(text: str, what: str = "--t-ref") -> float:
     """Kelvin for a reference ILT typed by the user (``--t-ref``): a temperature with a unit in
-    the range optimize.t_ref_k allows (config.T_REF_MIN_K .. T_REF_MAX_K, why there)."""
-    from planner.config import T_REF_MAX_K, T_REF_MIN_K
+    the range optimize.t_ref_k allows (config.BUILD_T_MIN_K .. BUILD_T_MAX_K, why there)."""
+    from planner.config import BUILD_T_MAX_K, BUILD_T_MIN_K
 
     kelvin = parse_temperature(text, what)
-    if not T_REF_MIN_K <= kelvin <= T_REF_MAX_K:
-        where = "above the melting range of LPBF alloys" if kelvin > T_REF_MAX_K else "colder than the chamber and the plate"
+    if not BUILD_T_MIN_K <= kelvin <= BUILD_T_MAX_K:
+        where = "above the melting range of LPBF alloys" if kelvin > BUILD_T_MAX_K else "colder than the chamber and the plate"
         raise PlannerError(
             f"{what} = {text!r}: {kelvin:.6g} K is {where}; expected a reference ILT in "
-            f"[{T_REF_MIN_K:g}, {T_REF_MAX_K:g}] K ({T_REF_MIN_K - 273.15:g} to {T_REF_MAX_K - 273.15:g} °C)"
+            f"[{BUILD_T_MIN_K:g}, {BUILD_T_MAX_K:g}] K ({BUILD_T_MIN_K - 273.15:g} to {BUILD_T_MAX_K - 273.15:g} °C)"
         )
     return kelvin
 

@@ -197,3 +197,18 @@ def test_a_surface_without_volume_says_why_it_is_not_watertight(tmp_path):
     res = run("slice", path, "--work", tmp_path / "w")
     assert res.exit_code != 0 and "no open edges, but edges shared by more than two triangles" in res.output
     assert "0 open edges" not in res.output and len(res.output.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("toml, message", [
+    # layers.csv got NaN hatch lengths and exposure times, and the command succeeded
+    ("[process]\nhatch_spacing_mm = 1e-300\n", "process.hatch_spacing_mm = 1e-300 is outside the allowed range "
+                                               "[0.001, 10.0]: LPBF hatches are 0.02..0.5 mm apart"),
+    ("[material]\nelement_height_m = 1e-300\n", "material.element_height_m = 1e-300 is outside the allowed range"),
+])
+def test_absurd_config_lengths_are_refused_before_slicing(tmp_path, examples_dir, toml, message):
+    cfg = tmp_path / "planner.toml"
+    cfg.write_text(toml)
+    res = run("slice", examples_dir / "inverted_pyramid.stl", "--work", tmp_path / "w", "--config", cfg)
+    assert res.exit_code == 2 and f"planner: {cfg}: {message}" in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1
+    assert not (tmp_path / "w" / "layers.csv").exists()

@@ -79,6 +79,11 @@ def test_predict_options(work):
     ("specific_heat_j_per_kg_k", 0, "constants.specific_heat_j_per_kg_k = 0: expected a number > 0"),
     ("absorptivity", 5, "constants.absorptivity = 5: expected a number > 0 and <= 1"),
     ("recoat_s", None, "thermal constant(s) recoat_s missing"),
+    # a model file is held to the config's ranges (it overflowed in the prediction)
+    ("element_height_m", 1e-300, "constants.element_height_m = 1e-300 is outside the allowed range [1e-06, 0.1]: "
+                                 "the lumped top element is a few layers to a few mm deep (the key is in metres) "
+                                 "(as material.element_height_m in the config)"),
+    ("recoat_s", 1e9, "constants.recoat_s = 1000000000.0 is outside the allowed range [0.0, 3600.0]"),
 ])
 def test_model_file_with_bad_constants_is_one_line_error(work, tmp_path, key, value, message):
     """A model.json whose constants are NaN, zero, out of range or missing used to predict NaN

@@ -40,6 +40,24 @@ def test_defaults_are_the_papers():
         ({"machine": {"recoat_s": 1e9}}, ["machine.recoat_s = 1000000000.0", "[0.0, 3600.0]"]),
         ({"machine": {"controller_pause_s": 1e9}}, ["machine.controller_pause_s", "[0.0, 3600.0]"]),
         ({"machine": {"plate_size_mm": 1e-300}}, ["machine.plate_size_mm = 1e-300", "[1.0, 5000.0]"]),
+        # tiny or huge physical constants passed and fitted nonsense (or overflowed) later
+        ({"material": {"element_height_m": 1e-300}}, [
+            "material.element_height_m = 1e-300 is outside the allowed range [1e-06, 0.1]: the lumped top element "
+            "is a few layers to a few mm deep (the key is in metres)"]),
+        ({"material": {"element_height_m": 0.6}}, ["material.element_height_m = 0.6", "[1e-06, 0.1]"]),
+        ({"material": {"specific_heat_j_per_kg_k": 1e300}}, ["material.specific_heat_j_per_kg_k", "[50.0, 5000.0]"]),
+        ({"material": {"density_kg_per_m3": 1e-300}}, ["material.density_kg_per_m3", "[500.0, 25000.0]"]),
+        ({"material": {"convection_w_per_m2_k": 1e300}}, ["material.convection_w_per_m2_k", "[0.0, 1000.0]"]),
+        ({"material": {"plate_temperature_k": 1e-300}}, [
+            "material.plate_temperature_k = 1e-300 is outside the allowed range [273.15, 2000.0]: a build's "
+            "temperatures lie between 0 C and 2000 K (above the melting range of LPBF alloys)"]),
+        ({"material": {"ambient_temperature_k": 1e6}}, ["material.ambient_temperature_k", "[273.15, 2000.0]"]),
+        ({"optimize": {"t_ref_k": 3273.15}}, ["optimize.t_ref_k = 3273.15", "[273.15, 2000.0]"]),
+        # a hatch spacing of 1e-300 mm wrote NaN hatch lengths into layers.csv
+        ({"process": {"hatch_spacing_mm": 1e-300}}, ["process.hatch_spacing_mm = 1e-300", "[0.001, 10.0]"]),
+        ({"process": {"power_max_w": 1e300}}, ["process.power_max_w = 1e+300", "(0.0, 20000.0]"]),
+        ({"supports": {"gap_mm": 1e-300}}, ["supports.gap_mm = 1e-300", "[0.01, 50.0]"]),
+        ({"supports": {"wall_mm": 1e-300}}, ["supports.wall_mm = 1e-300", "[0.01, 10.0]"]),
     ],
 )
 def test_bad_values_name_key_value_and_range(data, words):
@@ -56,6 +74,23 @@ def test_machine_timings_of_real_machines_pass():
     cfg = config_from_dict({"machine": {"max_idt_s": 3600.0, "recoat_s": 30.0, "snapshot_s": 0.04,
                                         "controller_pause_s": 0.0, "plate_size_mm": 800.0}})
     assert cfg.machine.max_idt_s == 3600.0 and cfg.machine.snapshot_s == 0.04
+
+
+@pytest.mark.parametrize("material, process", [
+    # 316L at 10 um layers, a 5 mm element, argon flow
+    ({"specific_heat_j_per_kg_k": 500.0, "density_kg_per_m3": 7900.0, "element_height_m": 0.005,
+      "convection_w_per_m2_k": 100.0}, {"layer_thickness_mm": 0.01, "hatch_spacing_mm": 0.02}),
+    # AlSi10Mg on a 200 C plate, 200 um layers
+    ({"specific_heat_j_per_kg_k": 900.0, "density_kg_per_m3": 2670.0, "element_height_m": 0.002},
+     {"layer_thickness_mm": 0.2, "hatch_spacing_mm": 0.5, "power_max_w": 1000.0, "power_nominal_w": 370.0}),
+    # tungsten on a plate heated to 1000 C, a one-layer element
+    ({"specific_heat_j_per_kg_k": 134.0, "density_kg_per_m3": 19300.0, "element_height_m": 3e-5,
+      "plate_temperature_k": 1273.15, "initial_temperature_k": 1273.15, "convection_w_per_m2_k": 0.0},
+     {"layer_thickness_mm": 0.03}),
+])
+def test_realistic_lpbf_values_pass(material, process):
+    cfg = config_from_dict({"material": material, "process": process})
+    assert cfg.material.element_height_m == material["element_height_m"]
 
 
 def test_bad_machine_number_in_a_config_file_is_one_line_cli_error(tmp_path):

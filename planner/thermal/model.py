@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from planner.config import Machine, Material, out_of_range
 from planner.errors import PlannerError
 
 try:  # CasADi is a dependency, but the numpy path must not need it.
@@ -213,6 +214,10 @@ class ThermalConstants:
             if v < lo or (lo_open and v == lo) or (hi is not None and v > hi):
                 want = f"{'>' if lo_open else '>='} {lo:g}" + (f" and <= {hi:g}" if hi is not None else "")
                 raise PlannerError(f"{source}: constants.{f.name} = {v!r}: expected a number {want}")
+            key, meta = _config_field(f.name)
+            outside = out_of_range(meta, v)
+            if outside:
+                raise PlannerError(f"{source}: constants.{f.name} = {v!r} {outside} (as {key} in the config)")
             values[f.name] = float(v)
         return cls(**values)
 
@@ -226,7 +231,14 @@ class ThermalConstants:
         return out
 
 
-# Allowed range of each constant read from a model file (lo, lo exclusive, hi), as in the config.
+def _config_field(name: str):
+    """The config key a thermal constant comes from (see from_config) and its metadata."""
+    section, cls = ("machine", Machine) if name == "recoat_s" else ("material", Material)
+    return f"{section}.{name}", {f.name: f for f in fields(cls)}[name].metadata
+
+
+# What each constant read from a model file can be at all (lo, lo exclusive, hi); within that,
+# it must also lie in its config key's range (_config_field).
 _CONSTANT_RANGES = {
     "specific_heat_j_per_kg_k": (0.0, True, None),
     "density_kg_per_m3": (0.0, True, None),
