@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -389,6 +390,7 @@ def run_cmd(
     online_model: Annotated[bool, typer.Option("--online-model", help="With --mpc: update the conductance model G(A) [W/K] from every measured layer (RLS); the window's power gain is corrected to the heating model's steady-state gain [K/W].")] = False,
     mpc_model_gain: Annotated[bool, typer.Option("--mpc-model-gain", help="With --online-model: plan with the planning model's own power gain (no correction to the heating model's).")] = False,
     mpc_solver: Annotated[str, typer.Option("--mpc-solver", help="With --mpc: 'newton' (an active-set Newton method from the last layer's solution, IPOPT when it does not converge) or 'ipopt' (IPOPT every layer).")] = "newton",
+    mpc_max_offset: Annotated[float, typer.Option("--mpc-max-offset", help="With --mpc: while the model's one-step error is above this [K], heating uses the feedback law instead of the window; inf: never.")] = 50.0,
 ):
     """Build on the virtual (or an external) machine, layer by layer; journal in WORK/runs/<id>/."""
     from planner.runtime.stage import RunOptions, resume_run, start_run
@@ -401,7 +403,7 @@ def run_cmd(
     with _progress(console, as_json) as progress:
         if resume is not None:
             if any([closed_loop, heating_only, open_loop, uncontrolled, static_idt is not None, excite, mpc,
-                    online_model, mpc_replan_dwell, mpc_model_gain]):
+                    online_model, mpc_replan_dwell, mpc_model_gain, mpc_max_offset != 50.0]):
                 raise PlannerError("--resume continues a run with its own mode; give no mode with it")
             summary = resume_run(ws, cfg, None if resume == "latest" else resume, progress, notify)
         else:
@@ -428,6 +430,8 @@ def run_cmd(
                 raise PlannerError(f"--mpc-solver {mpc_solver!r}: expected 'newton' or 'ipopt'")
             if not mpc_budget > 0:
                 raise PlannerError(f"--mpc-budget {mpc_budget}: must be > 0 seconds")
+            if not mpc_max_offset > 0:
+                raise PlannerError(f"--mpc-max-offset {mpc_max_offset}: must be > 0 kelvin (inf: never)")
             if mpc_horizon < 0 or mpc_horizon == 1:
                 raise PlannerError(f"--mpc-horizon {mpc_horizon}: must be 0 (full horizon) or at least 2 layers")
             opts = RunOptions(mode=modes[0], seed=seed, static_idt_s=15.0 if static_idt is None else static_idt,
@@ -435,7 +439,8 @@ def run_cmd(
                               machine=machine, run_id=run_id, mpc=mpc, mpc_horizon=mpc_horizon or None,
                               online_model=online_model, mpc_budget_s=mpc_budget,
                               mpc_replan_dwell=mpc_replan_dwell, mpc_model_gain=mpc_model_gain,
-                              mpc_solver=mpc_solver)
+                              mpc_solver=mpc_solver,
+                              mpc_max_offset_k=None if math.isinf(mpc_max_offset) else mpc_max_offset)
             summary = start_run(ws, cfg, source, opts, progress, notify)
     if not as_json:
         _print_run(console, summary)

@@ -48,8 +48,10 @@ def _journal(w, rid):
 def test_mpc_end_to_end_tracks_like_the_switched_controller(pyramid):
     import json
 
+    # --mpc-max-offset inf: the window heats every layer, however far off the model is (this
+    # small pyramid's offset grows past the default 50 K)
     res = run("run", "--closed-loop", "--mpc", "--mpc-horizon", "120", "--t-ref", T_REF, "--work", pyramid,
-              "--id", "mpc", "--seed", "3", "--json")
+              "--id", "mpc", "--seed", "3", "--json", "--mpc-max-offset", "inf")
     assert res.exit_code == 0, res.output
     s = json.loads(res.stdout)
     ref = _journal(pyramid, "switched")
@@ -74,6 +76,28 @@ def test_mpc_end_to_end_tracks_like_the_switched_controller(pyramid):
     assert s["layers_within_1pct"] >= 0.95 * ref_m["layers_within_1pct"]
     assert s["rise_time_layers"] <= ref_m["rise_time_layers"] + 5
     ref.close()
+    assert not any("law" in r for r in records.values())
+
+
+def test_the_feedback_law_heats_while_the_offset_is_large(pyramid):
+    """Default --mpc-max-offset 50: the layers whose offset is larger are heated by the law, and
+    their records say so; the others by the window. On this small pyramid the offset is above
+    50 K from the first heating layer on (the buffer's layers set it), so the build is the
+    switched controller's."""
+    res = run("run", "--closed-loop", "--mpc", "--mpc-horizon", "120", "--t-ref", T_REF, "--work", pyramid,
+              "--id", "mpc-gate", "--seed", "3")
+    assert res.exit_code == 0, res.output
+    with _journal(pyramid, "mpc-gate") as j:
+        assert j.meta()["mpc"]["mpc_max_offset_k"] == 50.0
+        pl, records = j.part_layers(), j.policy_layers()
+    part = str(pl["part"][0])
+    heating = pl["layer"][pl["mode"] == "heating"].astype(int)
+    law = [k for k in heating if part in records[k].get("law", ())]
+    assert law == list(heating)
+    assert all(abs(records[k]["bias_k"][part]) > 50.0 for k in law)
+    assert all(not records[k]["mpc"]["fallback"] for k in law)  # the solves ran, and were fine
+    with _journal(pyramid, "switched") as ref:
+        np.testing.assert_allclose(pl["power_w"], ref.part_layers()["power_w"], rtol=0, atol=1e-9)
 
 
 def test_a_late_solve_falls_back_to_the_feedback_law_and_is_journaled(pyramid):
@@ -171,6 +195,8 @@ def test_sigkill_then_resume_gives_the_uninterrupted_journal(pyramid):
     (["--closed-loop", "--online-model"], "give --mpc with them"),
     (["--closed-loop", "--mpc", "--mpc-horizon", "1"], "--mpc-horizon 1"),
     (["--closed-loop", "--mpc", "--mpc-budget", "0"], "--mpc-budget 0"),
+    (["--closed-loop", "--mpc", "--mpc-max-offset", "0"], "--mpc-max-offset 0.0"),
+    (["--closed-loop", "--mpc", "--mpc-max-offset", "nan"], "--mpc-max-offset nan"),
     (["--closed-loop", "--mpc", "--mpc-model-gain"], "give --online-model with it"),
 ])
 def test_bad_mpc_options_are_one_line_errors(pyramid, args, message):
@@ -281,28 +307,67 @@ def test_the_online_models_window_has_the_heating_models_steady_state_gain(pyram
         np.testing.assert_array_equal(np.asarray(coef.gain_k_per_w)[0, ~act], np.asarray(own.gain_k_per_w)[0, ~act])
 
 
-@pytest.mark.parametrize("dwells_next, ilt_k, offset_k, cooling", [
-    (True, 895.0, 0.0, True),     # the plan dwells and the part is hot: Algorithm 1's switch
-    (False, 895.0, 0.0, False),   # no dwell planned: heating goes on just above P_low
-    (True, 892.0, 0.0, False),    # at or below T_ref nothing needs cooling now
-    (False, 892.0, 80.0, True),   # the model is 80 K off: the P_low test applies as it is
-    (False, 892.0, -80.0, True),
+@pytest.mark.parametrize("dwells_next, ilt_k, cooling", [
+    (True, 898.0, True),     # the plan dwells and the part is hot: Algorithm 1's switch
+    (False, 898.0, False),   # no dwell planned: heating goes on just above P_low
+    (True, 896.0, False),    # 2.85 K above T_ref: inside the 4 K margin, nothing needs cooling now
+    (True, 892.0, False),    # below T_ref
 ])
-def test_keep_heating_gives_p_low_only_when_the_plan_cools_a_hot_part(pyramid, dwells_next, ilt_k, offset_k,
-                                                                       cooling):
+def test_keep_heating_gives_p_low_only_when_the_plan_cools_a_hot_part(pyramid, dwells_next, ilt_k, cooling):
     """MpcParams.keep_heating (on): a window whose first power is P_low switches Algorithm 1 to
-    cooling (P_low exactly) only if its plan dwells next and the measured ILT is above T_ref
-    (893.15 K), or when the model's offset is above keep_heating_max_offset_k (50 K); otherwise
-    the heating mode continues 2 mW above P_low."""
+    cooling (P_low exactly) only if its plan dwells next and the measured ILT is more than
+    keep_heating_margin_k (4 K) above T_ref (893.15 K); otherwise the heating mode continues
+    2 mW above P_low."""
     ctl = _online_controller(pyramid)
-    assert ctl.mp.keep_heating and ctl.mp.keep_heating_max_offset_k == 50.0
+    assert ctl.mp.keep_heating and ctl.mp.keep_heating_margin_k == 4.0
     part = ctl.parts[0]
     ctl.s[part].history = [ilt_k]
-    ctl.bias = {part: offset_k}
+    ctl.bias = {part: 0.0}
     ctl._solved_layer, ctl._fell_back = 150, False
     ctl._power, ctl._stays_low = {part: ctl.lo + 1e-4}, {part: dwells_next}
     p = ctl.heating_power(part, 150)
     assert (p == ctl.lo) is cooling and ctl.lo <= p <= ctl.lo + 2.001e-3
+
+
+@pytest.mark.parametrize("window_w, last_w, applied_w", [
+    (160.0, 150.0, 157.0),    # inside the window: 0.7 of the step
+    (150.0, 170.0, 156.0),
+    (200.0, 170.0, 200.0),    # P_high as it is
+    (141.0, 170.0, 149.7),
+])
+def test_the_applied_power_takes_a_fraction_of_the_windows_step(pyramid, window_w, last_w, applied_w):
+    """MpcParams.power_filter_gain (0.7): last + 0.7 (window - last), except at the bounds."""
+    ctl = _online_controller(pyramid)
+    assert ctl.mp.power_filter_gain == 0.7
+    part = ctl.parts[0]
+    ctl.s[part].history, ctl.s[part].power_w = [893.15], last_w
+    ctl.bias = {part: 0.0}
+    ctl._solved_layer, ctl._fell_back = 150, False
+    ctl._power, ctl._stays_low = {part: window_w}, {part: False}
+    assert ctl.heating_power(part, 150) == pytest.approx(applied_w, abs=1e-9)
+    # Algorithm 1's switch is never filtered away: the window's P_low for a hot part that the plan cools
+    ctl.s[part].history, ctl._power, ctl._stays_low = [900.0], {part: ctl.lo}, {part: True}
+    assert ctl.heating_power(part, 150) == ctl.lo
+
+
+@pytest.mark.parametrize("offset_k", [80.0, -80.0])
+def test_a_model_far_off_hands_heating_to_the_feedback_law(pyramid, offset_k):
+    """MpcParams.max_offset_k (50 K): with a larger offset the heating mode's power is the
+    switched controller's law (the same state gives the same power), recorded as ``law``."""
+    from planner.runtime.controller import SwitchedController
+
+    ctl = _online_controller(pyramid)
+    part = ctl.parts[0]
+    ctl.s[part].history, ctl.s[part].power_w, ctl.s[part].u_w = [880.0], 170.0, 20.0
+    ctl.bias = {part: offset_k}
+    ctl._solved_layer, ctl._fell_back, ctl._record = 150, False, {}
+    ctl._power, ctl._stays_low = {part: 141.0}, {part: True}
+    p = ctl.heating_power(part, 150)
+    ctl.s[part].u_w = 20.0
+    assert p == SwitchedController.heating_power(ctl, part, 150)
+    assert ctl._record["law"] == [part] and part not in ctl._fallback_parts
+    ctl.bias, ctl._record, ctl.s[part].u_w = {part: 0.5 * offset_k}, {}, 20.0
+    assert ctl.heating_power(part, 150) != p and "law" not in ctl._record
 
 
 def test_mpc_model_gain_turns_the_correction_off(pyramid):

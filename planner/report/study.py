@@ -197,6 +197,7 @@ CONTROL_COLUMNS = (  # key, CSV column (with its unit)
     ("energy_kj", "energy [kJ]"), ("build_time_h", "build_time [h]"), ("heating_layers", "heating_layers [layers]"),
     ("cooling_layers", "cooling_layers [layers]"), ("mpc_fallbacks", "mpc_fallbacks [layers]"),
     ("mpc_step_median_ms", "mpc_step_median [ms]"), ("mpc_step_max_ms", "mpc_step_max [ms]"), ("seed", "seed"),
+    ("mpc_law_layers", "mpc_law_layers [layers]"),
 )
 # The acceptance's three numbers, as MPC + online model minus switched (over the seeds of --seeds)
 PAIRED = (("layers_within_1pct", "within 1 % [layers]", "{:+.0f}"), ("rise_time_layers", "rise [layers]", "{:+.0f}"),
@@ -308,7 +309,10 @@ def _control_row(case: str, name: str, seed: int, path: Path, part_id: str) -> d
             "cooling_layers": pm["cooling_layers"],
             "mpc_fallbacks": int(np.sum(pl["fallback"][heating] > 0)) if steps else None,
             "mpc_step_median_ms": float(np.median(steps)) if steps else None,
-            "mpc_step_max_ms": float(np.max(steps)) if steps else None, "seed": seed, "journal": str(path)}
+            "mpc_step_max_ms": float(np.max(steps)) if steps else None, "seed": seed,
+            # heating layers the feedback law steered because the model's offset was too large
+            "mpc_law_layers": sum(part_id in r.get("law", ()) for r in records.values()) if steps else None,
+            "journal": str(path)}
 
 
 def _acceptance(rows: list[dict]) -> dict:

@@ -34,9 +34,14 @@ is the parent class's and stays as it is.
   :mod:`planner.thermal.model` and all three read one map.
 * ``keep_heating`` (on): Algorithm 1 is unchanged (it switches to cooling when the heating
   law gives P_low), but the MPC gives exactly P_low only when its plan dwells in the next
-  layer and the part is measured above T_ref; a window that wants P_low otherwise keeps the
-  heating mode just above it. Off while the model's offset is above
-  ``keep_heating_max_offset_k`` (50 K): the plan is then no guide to the heat ahead.
+  layer and the part is measured more than ``keep_heating_margin_k`` (4 K) above T_ref; a
+  window that wants P_low otherwise keeps the heating mode just above it.
+* ``power_filter_gain`` (0.7): the applied power moves that fraction of the way from the last
+  layer's to the window's first power (not at P_low or P_high), so the power does not follow
+  the ILT's layer-to-layer scatter.
+* ``max_offset_k`` (50 K): while the model's offset is larger, the heating mode uses
+  Algorithm 1's feedback law (the record's ``law`` lists the parts); the solve still runs, so
+  the warm start stays current.
 * Heating mode holds no dwell, so the window's first dwell is 0; later layers may plan dwell
   (``plan_dwell``: the part may be cooling then). ``replan_dwell``: the solved dwells become
   the remaining plan's expected dwell (what a cooling layer falls back on when the camera
@@ -77,7 +82,6 @@ class MpcParams:
     plan_dwell: bool = True  # the window may plan dwell after its first layer (cooling ahead)
     replan_dwell: bool = False  # the window's dwells replace the remaining plan's expected dwell
     bias_gain: float = 0.5  # filter gain of the one-step model error (offset-free MPC); 0: off
-    hold_w: float = 0.0  # keep the last layer's power when the solve moves it by less [W]
     max_iter: int = 100
     # Steady-state power gain of the window's layer map [K/W]: each layer's gain is set to
     # dc_gain (1 - slope), so that gain / (1 - slope) (the ILT's settled response to a held power
@@ -86,14 +90,22 @@ class MpcParams:
     dc_gain_k_per_w: float | None = None
     # Algorithm 1 switches to cooling when the heating law gives P_low. The window says more: its
     # first power is P_low, but does its plan dwell next? With keep_heating, P_low itself (the
-    # switch) is given only when the plan dwells in the next layer and the measured ILT is above
-    # T_ref; otherwise heating continues just above P_low (+2 mW). A part at or below T_ref
-    # needs no cooling now, and cooling mode, once in, waits at least one camera cycle every
-    # layer until one needs none (docs/control-study.md, "Keep heating"). Not while the model's
-    # one-step error (the offset) is above keep_heating_max_offset_k: its plan is then no
-    # better a guide to the heat ahead than the P_low test.
+    # switch) is given only when the plan dwells in the next layer and the measured ILT is more
+    # than keep_heating_margin_k above T_ref; otherwise heating continues just above P_low
+    # (+2 mW). Cooling mode, once in, waits at least one camera cycle every layer until one
+    # needs none, while a part a few kelvin above T_ref at P_low is still well inside the 1 %
+    # band (docs/control-study.md, "Keep heating").
     keep_heating: bool = True
-    keep_heating_max_offset_k: float = 50.0
+    keep_heating_margin_k: float = 4.0
+    # The applied power moves from the last layer's by this fraction of the window's step
+    # (1: the window's first power as it is). Not at P_low (Algorithm 1's switch) or P_high.
+    # The ILT varies by ~1.5 K from layer to layer at a held power (the absorptivity's scatter);
+    # a window re-solved from each reading follows that scatter with the power.
+    power_filter_gain: float = 0.7
+    # While the model's one-step error (the offset) is above this [K], the heating mode uses
+    # Algorithm 1's feedback law instead of the window: a plan from a model that far off is no
+    # guide to the heat ahead (the inverted pyramid: +300 to +430 K). None: never.
+    max_offset_k: float | None = 50.0
     # Warm-started layers try the active-set Newton method (planner.ocp.newton) before IPOPT.
     newton: bool = True
 
@@ -391,6 +403,9 @@ class MpcController(SwitchedController):
         if self._fell_back or part not in self._power:
             self._fallback_parts.add(part)
             return super().heating_power(part, layer)
+        if self.mp.max_offset_k is not None and abs(self.bias[part]) > self.mp.max_offset_k:
+            self._record.setdefault("law", []).append(part)  # not a fallback: the solve was fine
+            return super().heating_power(part, layer)
         ff = float(self.ff[part][layer - 1])
         power = float(np.clip(self._power[part], self.lo, self.hi))
         # An interior point stops a hair inside its bounds: snap, or Algorithm 1 would not see
@@ -398,15 +413,16 @@ class MpcController(SwitchedController):
         if power <= self.lo + WINDOW_TOL_W:
             # P_low switches Algorithm 1 to cooling (see MpcParams.keep_heating)
             hist = self.s[part].history
-            hot = not hist or hist[-1] > self.t_ref[part]
-            cool = (not self.mp.keep_heating or abs(self.bias[part]) > self.mp.keep_heating_max_offset_k
-                    or (self._stays_low.get(part, True) and hot))
+            hot = not hist or hist[-1] > self.t_ref[part] + self.mp.keep_heating_margin_k
+            cool = not self.mp.keep_heating or (self._stays_low.get(part, True) and hot)
             power = self.lo if cool else self.lo + 2 * WINDOW_TOL_W
         elif power >= self.hi - WINDOW_TOL_W:
             power = self.hi
         last = self.s[part].power_w
-        if last is not None and abs(power - last) < self.mp.hold_w:
-            power = last
+        if last is not None and self.mp.power_filter_gain < 1 and self.lo < power < self.hi:
+            # (clipped above P_low: only the window's own P_low is Algorithm 1's switch)
+            power = float(np.clip(last + self.mp.power_filter_gain * (power - last), self.lo + 2 * WINDOW_TOL_W,
+                                  self.hi))
         self.s[part].u_w = power - ff  # the law continues from here should a later layer fall back
         return power
 
@@ -489,7 +505,7 @@ def mpc_policy(opts, cfg, ctx, plan, workspace, table, base: SwitchedController)
     dc = base.model.dc_gain_k_per_w if corrected else None
     params = MpcParams(horizon=opts.mpc_horizon or None, weights=weights, budget_s=opts.mpc_budget_s,
                        replan_dwell=opts.mpc_replan_dwell, dc_gain_k_per_w=dc,
-                       newton=opts.mpc_solver == "newton")
+                       newton=opts.mpc_solver == "newton", max_offset_k=opts.mpc_max_offset_k)
     est = ConductanceEstimator(mf.model, mf.constants) if opts.online_model else None
     return MpcController(base.parts, base.t_ref, base.ff, base.plan_idt, base.model, base.p, base.lo, base.hi,
                          plate=grid, mat=mf.constants, model=mf.model, mpc=params,

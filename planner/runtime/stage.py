@@ -39,6 +39,7 @@ class RunOptions:
     mpc_replan_dwell: bool = False  # --mpc-replan-dwell: the MPC's dwells become the plan's expected ones
     mpc_model_gain: bool = False  # --mpc-model-gain: no gain correction / keep-heating with the online model
     mpc_solver: str = "newton"  # --mpc-solver: "newton" (active-set Newton from warm starts, IPOPT if it fails) or "ipopt"
+    mpc_max_offset_k: float | None = 50.0  # --mpc-max-offset: above this model offset [K] the law heats; None: never
 
 
 def _loops(workspace: Workspace, cfg: Config) -> dict[str, list[list[np.ndarray]]]:
@@ -184,7 +185,8 @@ def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOp
             buffer_layers=opts.buffer_layers, faults=opts.faults, planner_version=planner.__version__,
             mpc={"mpc": opts.mpc, "mpc_horizon": opts.mpc_horizon, "online_model": opts.online_model,
                  "mpc_budget_s": opts.mpc_budget_s, "mpc_replan_dwell": opts.mpc_replan_dwell,
-                 "mpc_model_gain": opts.mpc_model_gain, "mpc_solver": opts.mpc_solver},
+                 "mpc_model_gain": opts.mpc_model_gain, "mpc_solver": opts.mpc_solver,
+                 "mpc_max_offset_k": opts.mpc_max_offset_k},
             created=dt.datetime.now().isoformat(timespec="seconds"), finished=False,
         )
         from planner.runtime.journal import LayerRecord
