@@ -69,3 +69,93 @@ def test_ctrl_c_stops_after_the_layer_and_resumes(tmp_path, examples_dir):
     assert res.exit_code == 0, res.output
     with Journal(journal) as j:
         assert j.last_layer() == 333 and j.meta()["finished"] is True
+
+
+def test_sigterm_in_a_long_dwell_stops_at_once_and_resumes_to_the_uninterrupted_journal(tmp_path, examples_dir):
+    """SIGTERM in a dwell waited for the layer to end: the whole dwell of snapshot cycles, here
+    90 s of them on a machine whose every reply takes 20 ms of real time (minutes on a real
+    machine). Now the dwell is interrupted within a cycle; the layer in progress is dropped, as
+    after a kill, and the resumed run journals what an uninterrupted one does."""
+    import shlex
+
+    from planner.config import read_config
+    from planner.runtime.stage import RunOptions, resume_run, start_run
+    from planner.workspace import Workspace
+
+    w = tmp_path / "w"
+    assert runner.invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(w)]).exit_code == 0
+    (w / "config.toml").write_text("[machine]\nmax_idt_s = 90\n")  # read by the run and the served machine
+    cfg = read_config(w / "config.toml")
+    ws = Workspace(w)
+    # T_ref 0 C is never reached: every cooling layer dwells machine.max_idt_s (layer 1 heats).
+    start_run(ws, cfg, "ref", RunOptions("closed-loop", seed=3, t_ref_k={"": 273.15}, buffer_layers=0, run_id="ref",
+                                         max_layers=2))
+    served = shlex.join([sys.executable, "-m", "planner.cli", "machine", "virtual", "--stdio", "--work", str(w),
+                         "--seed", "3", "--latency-call", "0.02"])
+    journal = w / "runs" / "cut" / "journal.sqlite"
+    proc = subprocess.Popen([sys.executable, "-m", "planner.cli", "run", "--closed-loop", "--t-ref", "0C",
+                             "--buffer-layers", "0", "--seed", "3", "--machine", f"exec:{served}", "--work", str(w),
+                             "--id", "cut"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    while proc.poll() is None and committed_layers(journal) < 1:
+        time.sleep(0.01)
+    time.sleep(1.0)  # inside layer 2's dwell, which lasts 112 cycles (> 4 s here)
+    assert proc.poll() is None and committed_layers(journal) == 1
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    err = proc.communicate(timeout=60)[1]
+    stopped_after_s = time.monotonic() - t0
+    assert proc.returncode == 130, err
+    assert stopped_after_s < 2.0, f"took {stopped_after_s:.1f} s to stop"
+    said = " ".join(err.split())  # the console wraps long lines
+    assert "stopped safely after layer 1, laser off (layer 2 was stopped in its dwell: resuming builds it " \
+           "again); resume with `planner run --resume cut`" in said, err
+    assert "Traceback" not in err
+    with Journal(journal) as j:
+        assert j.last_layer() == 1 and j.meta()["finished"] is False
+    done = resume_run(ws, cfg, "cut", max_layers=2)
+    assert done["last_layer"] == 2
+    ref, cut = Journal(w / "runs" / "ref" / "journal.sqlite").dump(), Journal(journal).dump()
+    assert cut["layers"] == ref["layers"]
+    assert cut["part_layers"] == ref["part_layers"]
+    assert cut["snapshots"] == ref["snapshots"]
+    assert ref["part_layers"][1][7] == "cooling"
+
+
+def test_a_machine_that_resumes_by_layer_number_keeps_the_interrupted_layer(tmp_path, examples_dir, monkeypatch):
+    """A real machine has built the layer it was dwelling after: a stop request in that dwell
+    commits the layer with the dwell it had, says so, and the run resumes after it."""
+    from dataclasses import replace
+
+    from planner.config import Config
+    from planner.runtime import stage
+    from planner.runtime.stage import RunOptions, resume_run, start_run
+    from planner.workspace import Workspace
+
+    w = tmp_path / "w"
+    assert runner.invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(w)]).exit_code == 0
+    made = stage.make_machine
+
+    def real_machine(*args, **kwargs):
+        m = made(*args, **kwargs)
+        caps, hold, holds = m.capabilities(), m.hold, []
+        m.capabilities = lambda: replace(caps, resumes_from_state=False)
+
+        def hold_then_stop(seconds, interrupt=None):
+            holds.append(seconds)
+            if len(holds) == 40:  # in layer 2's dwell: SIGTERM, as a user's `kill` would
+                os.kill(os.getpid(), signal.SIGTERM)
+            return hold(seconds, interrupt)
+
+        m.hold = hold_then_stop
+        return m
+
+    monkeypatch.setattr(stage, "make_machine", real_machine)
+    ws, cfg = Workspace(w), Config()
+    s = start_run(ws, cfg, "defaults", RunOptions("closed-loop", t_ref_k={"": 273.15}, buffer_layers=0, run_id="r"))
+    assert s["finished"] is False and s["last_layer"] == 2
+    with Journal(w / "runs" / "r" / "journal.sqlite") as j:
+        layers = j.layers()
+    assert 0 < layers["idt_s"][1] < 40 * 0.8  # cut short, far below machine.max_idt_s
+    assert "dwell cut short by a stop request after 31.2 s" in layers["warnings"][1]
+    done = resume_run(ws, cfg, "r", max_layers=3)
+    assert done["last_layer"] == 3

@@ -104,7 +104,12 @@ class Reader:
 
 
 class StopRequested(Exception):
-    pass
+    """The run stops before the next layer; ``redo_layer``: the layer in progress was dropped in
+    its dwell (it is not in the journal) and is built again on resume."""
+
+    def __init__(self, redo_layer: int | None = None):
+        super().__init__(redo_layer)
+        self.redo_layer = redo_layer
 
 
 def _snap_and_read(machine, reader: Reader, layer: int, rec: LayerRecord, seq0: int,
@@ -147,11 +152,22 @@ def _readings(rec: LayerRecord, parts: list[str]) -> dict[str, tuple[list[float]
 
 def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reader: Reader, first_layer: int,
                pending_ilt: dict[str, float | None], progress: Callable[[dict], None] = lambda info: None,
-               stop_flag: Callable[[], bool] = lambda: False) -> dict[str, float | None]:
-    """Run plate layers first_layer..end; returns the ILT after the last layer."""
+               stop_flag: Callable[[], bool] = lambda: False,
+               interrupt: Callable[[], bool] = lambda: False) -> dict[str, float | None]:
+    """Run plate layers first_layer..end; returns the ILT after the last layer.
+
+    ``stop_flag`` is asked before every layer. ``interrupt`` (a stop request: Ctrl-C, SIGTERM) is
+    also asked between the snapshot cycles of a dwell and while a hold lasts, so that a dwell of
+    minutes does not keep a stopped run going. An interrupted dwell ends the run at once, with
+    the journal as a stop between layers leaves it: on a machine that the journal's state
+    restores (the virtual one) the layer in progress is dropped and built again on resume, as
+    after a kill, so that the resumed build equals an uninterrupted one; a machine that resumes
+    by layer number (a real one) has built the layer, which is committed with the dwell it had.
+    """
     n_plate = max(ctx.n_layers.values())
     cycle = ctx.snapshot_s
     ilt = dict(pending_ilt)
+    redo_interrupted = machine.capabilities().resumes_from_state
     for k in range(first_layer, n_plate + 1):
         if stop_flag():
             raise StopRequested()
@@ -174,6 +190,7 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
         # wait is shared, but each part's switch back to heating depends on its own need).
         needed = {p: 1 for p in active if pre.get(p) is not None and pre[p] <= ctx.t_ref_k[p]}
         dwell_start = machine.now_s()
+        cut = False  # the dwell was interrupted by a stop request
         if decision.wait_for_t_ref:
             # Cooling mode (Algorithm 1): a snapshot every cycle until every cooling part is at
             # or below T_ref; N_l counts the snapshots taken.
@@ -187,14 +204,18 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
                     rest = min(max(decision.expected_idt_s - (machine.now_s() - dwell_start), 0.0), ctx.max_idt_s)
                     rec.warn(machine.now_s(), f"camera fault while cooling: falling back to the plan's dwell "
                                               f"({rest:.1f} s more)")
-                    machine.hold(rest)
                     for p in cooling:
                         decision.fallback[p] = True
+                    if not machine.hold(rest, interrupt):
+                        cut = True
+                        break
                     got, seq = _snap_and_read(machine, reader, k, rec, seq, cycle)
                     last.update(got)
                     snapshots += 1
                     break
-                machine.hold(cycle)
+                if not machine.hold(cycle, interrupt):
+                    cut = True
+                    break
                 got, seq = _snap_and_read(machine, reader, k, rec, seq, cycle)
                 last.update(got)
                 snapshots += 1
@@ -203,10 +224,16 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
                         needed[p] = snapshots
         elif decision.idt_s > 0:
             # A fixed dwell: hold it, then the frame at its end is the next layer's ILT.
-            machine.hold(decision.idt_s)
-            got, seq = _snap_and_read(machine, reader, k, rec, seq, cycle)
-            last.update({p: v for p, v in got.items() if v is not None})
-            snapshots += 1
+            if machine.hold(decision.idt_s, interrupt):
+                got, seq = _snap_and_read(machine, reader, k, rec, seq, cycle)
+                last.update({p: v for p, v in got.items() if v is not None})
+                snapshots += 1
+            else:
+                cut = True
+        if cut and redo_interrupted:
+            raise StopRequested(redo_layer=k)
+        if cut:
+            rec.warn(machine.now_s(), f"dwell cut short by a stop request after {machine.now_s() - dwell_start:.1f} s")
         for note in decision.notes:
             rec.warn(rec.t_start_s, note)
         rec.idt_s = max(machine.now_s() - dwell_start, 0.0)
@@ -233,11 +260,14 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
         journal.commit_layer(rec, machine.state(), {"policy": policy.state(), "pending_ilt": ilt})
         progress({"layer": k, "layers": n_plate, "parts": rec.parts, "idt_s": rec.idt_s, "time_s": rec.t_end_s,
                   "mode": rec.mode})
+        if cut:
+            raise StopRequested()
     return ilt
 
 
 class GracefulStop:
-    """Ctrl-C (SIGINT) or SIGTERM asks the loop to stop after the current layer."""
+    """Ctrl-C (SIGINT) or SIGTERM asks the loop to stop: after the current layer, or at once
+    in a dwell (see run_layers)."""
 
     def __init__(self):
         self.requested = False

@@ -269,11 +269,12 @@ def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, f
             return stop() or (stop_after is not None and journal.last_layer() >= stop_after)
 
         try:
-            run_layers(machine, policy, journal, ctx, reader, first, pending, progress, should_stop)
+            run_layers(machine, policy, journal, ctx, reader, first, pending, progress, should_stop, interrupt=stop)
             finished = True
-        except StopRequested:
+        except StopRequested as exc:
             finished = False
-            notify(f"stopped safely after layer {journal.last_layer()}, laser off; resume with "
+            redo = f" (layer {exc.redo_layer} was stopped in its dwell: resuming builds it again)" if exc.redo_layer else ""
+            notify(f"stopped safely after layer {journal.last_layer()}, laser off{redo}; resume with "
                    f"`planner run --resume {journal.meta()['run']}`")
         except MachineError as exc:
             machine.stop()

@@ -4,7 +4,7 @@ is driven: pause -> change parameters -> resume, a layer counter, paused/finishe
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Callable, Protocol
 
 import numpy as np
 
@@ -21,6 +21,10 @@ class Capabilities:
     layers: dict[str, int] = field(default_factory=dict)
     name: str = "machine"
     version: str = "1"
+    # True: the state blob of the journal restores the machine exactly (a simulation), so a layer
+    # interrupted in its dwell can be built again on resume; False: the machine resumes by layer
+    # number (a real one: a layer it has built stays built).
+    resumes_from_state: bool = True
 
 
 @dataclass(frozen=True)
@@ -52,7 +56,8 @@ class Machine(Protocol):
 
     def run_layer(self) -> LayerDone: ...
 
-    def hold(self, seconds: float) -> None: ...
+    def hold(self, seconds: float, interrupt: Callable[[], bool] | None = None) -> bool:
+        """Dwell ``seconds``; False (the dwell not held, or cut short) once ``interrupt()`` is true."""
 
     def snapshot(self) -> Snapshot: ...
 

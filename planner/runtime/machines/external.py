@@ -31,6 +31,11 @@ from planner.runtime.machines.base import Capabilities, LayerDone, MachineError,
 EXIT_GRACE_S = 5.0  # after stdin closes, before SIGTERM
 KILL_GRACE_S = 2.0  # after SIGTERM, before SIGKILL
 STOP_AFTER_FAULT_S = 2.0  # a machine that just failed gets this long to acknowledge stop
+INTERRUPT_POLL_S = 0.1  # how often a hold in progress looks for a stop request
+
+
+class _Interrupted(Exception):
+    """A stop request while waiting for a reply: the reply comes later and is ignored as late."""
 
 
 class ExternalMachine:
@@ -121,7 +126,7 @@ class ExternalMachine:
         given = self.info.timeouts_s if self.info is not None else {}
         return float(given.get(op, pm.DEFAULT_TIMEOUTS_S[op]))
 
-    def _call(self, op: str, timeout: float | None = None, what: str = "", **fields) -> dict:
+    def _call(self, op: str, timeout: float | None = None, what: str = "", interrupt=None, **fields) -> dict:
         if self._closed:
             raise MachineError(f"{self._who}: the session is closed (after stop)")
         self._id += 1
@@ -139,9 +144,13 @@ class ExternalMachine:
         deadline = t0 + timeout
         last_line = t0
         while True:
+            if interrupt is not None and interrupt():
+                raise _Interrupted()
             now = time.monotonic()
             live_until = last_line + pm.HEARTBEATS_MISSED * hb if hb > 0 else deadline
             wait = min(deadline, live_until) - now
+            if interrupt is not None and wait > 0:
+                wait = min(wait, INTERRUPT_POLL_S)
             if wait <= 0:
                 self._failed = True
                 why = (f"{pm.HEARTBEATS_MISSED} heartbeats of {hb:g} s missed" if live_until < deadline
@@ -214,7 +223,7 @@ class ExternalMachine:
     def capabilities(self) -> Capabilities:
         i = self.info
         return Capabilities(tuple(i.parts), i.power_min_w, i.power_max_w, dict(i.parts), name=i.name,
-                            version=i.protocol)
+                            version=i.protocol, resumes_from_state=bool(i.state))
 
     def _start(self, resume_from_layer: int | None) -> None:
         res = self._call("start", parts=self.parts, layers=[1, self.n_plate], resume_from_layer=resume_from_layer)
@@ -249,10 +258,16 @@ class ExternalMachine:
         self._next = k + 1
         return LayerDone(k, float(res["t_start_s"]), float(res["t_exposed_s"]), float(res["t_recoated_s"]))
 
-    def hold(self, seconds: float) -> None:
+    def hold(self, seconds: float, interrupt=None) -> bool:
+        if interrupt is not None and interrupt():
+            return False
         if seconds > 0:
-            self._call("hold", timeout=self._timeout("hold") + float(seconds), what=f" (after layer {self._next - 1})",
-                       seconds=float(seconds))
+            try:
+                self._call("hold", timeout=self._timeout("hold") + float(seconds), what=f" (after layer {self._next - 1})",
+                           interrupt=interrupt, seconds=float(seconds))
+            except _Interrupted:
+                return False  # the stop request that follows ends the session (stop ignores the late reply)
+        return True
 
     def snapshot(self) -> Snapshot:
         res = self._call("snapshot")

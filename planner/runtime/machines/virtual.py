@@ -103,9 +103,13 @@ class VirtualMachine:
         self._seq = 0
         return LayerDone(self._layer, t0, t1, self.plate.time_s)
 
-    def hold(self, seconds: float) -> None:
+    def hold(self, seconds: float, interrupt=None) -> bool:
+        # Simulated: the dwell itself takes no wall-clock time, only a stop before it counts.
+        if interrupt is not None and interrupt():
+            return False
         if seconds > 0:
             self.plate.wait(float(seconds))
+        return True
 
     def now_s(self) -> float:
         return self.plate.time_s
