@@ -212,3 +212,21 @@ def test_absurd_config_lengths_are_refused_before_slicing(tmp_path, examples_dir
     assert res.exit_code == 2 and f"planner: {cfg}: {message}" in res.output, res.output
     assert len(res.output.strip().splitlines()) == 1
     assert not (tmp_path / "w" / "layers.csv").exists()
+
+
+def test_a_supports_stl_sliced_as_a_part_gets_a_hint(tmp_path, examples_dir):
+    """examples/stl/inverted_pyramid_supports.stl (the pyramid's support volume only) was sliced
+    as a part without a word; the name says what it is (the examples' and `--supports lines`'s
+    PART_supports.stl), so the slice warns and says how to slice it as supports."""
+    supports = examples_dir / "inverted_pyramid_supports.stl"
+    res = run("slice", supports, "--work", tmp_path)
+    assert res.exit_code == 0, res.output
+    warning = (f"the file name says supports, but it is sliced as a part of its own (inverted_pyramid_supports); "
+               f"to slice it as the supports of its part: planner slice {examples_dir / 'inverted_pyramid.stl'} "
+               f"--supports {supports}")
+    assert f"warning: {supports}: {warning}" in " ".join(res.output.split())  # the console wraps
+    meta = json.loads((tmp_path / "layers.json").read_text())
+    assert warning in meta["inputs"][0]["notes"]
+    # the part itself, and the supports given as --supports, are not warned about
+    res = run("slice", examples_dir / "inverted_pyramid.stl", "--supports", supports, "--work", tmp_path)
+    assert res.exit_code == 0 and "warning" not in res.output, res.output

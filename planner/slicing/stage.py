@@ -80,11 +80,15 @@ def run_slice(
             raise PlannerError(f"part id {part_id!r} (from {given}): a part id cannot be empty, start or end with a "
                                f"space, or hold {' '.join(repr(c) for c in _ID_SEPARATORS)} (they separate parts in "
                                "--t-ref PART=T and --order A,B); give --id NAME")
-    parts = []
+    parts, warnings = [], {}
     for spec, part_id in zip(specs, ids):
         part = load_part(spec.path, part_id, units, spec.offset_mm, cfg.slicing.max_memory_fraction)
         for note in part.notes:
             notify(f"{spec.path}: {note}")
+        warning = _named_as_supports(spec.path, part_id)
+        if warning:
+            warnings[part_id] = warning
+            notify(f"warning: {spec.path}: {warning}")
         parts.append(part)
     _check_plate(parts, cfg)
 
@@ -134,7 +138,7 @@ def run_slice(
             "units": units or "mm",
             "translation_mm": list(part.translation_mm),
             "bounds_mm": part.bounds_mm.tolist(),
-            "notes": list(part.notes),
+            "notes": list(part.notes) + ([warnings[part.part_id]] if part.part_id in warnings else []),
         }
         if part.part_id in written:
             entry["supports"] = {"generated": "lines", **written[part.part_id]}
@@ -189,6 +193,21 @@ def reslice_from_sidecar(workspace: Workspace, cfg: Config):
             solid, _ = load_companion(sup_path, part, cfg.slicing.max_memory_fraction)
             supports[part.part_id] = solid
     return slice_plate(parts, cfg, supports)
+
+
+def _named_as_supports(path: Path, part_id: str) -> str | None:
+    """Why a part file looks like a support mesh, or None. The name is the only reliable sign:
+    the support meshes of the examples and of `--supports lines` are PART_supports.stl (the
+    geometry, thin walls, is also what a lattice or a thin-walled part has)."""
+    import re
+
+    if not re.search(r"(^|[_-])supports?$", path.stem, re.IGNORECASE):
+        return None
+    stem = re.sub(r"[_-]?supports?$", "", path.stem, flags=re.IGNORECASE)
+    owner = path.with_name(stem + path.suffix) if stem else None
+    part = str(owner) if owner is not None and owner.exists() else "PART.stl"
+    return (f"the file name says supports, but it is sliced as a part of its own ({part_id}); to slice it as "
+            f"the supports of its part: planner slice {part} --supports {path}")
 
 
 def _check_plate(parts, cfg: Config) -> None:
