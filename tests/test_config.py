@@ -4,7 +4,7 @@ import pytest
 
 from planner.config import Config, config_from_dict, read_config, to_toml
 from planner.errors import PlannerError
-from planner.units import parse_layer_range, parse_temperature
+from planner.units import parse_layer_range, parse_t_ref, parse_temperature
 
 
 def test_defaults_are_the_papers():
@@ -132,6 +132,25 @@ def test_temperatures_need_a_unit(text, kelvin):
 def test_bad_temperatures(text):
     with pytest.raises(PlannerError):
         parse_temperature(text, "--t-ref")
+
+
+@pytest.mark.parametrize("text, kelvin", [("650C", 923.15), ("0C", 273.15), ("2000K", 2000.0), ("1726.85C", 2000.0)])
+def test_sensible_reference_temperatures_pass(text, kelvin):
+    assert parse_t_ref(text) == pytest.approx(kelvin)
+
+
+@pytest.mark.parametrize("text, message", [
+    # 3000C was planned for, 0.0001K predicted a 56 h build
+    ("3000C", "--t-ref = '3000C': 3273.15 K is above the melting range of LPBF alloys; "
+              "expected a reference ILT in [273.15, 2000] K (0 to 1726.85 °C)"),
+    ("2001K", "2001 K is above the melting range"),
+    ("100K", "--t-ref = '100K': 100 K is colder than the chamber and the plate; expected a reference ILT in"),
+    ("0K", "--t-ref = '0K' is below absolute zero"),
+])
+def test_absurd_reference_temperatures_are_refused(text, message):
+    with pytest.raises(PlannerError) as err:
+        parse_t_ref(text)
+    assert message in str(err.value)
 
 
 def test_layer_range():

@@ -164,6 +164,27 @@ def test_the_latest_run_is_the_one_started_last_whatever_its_id(tmp_path, exampl
     assert res.exit_code == 0 and later["run"] in res.output, res.output
 
 
+@pytest.mark.parametrize("command, t_ref", [
+    (["predict"], "3000C"),
+    (["optimize"], "3000C"),
+    (["optimize"], "inverted_pyramid=3000C"),
+    (["run", "--uncontrolled"], "3000C"),
+    (["run", "--closed-loop"], "inverted_pyramid=-10C"),
+    (["study", "supports", "STL"], "3000C"),
+    (["study", "control", "STL"], "3000C"),
+    (["study", "control", "STL"], ""),  # an empty --t-ref fell back to the config's silently
+])
+def test_every_t_ref_option_refuses_absurd_references(pyramid_ws, examples_dir, command, t_ref):
+    """--t-ref 3000C was accepted by every command that takes it; now one line, nothing written."""
+    command = [examples_dir / "inverted_pyramid.stl" if c == "STL" else c for c in command]
+    before = sorted(p.relative_to(pyramid_ws.root) for p in pyramid_ws.root.rglob("*"))
+    res = run(*command, "--t-ref", t_ref, "--work", pyramid_ws.root)
+    assert res.exit_code == 2, res.output
+    lines = res.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("planner: --t-ref ") and "expected" in lines[0], res.output
+    assert sorted(p.relative_to(pyramid_ws.root) for p in pyramid_ws.root.rglob("*")) == before
+
+
 @pytest.mark.parametrize("args, message", [
     # numpy's SeedSequence raised ValueError (a traceback) and left an empty run folder
     (["--uncontrolled", "--seed", "-1"], "--seed -1: expected a whole number >= 0"),
