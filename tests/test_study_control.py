@@ -140,11 +140,12 @@ def test_seeds_must_be_positive(tmp_path, examples_dir):
 
 def test_supports_lines_builds_the_supported_part(tmp_path):
     """`--supports lines`: the study slices the part with generated line supports into
-    <part>-supported/, and their exposure counts in every build's energy."""
-    s = _study_cli(tmp_path, _small_pyramid(tmp_path, 5.0, 2.43), "--supports", "lines")
-    assert s["study"].endswith("small-supported")
+    <part>-supported/ (-mismatch-30 appended for the colder machine, so that it does not
+    overwrite the default +30 % study), and their exposure counts in every build's energy."""
+    s = _study_cli(tmp_path, _small_pyramid(tmp_path, 5.0, 2.43), "--supports", "lines", "--mismatch", "-0.3")
+    assert s["study"].endswith("small-supported-mismatch-30")
     assert any(n.startswith("supports: lines") for n in s["notes"])
-    with open(tmp_path / "w" / "study-control" / "small-supported" / "layers.csv", newline="") as f:
+    with open(tmp_path / "w" / "study-control" / "small-supported-mismatch-30" / "layers.csv", newline="") as f:
         table = list(csv.DictReader(f))
     support_j = sum(float(r["support_energy_j"]) for r in table)
     assert support_j > 0

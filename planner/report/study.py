@@ -186,6 +186,17 @@ def _identify_here(subs: dict[str, Workspace], cfg: Config, config_source: str, 
 # -- `planner study control PART.stl` ---------------------------------------------------------
 
 CONTROL_DIR = "study-control"
+DEFAULT_MISMATCH = 0.3
+
+
+def control_folder(part: Path, supports: str, mismatch_rel: float) -> str:
+    """The study's folder name in WORK/study-control/: the part's stem, "-supported" with
+    supports, "-mismatch-30" (the signed percentage) for another mismatch than the default 30 %
+    (so a study of the colder machine does not overwrite the hotter one's)."""
+    name = part.stem + ("" if supports == "none" else "-supported")
+    if mismatch_rel != DEFAULT_MISMATCH:
+        name += f"-mismatch{100 * mismatch_rel:+.4g}"
+    return name
 CONTROLLERS = (  # run id suffix, legend, RunOptions fields
     ("switched", "switched (Algorithm 1)", {}),
     ("mpc", "switched + MPC", {"mpc": True}),
@@ -215,7 +226,7 @@ def mismatch_config(cfg: Config, mismatch_rel: float) -> Config:
 
 
 def run_control_study(part: Path, workspace: Workspace, cfg: Config, config_source: str, t_ref_k: float | None = None,
-                      mismatch_rel: float = 0.3, horizon: int = 200, progress=lambda info: None,
+                      mismatch_rel: float = DEFAULT_MISMATCH, horizon: int = 200, progress=lambda info: None,
                       notify=lambda msg: None, seed: int = 0, seeds: int = 1, supports: str = "none") -> dict:
     """Switched vs switched + MPC vs switched + MPC + online model on ``part``, on the virtual
     machine as configured ("nominal") and with the mismatch of :func:`mismatch_config`; every
@@ -224,7 +235,8 @@ def run_control_study(part: Path, workspace: Workspace, cfg: Config, config_sour
     difference between controllers can be told from the noise of one build. Writes
     WORK/study-control/<part>/study.{csv,md,json,png} (``<part>-supported/`` with ``supports``
     other than "none": 'lines' generates breakaway line supports, or an STL of them, as
-    ``planner slice --supports``); run ids ``<case>-<controller>`` for the first seed and
+    ``planner slice --supports``; ``-mismatch-30`` and the like appended for a mismatch other
+    than 0.3: :func:`control_folder`); run ids ``<case>-<controller>`` for the first seed and
     ``<case>-<controller>-seed<N>`` for the others."""
     from planner.runtime.controller import DEFAULT_HEATING_MODEL
     from planner.runtime.stage import RunOptions, start_run
@@ -240,7 +252,7 @@ def run_control_study(part: Path, workspace: Workspace, cfg: Config, config_sour
     if seeds < 1:
         raise PlannerError(f"--seeds {seeds}: must be at least 1 (builds per controller and machine)")
     t_ref = cfg.optimize.t_ref_k if t_ref_k is None else float(t_ref_k)
-    base = workspace.ensure().path(CONTROL_DIR) / (part.stem + ("" if supports == "none" else "-supported"))
+    base = workspace.ensure().path(CONTROL_DIR) / control_folder(part, supports, mismatch_rel)
     sub = Workspace(base).ensure()
     _copy_config(config_source, sub)
     notes: list[str] = []
