@@ -350,6 +350,25 @@ def test_the_applied_power_takes_a_fraction_of_the_windows_step(pyramid, window_
     assert ctl.heating_power(part, 150) == ctl.lo
 
 
+@pytest.mark.parametrize("last_w, ilt_k, applied_w", [
+    (200.0, 890.15, 200.0),   # at P_high, 3 K below T_ref (inside 1 %): P_high is kept
+    (200.0, 878.15, 195.8),   # 15 K below (outside 1 % = 8.9 K): the window's step, filtered
+    (200.0, 894.15, 195.8),   # above T_ref: the window's step
+    (190.0, 890.15, 192.8),   # not at P_high: nothing kept
+])
+def test_p_high_is_kept_while_the_part_is_just_below_t_ref(pyramid, last_w, ilt_k, applied_w):
+    """MpcParams.keep_high_within_rel (1 %): a window that steps off P_high (to 194 W here) is
+    not followed while the part is measured below T_ref (893.15 K) but within 1 % of it."""
+    ctl = _online_controller(pyramid)
+    assert ctl.mp.keep_high_within_rel == 0.01
+    part = ctl.parts[0]
+    ctl.s[part].history, ctl.s[part].power_w = [ilt_k], last_w
+    ctl.bias = {part: 0.0}
+    ctl._solved_layer, ctl._fell_back = 150, False
+    ctl._power, ctl._stays_low = {part: 194.0}, {part: False}
+    assert ctl.heating_power(part, 150) == pytest.approx(applied_w, abs=1e-9)
+
+
 @pytest.mark.parametrize("offset_k", [80.0, -80.0])
 def test_a_model_far_off_hands_heating_to_the_feedback_law(pyramid, offset_k):
     """MpcParams.max_offset_k (50 K): with a larger offset the heating mode's power is the

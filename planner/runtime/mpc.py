@@ -39,6 +39,9 @@ is the parent class's and stays as it is.
 * ``power_filter_gain`` (0.7): the applied power moves that fraction of the way from the last
   layer's to the window's first power (not at P_low or P_high), so the power does not follow
   the ILT's layer-to-layer scatter.
+* ``keep_high_within_rel`` (1 %): the power stays at P_high while the part is measured below
+  T_ref but within 1 % of it, as the switched law's does (a step off P_high costs the machine's
+  power-change pause, which the model does not know).
 * ``max_offset_k`` (50 K): while the model's offset is larger, the heating mode uses
   Algorithm 1's feedback law (the record's ``law`` lists the parts); the solve still runs, so
   the warm start stays current.
@@ -102,6 +105,14 @@ class MpcParams:
     # The ILT varies by ~1.5 K from layer to layer at a held power (the absorptivity's scatter);
     # a window re-solved from each reading follows that scatter with the power.
     power_filter_gain: float = 0.7
+    # At P_high the switched law leaves it only once the part is measured above T_ref (its
+    # integrator is clipped there). The window leaves it earlier, foreseeing the heat ahead, but
+    # every power change costs the machine's pause (machine.controller_pause_s), which the
+    # model has no term for: on the colder pyramid a 1.5 W step off P_high cost ~10 K. So
+    # while the part is measured below T_ref but within this fraction of it (the 1 % band),
+    # P_high is kept. Further below (the rise after the buffer) the window's step stands: there
+    # it is what keeps the rise from overshooting. 0: off.
+    keep_high_within_rel: float = 0.01
     # While the model's one-step error (the offset) is above this [K], the heating mode uses
     # Algorithm 1's feedback law instead of the window: a plan from a model that far off is no
     # guide to the heat ahead (the inverted pyramid: +300 to +430 K). None: never.
@@ -408,17 +419,19 @@ class MpcController(SwitchedController):
             return super().heating_power(part, layer)
         ff = float(self.ff[part][layer - 1])
         power = float(np.clip(self._power[part], self.lo, self.hi))
+        hist, ref, last = self.s[part].history, self.t_ref[part], self.s[part].power_w
         # An interior point stops a hair inside its bounds: snap, or Algorithm 1 would not see
         # P_low (no switch to cooling) and every layer at P_high would cost the machine's pause.
         if power <= self.lo + WINDOW_TOL_W:
             # P_low switches Algorithm 1 to cooling (see MpcParams.keep_heating)
-            hist = self.s[part].history
-            hot = not hist or hist[-1] > self.t_ref[part] + self.mp.keep_heating_margin_k
+            hot = not hist or hist[-1] > ref + self.mp.keep_heating_margin_k
             cool = not self.mp.keep_heating or (self._stays_low.get(part, True) and hot)
             power = self.lo if cool else self.lo + 2 * WINDOW_TOL_W
         elif power >= self.hi - WINDOW_TOL_W:
             power = self.hi
-        last = self.s[part].power_w
+        if (last is not None and last >= self.hi - 1e-9 and power < self.hi and hist
+                and ref * (1.0 - self.mp.keep_high_within_rel) < hist[-1] < ref):
+            power = self.hi
         if last is not None and self.mp.power_filter_gain < 1 and self.lo < power < self.hi:
             # (clipped above P_low: only the window's own P_low is Algorithm 1's switch)
             power = float(np.clip(last + self.mp.power_filter_gain * (power - last), self.lo + 2 * WINDOW_TOL_W,
