@@ -724,8 +724,11 @@ def study_control_cmd(
         summary = run_control_study(part, Workspace(work), cfg, source, t_ref_k, mismatch, mpc_horizon, progress,
                                     notify, seed, seeds, supports)
     if not as_json:
-        _print_table(console, f"control study -> {summary['csv']}", [c.replace("_", " ") for c in summary["header"]],
-                     summary["table"], left_columns=2)
+        # The terminal gets the acceptance's numbers; all columns are in the CSV and study.md.
+        keep = [summary["header"].index(h) for k in _STUDY_TERMINAL for h in summary["header"] if h.split(" [")[0] == k]
+        _print_table(console, f"control study -> {summary['csv']} (all columns: {summary['md']})",
+                     [summary["header"][i].replace("_", " ") for i in keep],
+                     [[row[i] for i in keep] for row in summary["table"]], left_columns=3)
         n = summary["seeds"]
         for case, a in summary["acceptance"].items():
             held = {k: sum(bool(v[k]) for v in summary["acceptance_by_seed"][case].values()) for k in a}
@@ -741,13 +744,17 @@ def study_control_cmd(
     _emit(as_json, summary)
 
 
+_STUDY_TERMINAL = ("case", "controller", "seed", "layers_within_1pct", "rise_time", "total_dwell", "energy",
+                   "build_time", "mpc_fallbacks", "mpc_law_layers")
+
+
 def _print_table(console, title: str, header: list[str], rows: list[list[str]], left_columns: int) -> None:
-    """A study's table on the terminal: the first ``left_columns`` columns are labels."""
+    """A study's table on the terminal: the first ``left_columns`` columns are labels (never cut)."""
     from rich.table import Table
 
     table = Table(title=title, title_justify="left")
     for i, col in enumerate(header):
-        table.add_column(col, justify="left" if i < left_columns else "right")
+        table.add_column(col, justify="left" if i < left_columns else "right", no_wrap=i < left_columns)
     for row in rows:
         table.add_row(*row)
     console.print(table)

@@ -154,3 +154,19 @@ def test_supports_lines_builds_the_supported_part(tmp_path):
             pl = j.part_layers()
         own = float(np.sum(pl["power_w"] * pl["exposure_s"]))
         assert r["energy_kj"] * 1000 == pytest.approx(own + support_j, rel=1e-9)
+
+
+def test_the_terminal_table_keeps_its_labels_whole(tmp_path):
+    """Without --json the terminal gets the acceptance's columns, and the case and controller
+    names are never cut (14 columns at 120 characters were 'nomin…', 'switc…')."""
+    (tmp_path / "w").mkdir()
+    (tmp_path / "w" / "config.toml").write_text("[controller]\nbuffer_layers = 30\n")
+    stl = _small_pyramid(tmp_path, 4.0, 2.43)
+    res = runner.invoke(app, ["study", "control", str(stl), "--t-ref", "620C", "--mpc-horizon", "40",
+                              "--work", str(tmp_path / "w")], env={"COLUMNS": "120"})
+    assert res.exit_code == 0, res.output
+    out = res.output
+    assert "(all columns:" in " ".join(out.split()) and "study.md" in out
+    for word in ("nominal", "mismatch", "switched", "mpc-online"):
+        assert f" {word} " in out, out
+    assert "…" not in out.split("control study ->")[1].split("MPC + online model vs switched")[0]
