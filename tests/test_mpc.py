@@ -77,6 +77,7 @@ def test_mpc_end_to_end_tracks_like_the_switched_controller(pyramid):
     assert s["rise_time_layers"] <= ref_m["rise_time_layers"] + 5
     ref.close()
     assert not any("law" in r for r in records.values())
+    assert s["mpc_law_layers"] == {str(pl["part"][0]): 0}
 
 
 def test_the_feedback_law_heats_while_the_offset_is_large(pyramid):
@@ -94,6 +95,7 @@ def test_the_feedback_law_heats_while_the_offset_is_large(pyramid):
     heating = pl["layer"][pl["mode"] == "heating"].astype(int)
     law = [k for k in heating if part in records[k].get("law", ())]
     assert law == list(heating)
+    assert f"the feedback law heated {len(law)} of the {len(heating)} heating layers of part {part}" in res.output
     assert all(abs(records[k]["bias_k"][part]) > 50.0 for k in law)
     assert all(not records[k]["mpc"]["fallback"] for k in law)  # the solves ran, and were fine
     with _journal(pyramid, "switched") as ref:

@@ -293,5 +293,23 @@ def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, f
             notify(f"warning: {msg}")
     journal.set_meta(finished=finished, metrics=metrics)
     meta = journal.meta()
+    law = _law_layers(journal) if (meta.get("mpc") or {}).get("mpc") else {}
+    for part, (n, heating) in law.items():
+        if n:
+            notify(f"note: MPC: the feedback law heated {n} of the {heating} heating layers of part {part}: the "
+                   f"model's one-step error was above --mpc-max-offset {meta['mpc'].get('mpc_max_offset_k')} K there")
+    extra = {"mpc_law_layers": {p: n for p, (n, _) in law.items()}} if law else {}
     return {"run": meta["run"], "journal": str(journal.path), "mode": meta["mode"], "finished": finished,
-            "last_layer": journal.last_layer(), **metrics}
+            "last_layer": journal.last_layer(), **metrics, **extra}
+
+
+def _law_layers(journal: Journal) -> dict[str, tuple[int, int]]:
+    """Per part: the heating layers the MPC left to the feedback law (offset limit), and all its
+    heating layers."""
+    records = journal.policy_layers()
+    out = {}
+    for part in journal.meta()["parts"]:
+        pl = journal.part_layers(part)
+        heating = [int(k) for k, m in zip(pl["layer"], pl["mode"]) if m == "heating"]
+        out[part] = (sum(part in records.get(k, {}).get("law", ()) for k in heating), len(heating))
+    return out
