@@ -97,7 +97,7 @@ class MpcParams:
     # than keep_heating_margin_k above T_ref; otherwise heating continues just above P_low
     # (+2 mW). Cooling mode, once in, waits at least one camera cycle every layer until one
     # needs none, while a part a few kelvin above T_ref at P_low is still well inside the 1 %
-    # band (docs/control-study.md, "Keep heating").
+    # band (docs/control-study.md, "What the MPC does now").
     keep_heating: bool = True
     keep_heating_margin_k: float = 4.0
     # The applied power moves from the last layer's by this fraction of the window's step
