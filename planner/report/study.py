@@ -306,10 +306,11 @@ def _control_row(case: str, name: str, seed: int, path: Path, part_id: str) -> d
     import numpy as np
 
     from planner.runtime.journal import Journal
-    from planner.runtime.metrics import run_metrics
+    from planner.runtime.metrics import mpc_law_layers, run_metrics
 
     with Journal(path) as j:
         m = run_metrics(j)
+        law = mpc_law_layers(j)[part_id][0]
         pl = j.part_layers(part_id)
         records = j.policy_layers()
     steps = [r["mpc"]["total_ms"] for r in records.values() if "mpc" in r]
@@ -322,8 +323,7 @@ def _control_row(case: str, name: str, seed: int, path: Path, part_id: str) -> d
             "mpc_fallbacks": int(np.sum(pl["fallback"][heating] > 0)) if steps else None,
             "mpc_step_median_ms": float(np.median(steps)) if steps else None,
             "mpc_step_max_ms": float(np.max(steps)) if steps else None, "seed": seed,
-            # heating layers the feedback law steered because the model's offset was too large
-            "mpc_law_layers": sum(part_id in r.get("law", ()) for r in records.values()) if steps else None,
+            "mpc_law_layers": law if steps else None,
             "journal": str(path)}
 
 

@@ -73,3 +73,15 @@ def run_metrics(journal: Journal) -> dict:
     summary["parts"] = out_parts
     del first
     return summary
+
+
+def mpc_law_layers(journal: Journal) -> dict[str, tuple[int, int]]:
+    """Per part of an MPC run: (heating layers the feedback law heated because the model's
+    offset was above --mpc-max-offset, all its heating layers), from the policy records' ``law``."""
+    records = journal.policy_layers()
+    out = {}
+    for part in journal.meta()["parts"]:
+        pl = journal.part_layers(part)
+        heating = [int(k) for k, m in zip(pl["layer"], pl["mode"]) if m == "heating"]
+        out[part] = (sum(part in records.get(k, {}).get("law", ()) for k in heating), len(heating))
+    return out

@@ -13,7 +13,7 @@ from planner.errors import PlannerError
 from planner.runtime.export import resolve_run, runs_dir
 from planner.runtime.journal import Journal
 from planner.runtime.machines.base import MachineError
-from planner.runtime.metrics import run_metrics
+from planner.runtime.metrics import mpc_law_layers, run_metrics
 from planner.runtime.run import GracefulStop, Reader, RunContext, StopRequested, run_layers
 from planner.slicing.table import LayerTable
 from planner.workspace import Workspace, sha256_file
@@ -293,7 +293,7 @@ def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, f
             notify(f"warning: {msg}")
     journal.set_meta(finished=finished, metrics=metrics)
     meta = journal.meta()
-    law = _law_layers(journal) if (meta.get("mpc") or {}).get("mpc") else {}
+    law = mpc_law_layers(journal) if (meta.get("mpc") or {}).get("mpc") else {}
     for part, (n, heating) in law.items():
         if n:
             notify(f"note: MPC: the feedback law heated {n} of the {heating} heating layers of part {part}: the "
@@ -302,14 +302,3 @@ def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, f
     return {"run": meta["run"], "journal": str(journal.path), "mode": meta["mode"], "finished": finished,
             "last_layer": journal.last_layer(), **metrics, **extra}
 
-
-def _law_layers(journal: Journal) -> dict[str, tuple[int, int]]:
-    """Per part: the heating layers the MPC left to the feedback law (offset limit), and all its
-    heating layers."""
-    records = journal.policy_layers()
-    out = {}
-    for part in journal.meta()["parts"]:
-        pl = journal.part_layers(part)
-        heating = [int(k) for k, m in zip(pl["layer"], pl["mode"]) if m == "heating"]
-        out[part] = (sum(part in records.get(k, {}).get("law", ()) for k in heating), len(heating))
-    return out
