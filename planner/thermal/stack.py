@@ -1,0 +1,596 @@
+"""The layer-stack model: a part as three lumped thermal nodes that follow its top.
+
+The lumped top element (:mod:`planner.thermal.model`) forgets everything below the layer being
+built. In LPBF the heat of an exposure diffuses millimetres down within one layer time, so the
+interlayer temperature (ILT) carries the history of the sections below. This model keeps that
+memory with a fixed-size state per part, three nodes over the part's own layer stack:
+
+* **top**: the last ``top_depth_m`` of fused layers (the laser heats it, its face loses heat to
+  the chamber, its sides to the powder); the camera's ILT is its temperature;
+* **sub**: the next ``sub_depth_m`` below it;
+* **bulk**: every layer below that, connected to the build plate.
+
+Each node's heat capacity, its conduction resistance and its side face are exact sums over its
+layers from the layer table (area, contour, layer thickness). Heat flows top -> sub -> bulk ->
+plate through the part's conductivity, out of every node's side face into the powder (held at
+the plate temperature), out of the top face to the chamber, and into the plate through a
+constriction (spreading) conductance ``4 k_plate sqrt(A_1 / pi)`` at the first layer's area
+A_1. When a layer is fused it joins the top node (at the powder's temperature, the plate's)
+and the deepest layer of the top and of the sub node moves one node down, carrying its enthalpy.
+A node that holds no layer yet (the first layers of a part) takes no part.
+
+Physical parameters (:class:`StackParams`, SI), fitted from build logs
+(:mod:`planner.thermal.stackfit`): effective absorptivity, conductivity through the part, powder
+loss per side area near the top and around the bulk, top-face loss per area, and the plate's
+spreading conductivity. Nothing here knows of a virtual machine.
+
+Within one phase of a layer (exposure, laser off, dwell) the geometry is fixed and the nodes
+obey a linear ODE ``C dx/dt = -K x + q``, solved exactly through the eigen-decomposition of the
+symmetric ``C^-1/2 K C^-1/2``::
+
+    x(t) = x_inf + V exp(-lambda t) W (x(0) - x_inf),   x_inf = K^-1 q,   W = V^-1
+
+so a layer is an affine map of the state, and a dwell tau enters only through
+``exp(-lambda tau)`` (three exponentials): the NLP and the MPC take it symbolically.
+
+The time line of layer k of a part (as :mod:`planner.thermal.model`): ILT_k is read before its
+exposure; the layer joins the stack (remap), is exposed for tau_e at power P, then the laser
+spends the other laser time elsewhere and the recoater spreads the next layer (tau_o + tau_c),
+the camera reads the pre-dwell temperature, and the dwell tau_idt leads to ILT_{k+1}.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+
+from planner.errors import PlannerError
+from planner.thermal.model import ThermalConstants
+
+# Dummy diagonal for a node that holds no layer yet: it relaxes to the plate in about a second
+# and holds no heat, so it does not change the part; it keeps K invertible.
+_EMPTY_RATE = 1.0
+
+
+@dataclass(frozen=True)
+class StackParams:
+    """The fitted physical parameters of the stack model, SI units in the names."""
+
+    absorptivity: float = 0.4
+    conductivity_w_per_m_k: float = 15.0
+    powder_effusivity_w_s05_per_m2_k: float = 400.0
+    top_loss_w_per_m2_k: float = 15.0
+    plate_conductivity_w_per_m_k: float = 20.0
+    emissivity: float = 0.3
+
+    def to_json_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+    def vector(self) -> np.ndarray:
+        return np.array([getattr(self, n) for n in self.names()], dtype=float)
+
+    @classmethod
+    def from_vector(cls, v) -> "StackParams":
+        return cls(**{n: float(x) for n, x in zip(cls.names(), v)})
+
+    @classmethod
+    def from_json_dict(cls, data: dict, source: str = "model.json") -> "StackParams":
+        if not isinstance(data, dict):
+            raise PlannerError(f"{source}: expected a JSON object for the stack model's parameters")
+        values = {}
+        for name in cls.names():
+            v = data.get(name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise PlannerError(f"{source}: stack.{name} = {v!r}: expected a finite number")
+            lo, hi = PARAM_RANGES[name]
+            if not lo <= v <= hi:
+                raise PlannerError(f"{source}: stack.{name} = {v!r}: expected a number in [{lo:g}, {hi:g}] ({PARAM_UNITS[name]})")
+            values[name] = float(v)
+        return cls(**values)
+
+
+PARAM_UNITS = {
+    "absorptivity": "1",
+    "conductivity_w_per_m_k": "W/(m K)",
+    "powder_effusivity_w_s05_per_m2_k": "W s^0.5/(m^2 K)",
+    "top_loss_w_per_m2_k": "W/(m^2 K)",
+    "plate_conductivity_w_per_m_k": "W/(m K)",
+    "emissivity": "1",
+}
+# What each parameter can physically be: a fit that leaves these ranges has met data in other
+# units or a log that is not a build; model files are held to them too.
+PARAM_RANGES = {
+    "absorptivity": (0.01, 1.0),
+    "conductivity_w_per_m_k": (0.1, 500.0),
+    "powder_effusivity_w_s05_per_m2_k": (0.0, 1e5),
+    "top_loss_w_per_m2_k": (0.0, 2000.0),
+    "plate_conductivity_w_per_m_k": (0.01, 5000.0),
+    "emissivity": (0.0, 1.0),
+}
+
+
+@dataclass(frozen=True)
+class StackLayout:
+    """Depths of the nodes above the bulk [m], from the top down (the bulk holds the rest): fixed
+    numerics, not fitted. Each node below the top is thicker than the one above, as the heat of
+    older layers has spread further."""
+
+    depths_m: tuple[float, ...] = (0.5e-3, 1.5e-3, 4.0e-3, 10.0e-3)
+
+    @property
+    def n_nodes(self) -> int:
+        return len(self.depths_m) + 1
+
+    def to_json_dict(self) -> dict:
+        return {"depths_m": list(self.depths_m)}
+
+    @classmethod
+    def from_json_dict(cls, data: dict, source: str = "model.json") -> "StackLayout":
+        depths = data.get("depths_m") if isinstance(data, dict) else None
+        if not isinstance(depths, list) or not depths or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and 1e-6 <= v <= 1.0 for v in depths
+        ):
+            raise PlannerError(f"{source}: layout.depths_m = {depths!r}: expected a list of depths in [1e-06, 1] m")
+        return cls(tuple(float(v) for v in depths))
+
+
+@dataclass(frozen=True)
+class PartStack:
+    """One part's layer geometry, arrays of shape (n_layers,), SI.
+
+    area_m2: fused cross-section; perimeter_m: its contour; thickness_m: layer thickness.
+    """
+
+    area_m2: np.ndarray
+    perimeter_m: np.ndarray
+    thickness_m: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.area_m2)
+
+    @classmethod
+    def from_table(cls, table, part: str) -> "PartStack":
+        """From a ``LayerTable``'s rows of ``part`` (layers in order)."""
+        t = table.of_part(part)
+        order = np.argsort(np.asarray(t.layer))
+        z = np.asarray(t.z_mm, dtype=float)[order] * 1e-3
+        area = np.asarray(t.area_mm2, dtype=float)[order] * 1e-6
+        perim = np.asarray(t.contour_mm, dtype=float)[order] * 1e-3
+        return cls(area, perim, layer_thickness_m(z))
+
+
+def layer_thickness_m(z_m: np.ndarray) -> np.ndarray:
+    """Layer thicknesses [m] from the layers' mid-plane heights z_m [m], shape (n,)."""
+    z = np.asarray(z_m, dtype=float)
+    if z.size == 1:
+        return np.array([2.0 * z[0]])
+    dz = np.diff(z)
+    return np.concatenate([[2.0 * z[0] if z[0] > 0 else dz[0]], dz])
+
+
+@dataclass(frozen=True)
+class StackMaps:
+    """Per-layer linear algebra of one part, arrays with a leading layer axis (n_layers).
+
+    remap (n, 3, 3), remap_offset_k (n, 3): the state when layer k joins the stack, from the
+    state before it. modes_v (n, 3, 3), modes_w (n, 3, 3), rates_per_s (n, 3): the phase
+    propagator V exp(-lambda t) W. x_inf_k (n, 3): the laser-off asymptote; gain_k_per_w
+    (n, 3): the laser-on asymptote's shift per W of laser power.
+    """
+
+    remap: np.ndarray
+    remap_offset_k: np.ndarray
+    modes_v: np.ndarray
+    modes_w: np.ndarray
+    rates_per_s: np.ndarray
+    x_inf_k: np.ndarray
+    gain_k_per_w: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.rates_per_s)
+
+    def propagator(self, t_s) -> np.ndarray:
+        """V exp(-lambda t) W per layer, (n, 3, 3), for durations t_s [s] of shape (n,) or scalar."""
+        t = np.broadcast_to(np.asarray(t_s, dtype=float), (len(self),))
+        decay = np.exp(-self.rates_per_s * t[:, None])
+        return np.einsum("nij,nj,njk->nik", self.modes_v, decay, self.modes_w)
+
+
+STEFAN_BOLTZMANN_W_PER_M2_K4 = 5.670374419e-8
+
+
+def radiation_w_per_m2_k(emissivity: float, t_k, ambient_k: float):
+    """Radiation from a face at t_k [K] to surroundings at ambient_k [K] as a conductance per
+    area [W/(m^2 K)]: eps sigma (T^2 + T_e^2)(T + T_e), exact at t_k (the secant of T^4)."""
+    t = np.asarray(t_k, dtype=float)
+    return emissivity * STEFAN_BOLTZMANN_W_PER_M2_K4 * (t * t + ambient_k**2) * (t + ambient_k)
+
+
+def node_layers(layout: StackLayout, thickness_m: np.ndarray) -> np.ndarray:
+    """Layers per node above the bulk (n_nodes - 1,), from the layout's depths and the mean
+    layer thickness; at least one each."""
+    t = float(np.mean(thickness_m)) if len(thickness_m) else 1.0
+    return np.maximum(1, np.round(np.asarray(layout.depths_m) / t)).astype(int)
+
+
+@dataclass(frozen=True)
+class StackSystem:
+    """The linear system of every layer of one part without its state-dependent losses.
+
+    conductance (n, nn, nn) [W/K] and source (n, nn) [W]: K and q of ``C dx/dt = -K x + q``
+    with the laser off, through the part, into the plate and by convection from the top, but
+    without the powder's loss (it depends on the layers' ages) and the top's radiation (on its
+    temperature); capacity (n, nn) [J/K] (1 for a node without layers); top_area_m2 (n,);
+    side_area_m2 (n,): each layer's face to the powder; node_start (nn,): the depth in layers
+    at which each node starts; remap (n, nn, nn) and remap_offset_k (n, nn): the state when
+    the layer joins the stack; absorbed (nn,): absorbed power per W of laser power [1].
+    """
+
+    conductance: np.ndarray
+    source: np.ndarray
+    capacity: np.ndarray
+    top_area_m2: np.ndarray
+    side_area_m2: np.ndarray
+    node_start: np.ndarray
+    remap: np.ndarray
+    remap_offset_k: np.ndarray
+    absorbed: np.ndarray
+    params: StackParams
+    plate_k: float
+    ambient_k: float
+    initial_k: float
+
+    def __len__(self) -> int:
+        return len(self.top_area_m2)
+
+    @property
+    def n_nodes(self) -> int:
+        return len(self.node_start)
+
+
+# The contact time given to a layer as it is fused [s]: it bounds the 1/sqrt(age) loss of the
+# newest layer (whose side face is a fraction of a percent of the top node's).
+POWDER_CONTACT_S = 1.0
+
+
+def powder_contact(age_s, params: StackParams):
+    """The powder's loss per side area [W/(m^2 K)] next to a layer fused age_s [s] ago.
+
+    The powder around a layer warms as it takes the layer's heat: a face held against a
+    semi-infinite medium of effusivity e = sqrt(k rho c) loses e / sqrt(pi t) per kelvin after
+    a time t in contact.
+    """
+    t = np.asarray(age_s, dtype=float) + POWDER_CONTACT_S
+    return params.powder_effusivity_w_s05_per_m2_k / np.sqrt(math.pi * t)
+
+
+def side_loss_w_per_k(system: StackSystem, fused_at_s) -> np.ndarray:
+    """Each node's loss to the powder [W/K] at every layer, (n, nn), for layers fused at the
+    times fused_at_s (n,) [s] (layer i's loss evaluated when it is fused)."""
+    s = system.side_area_m2
+    start = np.asarray(fused_at_s, dtype=float)
+    n, nn = len(s), system.n_nodes
+    out = np.zeros((n, nn))
+    chunk = max(1, 1_000_000 // max(n, 1))
+    j = np.arange(n)
+    for i0 in range(0, n, chunk):
+        i = np.arange(i0, min(n, i0 + chunk))
+        depth = i[:, None] - j[None, :]  # 0 for layer i itself, < 0 for layers not yet fused
+        age = np.maximum(start[i][:, None] - start[None, :], 0.0)
+        contrib = np.where(depth >= 0, s[None, :] * powder_contact(age, system.params), 0.0)
+        node = np.searchsorted(system.node_start, depth, side="right") - 1
+        for k in range(nn):
+            out[i, k] = np.where(node == k, contrib, 0.0).sum(axis=1)
+    return out
+
+
+def _layer_side_loss(system: StackSystem, i: int, fused_at_s: np.ndarray) -> np.ndarray:
+    """:func:`side_loss_w_per_k` of layer i alone (nn,), fused_at_s holding layers 0..i."""
+    age = fused_at_s[i] - fused_at_s[: i + 1]
+    contrib = system.side_area_m2[: i + 1] * powder_contact(age, system.params)
+    depth = i - np.arange(i + 1)
+    node = np.searchsorted(system.node_start, depth, side="right") - 1
+    return np.bincount(node, weights=contrib, minlength=system.n_nodes)
+
+
+def stack_system(stack: PartStack, params: StackParams, mat: ThermalConstants, layout: StackLayout = StackLayout()) -> StackSystem:
+    """The per-layer linear system of one part for these parameters (numpy, vectorised over layers)."""
+    n = len(stack)
+    nn = layout.n_nodes
+    a, per, t = stack.area_m2, stack.perimeter_m, stack.thickness_m
+    rho_c = mat.specific_heat_j_per_kg_k * mat.density_kg_per_m3
+    cap = rho_c * t * a  # [J/K] per layer
+    res = t / np.maximum(a, 1e-18)  # [1/m]: resistance times conductivity
+    zero = np.zeros(1)
+    c_cum, r_cum = (np.concatenate([zero, np.cumsum(v)]) for v in (cap, res))
+
+    i = np.arange(n)
+    # Node j of layer i holds layers [lo_j, hi_j) (0-based; empty when lo >= hi); the last node
+    # (the bulk) everything below the others.
+    edges = np.concatenate([[0], np.cumsum(node_layers(layout, t))])  # (nn,): depth of each node's top, in layers
+    hi = np.maximum(0, i[:, None] + 1 - edges[None, :])  # (n, nn)
+    lo = np.concatenate([hi[:, 1:], np.zeros((n, 1), dtype=int)], axis=1)
+    C = c_cum[hi] - c_cum[lo]
+    R = (r_cum[hi] - r_cum[lo]) / params.conductivity_w_per_m_k
+    present = hi > lo  # (n, nn)
+
+    # Conductances [W/K]: between neighbours, and from the deepest present node to the plate
+    # through its half node and the constriction into the plate.
+    half = 0.5 * R
+    with np.errstate(divide="ignore"):
+        g_link = np.where(present[:, 1:], 1.0 / (half[:, :-1] + half[:, 1:]), 0.0)  # (n, nn - 1)
+    r_plate = 1.0 / (4.0 * params.plate_conductivity_w_per_m_k * math.sqrt(max(a[0], 1e-18) / math.pi))
+    deepest = present.sum(axis=1) - 1
+    g_plate = 1.0 / (half[i, deepest] + r_plate)
+    g_top = params.top_loss_w_per_m2_k * a
+
+    K = np.zeros((n, nn, nn))
+    diag = np.zeros((n, nn))
+    diag[:, 0] += g_top
+    diag[:, :-1] += g_link
+    diag[:, 1:] += g_link
+    diag[i, deepest] += g_plate
+    K[:, np.arange(nn), np.arange(nn)] = diag
+    K[:, np.arange(nn - 1), np.arange(1, nn)] = -g_link
+    K[:, np.arange(1, nn), np.arange(nn - 1)] = -g_link
+    t_s, t_e = mat.plate_temperature_k, mat.ambient_temperature_k
+    q = np.zeros((n, nn))
+    q[:, 0] += g_top * t_e
+    q[i, deepest] += g_plate * t_s
+    # A node without layers: decoupled, relaxing to T_s, holding nothing that matters.
+    empty = ~present
+    idx_n, idx_j = np.nonzero(empty)
+    K[idx_n, idx_j, idx_j] = _EMPTY_RATE
+    q[empty] = _EMPTY_RATE * t_s
+    C_eff = np.where(present, C, 1.0)
+
+    # Remap: layer i joins the top at the powder's temperature (T_s); the deepest layer of every
+    # node above the bulk moves one node down with its enthalpy.
+    c_prev = np.vstack([np.zeros((1, nn)), C[:-1]])  # node capacities before layer i joined
+    below = i[:, None] - edges[None, 1:]
+    leaving = np.where(below >= 0, cap[np.maximum(below, 0)], 0.0)  # (n, nn - 1)
+    leave_out = np.concatenate([leaving, np.zeros((n, 1))], axis=1)
+    come_in = np.concatenate([cap[:, None], leaving], axis=1)
+    M = np.zeros((n, nn, nn))
+    M[:, np.arange(nn), np.arange(nn)] = np.where(present, (c_prev - leave_out) / C_eff, 1.0)
+    M[:, np.arange(1, nn), np.arange(nn - 1)] = np.where(present[:, 1:], come_in[:, 1:] / C_eff[:, 1:], 0.0)
+    m = np.zeros((n, nn))
+    m[:, 0] = cap * t_s / C_eff[:, 0]
+    absorbed = np.zeros(nn)
+    absorbed[0] = params.absorptivity
+    return StackSystem(K, q, C_eff, a, per * t, edges, M, m, absorbed, params, t_s, t_e, mat.initial_temperature_k)
+
+
+def _modes(K, q, capacity, absorbed):
+    """Eigen-decomposition of C^-1 K (stacked (..., nn, nn)) and the asymptotes: (V, W, rates,
+    x_inf, gain) with C^-1 K = V diag(rates) W, x_inf = K^-1 q, gain = K^-1 absorbed."""
+    d = 1.0 / np.sqrt(capacity)  # C^-1/2
+    sym = d[..., :, None] * K * d[..., None, :]
+    rates, Q = np.linalg.eigh(sym)
+    V = d[..., :, None] * Q
+    W = np.swapaxes(Q, -1, -2) * np.sqrt(capacity)[..., None, :]
+    both = np.linalg.solve(K, np.stack([q, np.broadcast_to(absorbed, q.shape)], axis=-1))
+    return V, W, rates, both[..., 0], both[..., 1]
+
+
+def loaded_system(system: StackSystem, top_k, fused_at_s) -> tuple[np.ndarray, np.ndarray]:
+    """K (n, nn, nn) and q (n, nn) of every layer with the powder's loss (layers fused at
+    fused_at_s (n,) [s]) and the top's radiation at top_k (n,) [K] added."""
+    n = len(system)
+    g_side = side_loss_w_per_k(system, fused_at_s)
+    g_rad = radiation_w_per_m2_k(system.params.emissivity, np.broadcast_to(np.asarray(top_k, float), (n,)), system.ambient_k) * system.top_area_m2
+    K = system.conductance.copy()
+    q = system.source.copy()
+    nn = system.n_nodes
+    K[:, np.arange(nn), np.arange(nn)] += g_side
+    q += g_side * system.plate_k
+    K[:, 0, 0] += g_rad
+    q[:, 0] += g_rad * system.ambient_k
+    return K, q
+
+
+def stack_maps(system: StackSystem, top_k, fused_at_s) -> StackMaps:
+    """The per-layer maps with the top's radiation at top_k (n,) [K] (the secant of T^4 there)
+    and the powder loss for layers fused at fused_at_s (n,) [s]: exact for that schedule and a
+    top at those temperatures (what the fit and the NLP use; :func:`simulate_plate` evaluates
+    both as it goes)."""
+    K, q = loaded_system(system, top_k, fused_at_s)
+    V, W, rates, x_inf, gain = _modes(K, q, system.capacity, system.absorbed)
+    return StackMaps(system.remap, system.remap_offset_k, V, W, rates, x_inf, gain)
+
+
+def fused_times_s(layer_time_s) -> np.ndarray:
+    """When each layer is fused [s] from the layers' periods (n,) [s] (the first at 0)."""
+    lt = np.asarray(layer_time_s, dtype=float)
+    return np.concatenate([[0.0], np.cumsum(lt)[:-1]])
+
+
+@dataclass(frozen=True)
+class StackLayerMaps:
+    """The whole layer as x_next = A x + a (+ P g), for fixed exposure, off time and dwell.
+
+    Arrays (n, nn, nn) and (n, nn); the ILT of layer k is ``x[0]`` before layer k's map.
+    ``pre`` / ``pre_offset_k`` / ``pre_gain_k_per_w`` give the pre-dwell state the same way.
+    """
+
+    pre: np.ndarray
+    pre_offset_k: np.ndarray
+    pre_gain_k_per_w: np.ndarray
+    full: np.ndarray
+    full_offset_k: np.ndarray
+    full_gain_k_per_w: np.ndarray
+
+
+def layer_maps(maps: StackMaps, exposure_s, off_s, idt_s) -> StackLayerMaps:
+    """Compose remap, exposure (exposure_s), laser off (off_s: other laser time + recoat) and dwell
+    (idt_s) of every layer into one affine map each; arrays (n,) [s]."""
+    pe = maps.propagator(exposure_s)
+    po = maps.propagator(off_s)
+    pd = maps.propagator(idt_s)
+    eye = np.eye(maps.rates_per_s.shape[1])[None]
+    xi, g = maps.x_inf_k, maps.gain_k_per_w
+
+    def mv(A, x):
+        return np.einsum("nij,nj->ni", A, x)
+
+    # Exposure: x_e = x_inf + P g + pe (x_s - x_inf - P g); laser off: x_o = x_inf + po (x_e - x_inf).
+    # With x_s = M x + m: x_o = po pe M x + [po pe (m - x_inf) + x_inf] + P [po (I - pe) g].
+    pope = np.einsum("nij,njk->nik", po, pe)
+    a_pre = np.einsum("nij,njk->nik", pope, maps.remap)
+    c_pre = mv(pope, maps.remap_offset_k - xi) + xi
+    g_pre = mv(np.einsum("nij,njk->nik", po, eye - pe), g)
+    a_full = np.einsum("nij,njk->nik", pd, a_pre)
+    c_full = mv(pd, c_pre - xi) + xi
+    g_full = mv(pd, g_pre)
+    return StackLayerMaps(a_pre, c_pre, g_pre, a_full, c_full, g_full)
+
+
+@dataclass(frozen=True)
+class StackTrajectory:
+    """A forward simulation of one part: ilt_k (n,) before each layer, pre_idt_k (n,) after its
+    recoat, states_k (n + 1, nn) at the start of each layer (the last: after the last dwell)."""
+
+    ilt_k: np.ndarray
+    pre_idt_k: np.ndarray
+    states_k: np.ndarray
+
+
+def initial_state(mat: ThermalConstants, layout: StackLayout = StackLayout()) -> np.ndarray:
+    """Every node at the part's initial temperature [K], (nn,)."""
+    return np.full(layout.n_nodes, mat.initial_temperature_k)
+
+
+def simulate_maps(maps: StackMaps, power_w, exposure_s, off_s, idt_s, x0) -> StackTrajectory:
+    """Forward simulation of one part through fixed maps from state x0 (nn,) [K] (numpy)."""
+    n = len(maps)
+    p = np.broadcast_to(np.asarray(power_w, dtype=float), (n,))
+    lm = layer_maps(maps, exposure_s, off_s, idt_s)
+    c = lm.full_offset_k + p[:, None] * lm.full_gain_k_per_w
+    cp = lm.pre_offset_k[:, 0] + p * lm.pre_gain_k_per_w[:, 0]
+    x = np.asarray(x0, dtype=float).copy()
+    states = np.empty((n + 1, len(x)))
+    pre = np.empty(n)
+    A, Ap0 = lm.full, lm.pre[:, 0, :]
+    for k in range(n):
+        states[k] = x
+        pre[k] = Ap0[k] @ x + cp[k]
+        x = A[k] @ x + c[k]
+    states[n] = x
+    return StackTrajectory(states[:n, 0].copy(), pre, states)
+
+
+def _phase(V, W, rates, x_inf, x, t):
+    """The state after t [s] of one phase from x, toward x_inf, with modes V, W, rates."""
+    return x_inf + V @ (np.exp(-rates * t) * (W @ (x - x_inf)))
+
+
+# Dwells are searched on this grid [s] (then refined); beyond its end a layer counts as
+# unreachable within any dwell a machine allows.
+_DWELL_GRID_S = np.concatenate([[0.0], np.geomspace(1e-3, 1e5, 97)])
+
+
+def dwell_to_reach(V0, coef, rates, y_inf, y_target) -> float:
+    """The first dwell t >= 0 [s] at which y(t) = y_inf + sum_m V0_m coef_m exp(-rates_m t)
+    falls to y_target [K]; 0 if y(0) <= y_target, inf if it never does (numpy, one layer)."""
+    a = V0 * coef
+    y = y_inf + np.exp(-np.outer(_DWELL_GRID_S, rates)) @ a
+    if y[0] <= y_target:
+        return 0.0
+    below = np.nonzero(y <= y_target)[0]
+    if below.size == 0:
+        return math.inf
+    j = int(below[0])
+    lo, hi = _DWELL_GRID_S[j - 1], _DWELL_GRID_S[j]
+    f_lo, f_hi = y[j - 1] - y_target, y[j] - y_target
+    for _ in range(60):  # regula falsi with bisection safeguard, on a bracket of one grid step
+        t = lo - f_lo * (hi - lo) / (f_hi - f_lo) if f_hi != f_lo else 0.5 * (lo + hi)
+        if not lo < t < hi:
+            t = 0.5 * (lo + hi)
+        f = y_inf + float(np.exp(-rates * t) @ a) - y_target
+        if abs(f) < 1e-9 or hi - lo < 1e-9:
+            return float(t)
+        if f > 0:
+            lo, f_lo = t, f
+        else:
+            hi, f_hi = t, f
+    return float(0.5 * (lo + hi))
+
+
+@dataclass(frozen=True)
+class PlateTrajectory:
+    """A forward simulation of a plate, arrays (n_layers, n_parts) unless said, NaN where a part
+    has no layer: ilt_k before each layer, pre_idt_k after its recoat, idt_needed_s each part's
+    own need to reach T_ref (NaN without one, inf if unreachable), idt_s (n_layers,) the dwell
+    applied, fused_at_s (n_layers,) when the plate's layers started [s]."""
+
+    ilt_k: np.ndarray
+    pre_idt_k: np.ndarray
+    idt_needed_s: np.ndarray
+    idt_s: np.ndarray
+    fused_at_s: np.ndarray
+
+
+def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_s, recoat_s: float, active,
+                   idt_s=None, t_ref_k=None, max_idt_s: float = math.inf, x0=None) -> PlateTrajectory:
+    """Forward simulation of every part of a plate layer by layer (numpy), with each layer's
+    radiation at its top temperature when the layer starts and the powder loss at the layers'
+    true ages.
+
+    power_w, exposure_s, other_laser_s, active: (n_layers, n_parts) [W, s, s, bool]; a part's
+    layer i is plate layer i. The dwell is plate-wide: ``idt_s`` (n_layers,) [s] given, or,
+    with ``t_ref_k`` (n_parts,) [K], the cooling mode: after each recoat the plate waits until
+    every part is at or below its T_ref, at most ``max_idt_s``. x0: (n_parts, nn) start states.
+    """
+    p, te, oth = (np.asarray(v, dtype=float) for v in (power_w, exposure_s, other_laser_s))
+    act = np.asarray(active, dtype=bool)
+    n_layers, n_parts = act.shape
+    states = [np.asarray(x0[j], float).copy() if x0 is not None else np.full(s.n_nodes, s.initial_k)
+              for j, s in enumerate(systems)]
+    ilt = np.full((n_layers, n_parts), np.nan)
+    pre = np.full((n_layers, n_parts), np.nan)
+    need = np.full((n_layers, n_parts), np.nan)
+    dwell = np.zeros(n_layers)
+    fused = np.zeros(n_layers)
+    plate_laser = np.where(act, te + oth, 0.0).max(axis=1)
+    clock = 0.0
+    for i in range(n_layers):
+        fused[i] = clock
+        modes = {}
+        for j, sys_ in enumerate(systems):
+            if not act[i, j]:
+                continue
+            x = states[j]
+            ilt[i, j] = x[0]
+            K = sys_.conductance[i].copy()
+            q = sys_.source[i].copy()
+            g_side = _layer_side_loss(sys_, i, fused)
+            K[np.arange(sys_.n_nodes), np.arange(sys_.n_nodes)] += g_side
+            q += g_side * sys_.plate_k
+            g_rad = float(radiation_w_per_m2_k(sys_.params.emissivity, x[0], sys_.ambient_k)) * sys_.top_area_m2[i]
+            K[0, 0] += g_rad
+            q[0] += g_rad * sys_.ambient_k
+            V, W, rates, x_inf, gain = _modes(K, q, sys_.capacity[i], sys_.absorbed)
+            x = sys_.remap[i] @ x + sys_.remap_offset_k[i]
+            x = _phase(V, W, rates, x_inf + p[i, j] * gain, x, te[i, j])
+            x = _phase(V, W, rates, x_inf, x, oth[i, j] + recoat_s)
+            pre[i, j] = x[0]
+            states[j] = x
+            modes[j] = (V, W, rates, x_inf)
+            if t_ref_k is not None:
+                need[i, j] = dwell_to_reach(V[0], W @ (x - x_inf), rates, x_inf[0], float(t_ref_k[j]))
+        if idt_s is not None:
+            d = float(np.asarray(idt_s, float)[i])
+        else:
+            d = min(max((v for v in need[i] if np.isfinite(v) or v == math.inf), default=0.0), max_idt_s)
+        dwell[i] = d
+        if d > 0.0:
+            for j, (V, W, rates, x_inf) in modes.items():
+                states[j] = _phase(V, W, rates, x_inf, states[j], d)
+        clock += plate_laser[i] + recoat_s + d
+    return PlateTrajectory(ilt, pre, need, dwell, fused)
