@@ -286,28 +286,35 @@ def _print_plan(console, s: dict) -> None:
 @app.command("fit")
 @_command
 def fit_cmd(
-    log: Annotated[Path, typer.Argument(help="Build log CSV (docs/build-log.md), e.g. from `planner export`.")],
-    layers: Annotated[str, typer.Option(help="Fit range FIRST:LAST (layer pairs k -> k+1 with FIRST <= k < LAST).")] = "100:300",
+    log: Annotated[list[Path], typer.Argument(help="Build log CSV(s) (docs/build-log.md), e.g. from `planner export`.", metavar="LOG.csv [MORE.csv ...]")],
+    layers: Annotated[str, typer.Option(help="Fit range FIRST:LAST of the lumped element's fits (layer pairs k -> k+1 with FIRST <= k < LAST); the stack model fits every layer.")] = "100:300",
     work: WorkOpt = DEFAULT_WORK,
     config: ConfigOpt = None,
     as_json: JsonOpt = False,
     residual: Annotated[str, typer.Option(help="'ilt' (one-step ILT error, K) or 'g' (identified G_k, the paper's).")] = "ilt",
-    select: Annotated[str, typer.Option(help="Which fit model.json plans with: 'constant', 'area', 'linear', or 'best' (closest forward prediction inside the fit range).")] = "best",
+    select: Annotated[str, typer.Option(help="Which lumped fit the heating MPC uses: 'constant', 'area', 'linear', or 'best' (closest forward prediction inside the fit range).")] = "best",
     part: Annotated[Optional[list[str]], typer.Option(help="Fit only these parts of the log.")] = None,
-    table: Annotated[Optional[Path], typer.Option(help="Layer table of the build (default: WORK/layers.csv).")] = None,
+    table: Annotated[Optional[list[Path]], typer.Option(help="Layer table of each log, in order (default: WORK/layers.csv).")] = None,
+    family: Annotated[str, typer.Option(help="Model that predict and optimize plan with: 'stack' (layer-stack model), 'constant', 'area', 'linear', or 'best' (closest forward prediction after FIRST).")] = "stack",
 ):
-    """Fit the conductance G(A) to a build log (constant, alpha/A + beta, beta + kappa A): WORK/model.json."""
+    """Fit the thermal models to build logs (the layer-stack model; the lumped G(A): constant, alpha/A + beta, beta + kappa A): WORK/model.json."""
     from planner.thermal.stage import run_fit
     from planner.units import parse_layer_range
     from planner.workspace import Workspace
 
     cfg, source = _load(work, config)
     first_last = parse_layer_range(layers)
-    summary = run_fit(log, Workspace(work), cfg, source, first_last, residual, select, part, table)
+    summary = run_fit(log, Workspace(work), cfg, source, first_last, residual, select, part, table, family)
     if not as_json:
         console = _console()
         c, a = summary["constant"], summary["area"]
-        console.print(f"model -> {summary['model_json']} (uses the {summary['selected']} fit)")
+        console.print(f"model -> {summary['model_json']} (plans with the {summary['family']} model; the heating MPC uses the {summary['selected']} fit)")
+        sk = summary["stack"]
+        pars = ", ".join(f"{k} = {_fmt(sk['params'][k])} ± {_fmt(sk['se'][k])} {sk['units'][k]}" for k in sk["fitted"])
+        console.print(f"stack:    {pars}; {'converged' if sk['converged'] else 'NOT converged: ' + sk['message']}")
+        for lg in sk["logs"]:
+            console.print(f"          {lg['label']}: MAPE {_fmt(lg['mape_pct'])} % over {lg['measured']} readings "
+                          f"(in range {_fmt(lg['mape_in_pct'])} %, outside {_fmt(lg['mape_out_pct'])} %), max error {_fmt(lg['max_error_k'])} K")
         console.print(f"constant: gamma = {_fmt(c.get('gamma'))} W/K, MAPE {_fmt(c.get('mape_pct'))} % "
                       f"(in range {_fmt(c.get('mape_in_pct'))} %, outside {_fmt(c.get('mape_out_pct'))} %)")
         console.print(f"area:     alpha = {_fmt(a.get('alpha'))} W m²/K, beta = {_fmt(a.get('beta'))} W/K, "

@@ -114,10 +114,21 @@ def document(raw: dict) -> dict:
         f"alpha/A + beta, {PAPER_MAPE_PCT['constant']} % constant), "
         + ("which the selected fit meets." if met else "which the selected fit does not reach (docs/calibration.md).")
     )
+    stack = {k: v for k, v in mf["stack"].items() if k not in ("fit_s", "message", "nfev")}
+    # The log lived in a temporary workspace: name it by its run.
+    stack["logs"] = [{**{k: v for k, v in lg.items() if k not in ("label", "log")}, "label": f"{RUN_ID}:{lg['part']}"}
+                     for lg in stack["logs"]]
+    how += (
+        f" The layer-stack model (planner/thermal/stack.py), which plans, is fitted on every layer of the same log "
+        f"(simulated from layer 1): MAPE {pct(stack['mape_pct'])}, conductivity and emissivity from the config "
+        f"(docs/model-transfer.md)."
+    )
     return {
         "provisional": False,
         "how_made": how,
         "command": COMMAND,
+        "family": mf["family"],
+        "stack": stack,
         "model": mf["model"],
         "selected": selected,
         "fits": fits,
@@ -206,9 +217,12 @@ def _summary(doc: dict) -> str:
         params = ", ".join(f"{k} = {f[k]:.6g} {f['units'][k]}" for k in f["units"])
         lines.append(f"{kind + ':':9s} {params}, MAPE {f['mape_pct']:.2f} % "
                      f"(in range {f['mape_in_pct']:.2f} %, outside {f['mape_out_pct']:.2f} %)")
+    sk = doc["stack"]
+    lines.append("stack:    " + ", ".join(f"{k} = {sk['params'][k]:.6g} {sk['units'][k]}" for k in sk["fitted"])
+                 + f", MAPE {sk['mape_pct']:.2f} %")
     return (
         "\n".join(lines) + "\n"
-        f"selected: {doc['selected']}; acceptance (MAPE < {TARGET_MAPE_PCT:g} %): "
+        f"plans with: {doc['family']}; lumped fit selected: {doc['selected']}; acceptance (MAPE < {TARGET_MAPE_PCT:g} %): "
         f"{'met' if doc['acceptance']['met'] else 'NOT met'}"
     )
 

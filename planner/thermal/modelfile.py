@@ -8,6 +8,9 @@ from pathlib import Path
 
 from planner.errors import PlannerError
 from planner.thermal.model import ConductanceModel, ThermalConstants
+from planner.thermal.stack import StackModel
+
+FAMILIES = ("stack", "constant", "area", "linear")
 
 MODEL_JSON = "model.json"
 DEFAULT_MODEL = Path(__file__).with_name("default_model.json")
@@ -15,11 +18,22 @@ DEFAULT_MODEL = Path(__file__).with_name("default_model.json")
 
 @dataclass(frozen=True)
 class ModelFile:
+    """A read model.json. ``model``: the lumped element's fit (the heating law's MPC and the
+    online estimator use it); ``stack``: the layer-stack model, if the file has one;
+    ``family``: the model predict and optimize plan with."""
+
     model: ConductanceModel
     constants: ThermalConstants
     source: str
     provisional: bool
     data: dict
+    stack: StackModel | None = None
+    family: str = "lumped"
+
+    @property
+    def planning(self) -> ConductanceModel | StackModel:
+        """The model that plans: the stack model when the file selects it, else the lumped fit."""
+        return self.stack if self.family == "stack" and self.stack is not None else self.model
 
 
 def read_model(path: Path) -> ModelFile:
@@ -34,7 +48,13 @@ def read_model(path: Path) -> ModelFile:
         raise PlannerError(f"{path}: model file has no 'constants' table")
     model = ConductanceModel.from_json_dict(data, source=str(path))
     constants = ThermalConstants.from_json_dict(data["constants"], source=str(path))
-    return ModelFile(model, constants, str(path), bool(data.get("provisional", False)), data)
+    stack = StackModel.from_json_dict(data["stack"], source=str(path)) if data.get("stack") is not None else None
+    family = data.get("family", model.kind)
+    if family not in FAMILIES:
+        raise PlannerError(f"{path}: family {family!r}: expected one of {', '.join(FAMILIES)}")
+    if family == "stack" and stack is None:
+        raise PlannerError(f"{path}: family 'stack' but the file has no 'stack' table; run `planner fit` again")
+    return ModelFile(model, constants, str(path), bool(data.get("provisional", False)), data, stack, family)
 
 
 def load_model(work: Path, explicit: Path | None = None) -> ModelFile:

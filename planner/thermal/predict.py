@@ -31,6 +31,7 @@ from planner.thermal.model import (
     simulate,
     simulate_cooled,
 )
+from planner.thermal.stack import StackModel, simulate_plate
 
 
 @dataclass(frozen=True)
@@ -156,7 +157,7 @@ def _per_row(name, value, n_rows, plate_layer_of_row=None, n_layers=None):
 
 def predict(
     table,
-    model: ConductanceModel,
+    model: ConductanceModel | StackModel,
     mat: ThermalConstants,
     power_w=150.0,
     idt_s=0.0,
@@ -183,18 +184,19 @@ def predict(
     exposure = np.asarray(table.exposure_s, dtype=float)
     plate_laser = np.bincount(plate_row, weights=table.total_exposure_s, minlength=n_layers)
     other = np.maximum(plate_laser[plate_row] - exposure, 0.0)
+    # Dwell per plate layer: with several parts, per-row dwells must agree.
+    idt_plate = np.zeros(n_layers)
+    idt_plate[plate_row] = idt
+    if len(parts) > 1 and not np.allclose(idt, idt_plate[plate_row]):
+        raise PlannerError("idt_s: the dwell is plate-wide; give one value per plate layer")
+    if isinstance(model, StackModel):
+        return _predict_stack(table, model, mat, grid, power, idt, idt_plate, area, exposure, other, t_ref_k, max_idt_s)
     g_raw = model.g_w_per_k(area)
     g = effective_g(model, area)
     note = np.full(n_rows, "", dtype=object)
     floored = ~(g_raw > 0)
     for i in np.nonzero(floored)[0]:
         note[i] = f"model G {g_raw[i]:.3g} W/K <= 0 at {table.area_mm2[i]:.3g} mm^2; used G = 0"
-
-    # Dwell per plate layer: with several parts, per-row dwells must agree.
-    idt_plate = np.zeros(n_layers)
-    idt_plate[plate_row] = idt
-    if len(parts) > 1 and not np.allclose(idt, idt_plate[plate_row]):
-        raise PlannerError("idt_s: the dwell is plate-wide; give one value per plate layer")
 
     # Grids (n_layers, n_parts); cells where a part has no layer are inactive.
     present = grid >= 0
@@ -248,6 +250,48 @@ def predict(
         note=note,
         recoat_s=mat.recoat_s,
         max_idt_s=float(max_idt_s),
+    )
+
+
+def _predict_stack(table, model: StackModel, mat: ThermalConstants, grid, power, idt, idt_plate, area, exposure, other,
+                   t_ref_k, max_idt_s) -> Prediction:
+    """:func:`predict` with the layer-stack model (:func:`planner.thermal.stack.simulate_plate`)."""
+    n_rows = len(table)
+    present = grid >= 0
+    idx = np.where(present, grid, 0)
+
+    def gridded(v, fill):
+        return np.where(present, np.asarray(v)[idx], fill)
+
+    systems = model.systems(table, mat)
+    p_g, te_g, oth_g = gridded(power, 0.0), gridded(exposure, 0.0), gridded(other, 0.0)
+    traj = simulate_plate(systems, p_g, te_g, oth_g, mat.recoat_s, present, idt_s=idt_plate)
+    order = grid[present]
+
+    def rows_of(values):
+        out = np.empty(n_rows)
+        out[order] = np.broadcast_to(values, present.shape)[present]
+        return out
+
+    note = np.full(n_rows, "", dtype=object)
+    t_ref = math.nan if t_ref_k is None else float(t_ref_k)
+    need_rows = cooled_rows = plate_need_rows = np.full(n_rows, np.nan)
+    if t_ref_k is not None:
+        if not (t_ref > 0 and math.isfinite(t_ref)):
+            raise PlannerError(f"t_ref = {t_ref_k!r}: expected a temperature in kelvin")
+        cool = simulate_plate(systems, p_g, te_g, oth_g, mat.recoat_s, present, t_ref_k=np.full(len(systems), t_ref),
+                              max_idt_s=max_idt_s)
+        need_rows, cooled_rows = rows_of(cool.idt_needed_s), rows_of(cool.ilt_k)
+        plate_need_rows = rows_of(cool.idt_s[:, None])
+        for i in np.nonzero(~np.isfinite(need_rows))[0]:
+            note[i] = f"T_ref {t_ref:.2f} K is not reached by any dwell: the layer's off-phase asymptote is above it"
+        for i in np.nonzero(np.isfinite(need_rows) & (need_rows > max_idt_s))[0]:
+            note[i] = _join(note[i], f"needs {need_rows[i]:.1f} s of dwell, capped at max_idt_s = {max_idt_s:g} s")
+    return Prediction(
+        part=np.asarray(table.part, dtype=object), layer=np.asarray(table.layer, dtype=np.int64), area_m2=area,
+        exposure_s=exposure, other_laser_s=other, power_w=power, idt_s=idt, g_w_per_k=np.full(n_rows, np.nan),
+        ilt_k=rows_of(traj.ilt_k), pre_idt_k=rows_of(traj.pre_idt_k), t_ref_k=t_ref, idt_needed_s=need_rows,
+        ilt_cooled_k=cooled_rows, plate_idt_s=plate_need_rows, note=note, recoat_s=mat.recoat_s, max_idt_s=float(max_idt_s),
     )
 
 

@@ -140,6 +140,48 @@ class StackLayout:
         return cls(tuple(float(v) for v in depths))
 
 
+# The parameters a build log identifies; the others come from the datasheet (config.material).
+FITTED = ("absorptivity", "powder_effusivity_w_s05_per_m2_k", "top_loss_w_per_m2_k", "plate_conductivity_w_per_m_k")
+FROM_CONFIG = {"conductivity_w_per_m_k": "material.conductivity_w_per_m_k", "emissivity": "material.emissivity"}
+
+
+@dataclass(frozen=True)
+class StackModel:
+    """A layer-stack model: its parameters, the node layout, and which parameters were fitted."""
+
+    params: StackParams
+    layout: StackLayout = StackLayout()
+    fitted: tuple[str, ...] = FITTED
+
+    @classmethod
+    def from_config(cls, cfg, params: StackParams | None = None) -> "StackModel":
+        """Default (or given) parameters with the datasheet's conductivity and emissivity."""
+        base = params or StackParams()
+        d = base.to_json_dict()
+        d["conductivity_w_per_m_k"] = cfg.material.conductivity_w_per_m_k
+        d["emissivity"] = cfg.material.emissivity
+        return cls(StackParams(**d))
+
+    def to_json_dict(self) -> dict:
+        return {"family": "stack", "params": self.params.to_json_dict(), "units": dict(PARAM_UNITS),
+                "layout": self.layout.to_json_dict(), "fitted": list(self.fitted)}
+
+    @classmethod
+    def from_json_dict(cls, data: dict, source: str = "model.json") -> "StackModel":
+        if not isinstance(data, dict):
+            raise PlannerError(f"{source}: stack: expected a JSON object")
+        params = StackParams.from_json_dict(data.get("params"), source)
+        layout = StackLayout.from_json_dict(data.get("layout"), source)
+        fitted = data.get("fitted", list(FITTED))
+        if not isinstance(fitted, list) or any(f not in StackParams.names() for f in fitted):
+            raise PlannerError(f"{source}: stack.fitted = {fitted!r}: expected names of stack parameters")
+        return cls(params, layout, tuple(fitted))
+
+    def systems(self, table, mat: ThermalConstants) -> list["StackSystem"]:
+        """One :class:`StackSystem` per part of a ``LayerTable``, in ``table.parts`` order."""
+        return [stack_system(PartStack.from_table(table, p), self.params, mat, self.layout) for p in table.parts]
+
+
 @dataclass(frozen=True)
 class PartStack:
     """One part's layer geometry, arrays of shape (n_layers,), SI.
@@ -270,12 +312,24 @@ def powder_contact(age_s, params: StackParams):
     return params.powder_effusivity_w_s05_per_m2_k / np.sqrt(math.pi * t)
 
 
+def side_exposure(system: StackSystem, fused_at_s) -> np.ndarray:
+    """Each node's side face weighted by its layers' contact time, sum s_j / sqrt(pi (age_j +
+    t_c)) [m^2 s^-0.5], at every layer, (n, nn), for layers fused at fused_at_s (n,) [s]: the
+    powder's loss is the effusivity times this (it depends on the schedule, not on the
+    parameters, so a fit computes it once)."""
+    unit = StackParams(powder_effusivity_w_s05_per_m2_k=1.0)
+    return _side_sum(system.side_area_m2, system.node_start, fused_at_s, unit)
+
+
 def side_loss_w_per_k(system: StackSystem, fused_at_s) -> np.ndarray:
     """Each node's loss to the powder [W/K] at every layer, (n, nn), for layers fused at the
     times fused_at_s (n,) [s] (layer i's loss evaluated when it is fused)."""
-    s = system.side_area_m2
+    return _side_sum(system.side_area_m2, system.node_start, fused_at_s, system.params)
+
+
+def _side_sum(s, node_start, fused_at_s, params: StackParams) -> np.ndarray:
     start = np.asarray(fused_at_s, dtype=float)
-    n, nn = len(s), system.n_nodes
+    n, nn = len(s), len(node_start)
     out = np.zeros((n, nn))
     chunk = max(1, 1_000_000 // max(n, 1))
     j = np.arange(n)
@@ -283,8 +337,8 @@ def side_loss_w_per_k(system: StackSystem, fused_at_s) -> np.ndarray:
         i = np.arange(i0, min(n, i0 + chunk))
         depth = i[:, None] - j[None, :]  # 0 for layer i itself, < 0 for layers not yet fused
         age = np.maximum(start[i][:, None] - start[None, :], 0.0)
-        contrib = np.where(depth >= 0, s[None, :] * powder_contact(age, system.params), 0.0)
-        node = np.searchsorted(system.node_start, depth, side="right") - 1
+        contrib = np.where(depth >= 0, s[None, :] * powder_contact(age, params), 0.0)
+        node = np.searchsorted(node_start, depth, side="right") - 1
         for k in range(nn):
             out[i, k] = np.where(node == k, contrib, 0.0).sum(axis=1)
     return out
@@ -379,11 +433,14 @@ def _modes(K, q, capacity, absorbed):
     return V, W, rates, both[..., 0], both[..., 1]
 
 
-def loaded_system(system: StackSystem, top_k, fused_at_s) -> tuple[np.ndarray, np.ndarray]:
+def loaded_system(system: StackSystem, top_k, fused_at_s, exposure_m2_s05=None) -> tuple[np.ndarray, np.ndarray]:
     """K (n, nn, nn) and q (n, nn) of every layer with the powder's loss (layers fused at
-    fused_at_s (n,) [s]) and the top's radiation at top_k (n,) [K] added."""
+    fused_at_s (n,) [s], or their :func:`side_exposure` if given) and the top's radiation at
+    top_k (n,) [K] added."""
     n = len(system)
-    g_side = side_loss_w_per_k(system, fused_at_s)
+    if exposure_m2_s05 is None:
+        exposure_m2_s05 = side_exposure(system, fused_at_s)
+    g_side = system.params.powder_effusivity_w_s05_per_m2_k * exposure_m2_s05
     g_rad = radiation_w_per_m2_k(system.params.emissivity, np.broadcast_to(np.asarray(top_k, float), (n,)), system.ambient_k) * system.top_area_m2
     K = system.conductance.copy()
     q = system.source.copy()
@@ -395,12 +452,12 @@ def loaded_system(system: StackSystem, top_k, fused_at_s) -> tuple[np.ndarray, n
     return K, q
 
 
-def stack_maps(system: StackSystem, top_k, fused_at_s) -> StackMaps:
+def stack_maps(system: StackSystem, top_k, fused_at_s, exposure_m2_s05=None) -> StackMaps:
     """The per-layer maps with the top's radiation at top_k (n,) [K] (the secant of T^4 there)
     and the powder loss for layers fused at fused_at_s (n,) [s]: exact for that schedule and a
     top at those temperatures (what the fit and the NLP use; :func:`simulate_plate` evaluates
     both as it goes)."""
-    K, q = loaded_system(system, top_k, fused_at_s)
+    K, q = loaded_system(system, top_k, fused_at_s, exposure_m2_s05)
     V, W, rates, x_inf, gain = _modes(K, q, system.capacity, system.absorbed)
     return StackMaps(system.remap, system.remap_offset_k, V, W, rates, x_inf, gain)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -16,38 +17,75 @@ from planner.workspace import Workspace, read_sidecar, sha256_file, sidecar, wri
 PREDICTION_CSV = "prediction.csv"
 
 
-def run_fit(log_path: Path, workspace: Workspace, cfg: Config, config_source: str, layers: tuple[int, int],
+FAMILY_CHOICES = ("stack", "constant", "area", "linear", "best")
+
+
+def run_fit(log_path: Path | list[Path], workspace: Workspace, cfg: Config, config_source: str, layers: tuple[int, int],
             residual: str = "ilt", select: str = "best", parts: list[str] | None = None,
-            table_path: Path | None = None) -> dict:
-    """Fit G(A) to a build log; write WORK/model.json; return the --json summary."""
+            table_path: Path | list[Path] | None = None, family: str = "stack") -> dict:
+    """Fit the thermal models to one or more build logs; write WORK/model.json; return the --json summary.
+
+    The lumped element's three G(A) fits use the first log (layer pairs FIRST..LAST, ``select``
+    names the one the runtime's heating MPC uses); the layer-stack model is fitted on every
+    log, from each part's first layer. ``family`` names the model predict and optimize plan
+    with ("best": the closest forward prediction of the layers after FIRST). One layer table
+    per log (``table_path``; the rest, and by default all, use WORK/layers.csv).
+    """
+    from planner.thermal import stack as st
     from planner.thermal.fit import fit_log
     from planner.thermal.log import BuildLog
     from planner.thermal.model import ThermalConstants
+    from planner.thermal.stackfit import fit_stack, part_runs
 
-    log = BuildLog.from_csv(log_path, ambient_k=cfg.material.ambient_temperature_k)
-    table_path = table_path or workspace.require("layers.csv", "planner slice PART.stl")
-    table = LayerTable.from_csv(table_path)
-    missing = [p for p in log.parts if p not in table.parts]
-    if missing:
-        raise PlannerError(
-            f"{log_path}: part(s) {', '.join(missing)} are not in {table_path} (parts: {', '.join(table.parts)}); "
-            "slice the build's parts first"
-        )
+    if family not in FAMILY_CHOICES:
+        raise PlannerError(f"--family {family!r}: expected one of {', '.join(FAMILY_CHOICES)}")
+    log_paths = [Path(p) for p in (log_path if isinstance(log_path, (list, tuple)) else [log_path])]
+    given = [Path(p) for p in (table_path if isinstance(table_path, (list, tuple)) else ([table_path] if table_path else []))]
+    if len(given) > len(log_paths):
+        raise PlannerError(f"--table given {len(given)} times for {len(log_paths)} log(s): one table per log at most")
+    default_table = None
+    tables, logs = [], []
+    for i, lp in enumerate(log_paths):
+        if i < len(given):
+            tp = given[i]
+        else:
+            default_table = default_table or workspace.require("layers.csv", "planner slice PART.stl")
+            tp = default_table
+        log = BuildLog.from_csv(lp, ambient_k=cfg.material.ambient_temperature_k)
+        table = LayerTable.from_csv(tp)
+        missing = [p for p in log.parts if p not in table.parts]
+        if missing:
+            raise PlannerError(
+                f"{lp}: part(s) {', '.join(missing)} are not in {tp} (parts: {', '.join(table.parts)}); "
+                "slice the build's parts first (or give its layer table with --table)"
+            )
+        tables.append((tp, table))
+        logs.append(log)
     mat = ThermalConstants.from_config(cfg)
-    result = fit_log(log, table, mat, layers, residual=residual, parts=parts, select=select)
+    result = fit_log(logs[0], tables[0][1], mat, layers, residual=residual, parts=parts, select=select)
     body = result.to_json_dict()
+    runs = [r for log, (_, table) in zip(logs, tables) for r in part_runs(log, table, mat, parts)]
+    stack_fit = fit_stack(runs, mat, st.StackModel.from_config(cfg), layers=None, report_layers=(layers[0] + 1, layers[1]))
+    stack_body = stack_fit.to_json_dict()
+    chosen = _choose_family(family, body, stack_body)
     out = {
         "artefact": "thermal model",
         **sidecar("thermal model", {"gamma": "W/K", "alpha": "W m^2/K", "beta": "W/K", "kappa": "W/(m^2 K)", "area": "m^2",
-                                           "mape_pct": "%"},
-                  source_log=str(log_path), source_log_sha256=sha256_file(log_path),
-                  layer_table=str(table_path), config_source=config_source),
+                                           "mape_pct": "%", **st.PARAM_UNITS},
+                  source_log=str(log_paths[0]), source_log_sha256=sha256_file(log_paths[0]),
+                  source_logs=[{"log": str(p), "sha256": sha256_file(p), "layer_table": str(tp)}
+                               for p, (tp, _) in zip(log_paths, tables)],
+                  layer_table=str(tables[0][0]), config_source=config_source),
         "provisional": False,
+        "family": chosen,
         **body,
+        "stack": stack_body,
     }
     write_text_atomic(workspace.ensure().path(MODEL_JSON), json.dumps(out, indent=2) + "\n")
     summary = {
         "model_json": str(workspace.path(MODEL_JSON)),
+        "family": chosen,
+        "stack": stack_body,
         "constant": body["constant"],
         "area": body["area"],
         "linear": body["linear"],
@@ -56,6 +94,22 @@ def run_fit(log_path: Path, workspace: Workspace, cfg: Config, config_source: st
         "no_solution_layers": body["no_solution_layers"],
     }
     return summary
+
+
+def _choose_family(family: str, lumped: dict, stack: dict) -> str:
+    """``family``, or for "best" the family whose forward prediction of the layers after the
+    fit range's start is closest (the lumped fits' mape_pct; the stack model's over the same
+    layers of the first log)."""
+    if family != "best":
+        return family
+    scores = {k: lumped[k].get("mape_pct") for k in ("constant", "area", "linear") if lumped[k].get("converged")}
+    first = stack["logs"][0] if stack.get("logs") else None
+    if stack.get("converged") and first is not None:
+        scores["stack"] = first.get("mape_after_pct")
+    scores = {k: v for k, v in scores.items() if v is not None and math.isfinite(v)}
+    if not scores:
+        return lumped.get("selected", "linear")
+    return min(scores, key=scores.get)
 
 
 def run_predict(workspace: Workspace, cfg: Config, config_source: str, model: ModelFile, t_ref_k: float | None,
@@ -76,16 +130,16 @@ def run_predict(workspace: Workspace, cfg: Config, config_source: str, model: Mo
     p = cfg.process
     if np.any(np.asarray(power) < p.power_min_w - 1e-9) or np.any(np.asarray(power) > p.power_max_w + 1e-9):
         raise PlannerError(f"--power {power_w:g}: outside the process window [{p.power_min_w:g}, {p.power_max_w:g}] W")
-    pred = predict(table, model.model, model.constants, power_w=power, idt_s=idt, t_ref_k=t_ref_k,
+    pred = predict(table, model.planning, model.constants, power_w=power, idt_s=idt, t_ref_k=t_ref_k,
                    max_idt_s=cfg.machine.max_idt_s)
     totals = pred.totals()
     meta = sidecar("ILT prediction", {"ilt_k": "K", "idt_needed_s": "s", "pre_idt_k": "K"},
                    inputs={"layers_csv": layers_path.name, "layers_sha256": read_sidecar(layers_path).get("table_sha256"),
-                           "model": model.source, "schedule": schedule},
+                           "model": model.source, "family": model.family, "schedule": schedule},
                    config_source=config_source, totals=totals)
     write_artefact(workspace.path(PREDICTION_CSV), pred.to_csv_text(), meta)
     return {"prediction_csv": str(workspace.path(PREDICTION_CSV)), "schedule": schedule,
-            "model": model.source, "provisional_model": model.provisional, **totals}
+            "model": model.source, "family": model.family, "provisional_model": model.provisional, **totals}
 
 
 def _plan_schedule(plan, table: LayerTable):
