@@ -287,6 +287,15 @@ def test_sliced_bracket_matches_its_closed_form(sliced):
     np.testing.assert_allclose(t.contour_mm, geometry.bracket_perimeter_mm(t.z_mm), rtol=1e-9)
     assert set(t.contours.tolist()) == {1}
     assert (t.area_mm2.min(), t.area_mm2.max()) == pytest.approx((150.0, 450.0))
+    # Hatch: scan lines on the global grid (j + 1/2) 0.1 mm, along x on odd layers (300 lines
+    # across the 30 mm depth, each w long), along y on even ones (the lines between the arm's
+    # underside at x = 7.5 - w, never on the grid, and the web's face at x = 7.5, each 30 mm).
+    width = geometry.bracket_width_mm(t.z_mm)
+    along_y = np.floor(7.5 / 0.1 - 0.5) - np.ceil((7.5 - width) / 0.1 - 0.5) + 1
+    odd = t.layer % 2 == 1
+    np.testing.assert_allclose(t.hatch_angle_deg, np.where(odd, 0.0, 90.0))
+    np.testing.assert_allclose(t.hatch_mm, np.where(odd, 300 * width, 30.0 * along_y), rtol=1e-9)
+    np.testing.assert_array_equal(t.hatch_vectors, np.where(odd, 300, along_y))
 
 
 def test_bracket_chamfer_gets_line_supports_through_the_cli(tmp_path, examples_dir):

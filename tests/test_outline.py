@@ -36,7 +36,10 @@ def _assert_same(outline, sections, spacing_mm=0.1):
     assert c_o.tolist() == c_s.tolist()
 
 
-@pytest.mark.parametrize("name", ["totem.stl", "inverted_pyramid.stl", "inverted_pyramid_supports.stl"])
+# The bracket's corners are on the 0.1 mm grid, so the diagonals of its side faces cut the
+# mid-planes on scan lines (outline.py's cut() interpolates each mesh edge one way for that).
+@pytest.mark.parametrize("name", ["totem.stl", "inverted_pyramid.stl", "inverted_pyramid_supports.stl",
+                                  "sphere_bores.stl", "bracket.stl"])
 def test_examples_match_the_sections(examples_dir, name):
     part = load_part(examples_dir / name)
     z = mid_planes_mm(layer_count(part.height_mm, 0.03), 0.03)

@@ -88,11 +88,19 @@ def plane_outline(vertices_mm: np.ndarray, faces: np.ndarray, z_mm: np.ndarray) 
 
     def cut(p, q, ip, iq):
         """Point where the plane meets edge p -> q, and a key naming that point."""
+        # Interpolate from the edge's lower-numbered vertex, whichever face asks: the two faces
+        # on an edge have different lone vertices, and interpolating from opposite ends rounds
+        # differently. Their segments then met a hair apart, and a scan line through that
+        # point was counted by both or by neither: examples/stl/bracket.stl, where the diagonals
+        # of the web's side faces cut the mid-planes on scan lines, had 2.5 or 7.5 mm of hatch
+        # too much or too little (and a vector) in 22 of its 500 layers.
+        swap = (ip > iq)[:, None]
+        p, q = np.where(swap, q, p), np.where(swap, p, q)
+        lo, hi = np.minimum(ip, iq), np.maximum(ip, iq)
         t = (zk - p[:, 2]) / (q[:, 2] - p[:, 2])
         xy = p[:, :2] + t[:, None] * (q[:, :2] - p[:, :2])
-        lo, hi = np.minimum(ip, iq), np.maximum(ip, iq)
         key = len(v) + lo * len(v) + hi  # an edge's interior point
-        key = np.where(t <= 0.0, ip, np.where(t >= 1.0, iq, key))  # a vertex on the plane
+        key = np.where(t <= 0.0, lo, np.where(t >= 1.0, hi, key))  # a vertex on the plane
         return xy, key
 
     p_xy, p_key = cut(pa, pb, ia, ib)
