@@ -281,6 +281,11 @@ def _print_plan(console, s: dict) -> None:
     if "sequential" in s:
         q = s["sequential"]
         console.print(f"one part after another: {q['build_time_h']:.2f} h; on one plate: {q['plate_build_time_h']:.2f} h")
+    if s.get("plan_status") == "misses":
+        shown = ", ".join(f"{o['part']}:{o['layer']} ({o['ilt_pred_k'] - 273.15:.0f} °C)" for o in s["outside_layers"][:8])
+        more = " ..." if s["layers_outside_1pct"] > 8 else ""
+        console.print(f"[yellow]warning: the plan misses T_ref: {s['layers_outside_1pct']} tracked layer(s) predicted "
+                      f"outside the 1 % band by its own model: {shown}{more} (plan.json: outside_layers)[/yellow]")
 
 
 @app.command("fit")

@@ -143,8 +143,8 @@ def test_optimize_needs_a_layer_table(tmp_path):
     # a truncated layers.csv / plan.csv raised IndexError (a traceback) in from_csv
     (lambda w: (w / "layers.csv").write_text((w / "layers.csv").read_text()[:3000]),
      "layers.csv: line 22: 11 fields, the header has 17 (truncated or damaged; rerun `planner slice`)"),
-    (lambda w: (w / "plan.csv").write_text((w / "plan.csv").read_text()[:3000]),
-     "plan.csv: line 38: 1 fields, the header has 9 (truncated or damaged; rerun `planner optimize`)"),
+    (lambda w: (w / "plan.csv").write_text((w / "plan.csv").read_text()[:2990].rsplit("\n", 1)[0] + "\ninverted_pyramid"),
+     "fields, the header has 9 (truncated or damaged; rerun `planner optimize`)"),
     # a NaN area was planned around silently
     (lambda w: (w / "layers.csv").write_text((w / "layers.csv").read_text().replace(",17.724100,", ",nan,", 1)),
      "layers.csv: line 5: area_mm2 = nan: expected a finite number >= 0"),
@@ -173,3 +173,23 @@ def test_damaged_layer_table_or_plan_is_one_line_error(tmp_path, examples_dir, d
     assert res.exit_code == 2 and words in res.output, res.output
     assert len(res.output.strip().splitlines()) == 1
     assert not (work / "runs").exists() or not any((work / "runs").iterdir())
+
+
+def test_plan_says_when_it_misses_t_ref(tmp_path, examples_dir):
+    """A plan whose own model predicts layers outside the 1 % band says so: plan_status 'misses',
+    the count and the layers in plan.json and the --json summary, a warning on the terminal,
+    exit 0; a plan that holds says 'holds'."""
+    work = tmp_path / "w"
+    assert run("slice", examples_dir / "inverted_pyramid.stl", "--work", work).exit_code == 0
+    res = run("optimize", "--work", work, "--t-ref", "620C", "--power-only")
+    assert res.exit_code == 0, res.output
+    assert "warning: the plan misses T_ref" in res.output
+    meta = json.loads((work / "plan.json").read_text())["summary"]
+    assert meta["plan_status"] == "misses"
+    assert meta["layers_outside_1pct"] > 0 and meta["outside_layers"]
+    first = meta["outside_layers"][0]
+    assert abs(first["ilt_pred_k"] - first["t_ref_k"]) / first["t_ref_k"] > 0.01
+    res = run("optimize", "--work", work, "--t-ref", "620C", "--json")
+    assert res.exit_code == 0
+    summary = json.loads(res.stdout)
+    assert summary["plan_status"] == "holds" and summary["layers_outside_1pct"] == 0

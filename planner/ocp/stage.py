@@ -15,6 +15,7 @@ from planner.slicing.table import LayerTable
 from planner.thermal.affine import next_ilt
 from planner.thermal.model import ThermalConstants, effective_g
 from planner.thermal.modelfile import ModelFile
+from planner.tracking import relative_error, within_band
 from planner.workspace import Workspace, read_sidecar, sidecar, write_artefact
 
 PLAN_CSV = "plan.csv"
@@ -144,7 +145,7 @@ def _metrics(plate: Plate, data: PlateData, cfg: Config, power: np.ndarray, idt:
     tracked = act.copy()
     tracked[:, : data.buffer_layers] = False
     tref = data.t_ref_k[:, None]
-    rel = np.abs(ilt - tref) / tref
+    rel = relative_error(ilt, tref)
     scan = np.where(act, plate.exposure_s, 0.0) + plate.support_exposure_s
     any_active = act.any(axis=0)
     layer_time = np.where(any_active, scan.sum(axis=0) + cfg.machine.recoat_s + idt, 0.0)
@@ -154,7 +155,7 @@ def _metrics(plate: Plate, data: PlateData, cfg: Config, power: np.ndarray, idt:
     prev_at_high = np.zeros_like(act)
     prev_at_high[:, 1:] = power[:, :-1] >= p.power_max_w - WINDOW_TOL_W
     prev_at_high[:, : data.buffer_layers + 1] = True
-    outside = tracked & (rel > 0.01)
+    outside = tracked & ~within_band(ilt, tref)
     cold_limited = outside & (ilt < tref) & prev_at_high
     # Dwell is the costly actuator: where the power is free (after the buffer) a plan should
     # dwell only at P_low. On a plate the dwell is shared; one part at P_low justifies it.
@@ -172,7 +173,7 @@ def _metrics(plate: Plate, data: PlateData, cfg: Config, power: np.ndarray, idt:
             "layers": int(plate.n_layers[i]),
             "max_tracking_error_pct": float(100 * rel[i, m].max()) if m.any() else 0.0,
             "mean_tracking_error_pct": float(100 * rel[i, m].mean()) if m.any() else 0.0,
-            "layers_within_1pct": int((m & (rel[i] <= 0.01)).sum()),
+            "layers_within_1pct": int((m & within_band(ilt[i], tref[i])).sum()),
             "layers_tracked": int(m.sum()),
             "layers_outside_cold_at_p_high": int(cold_limited[i].sum()),
             "layers_outside_other": int((outside[i] & ~cold_limited[i]).sum()),
@@ -250,22 +251,26 @@ def run_optimize(workspace: Workspace, cfg: Config, config_source: str, model: M
         raise PlannerError(f"--t-ref {unknown[0]}=...: no part {unknown[0]!r} in layers.csv "
                            f"(parts: {', '.join(plate.parts)})")
     data = plate_data(plate, model, cfg, opts)
-    x0 = _warm_start(workspace, plate, data, cfg) if opts.warm_start else None
-    sol = _solve(plate, data, model, cfg, opts, x0)
-
-    ilt, pre = resimulate(data, model.constants, sol.power_w, sol.idt_s)
-    drift = float(np.max(np.abs(ilt - sol.ilt_k)[plate.active])) if plate.active.any() else 0.0
-    if drift > 0.05:
-        raise PlannerError(f"optimize: the solution violates the model by {drift:.3g} K; no plan written", exit_code=3)
+    if model.family == "stack":
+        sol, ilt, pre, rule_ilt, rule_power, rule_idt, x0 = _solve_stack(workspace, table, plate, data, model, cfg, opts)
+    else:
+        x0 = _warm_start(workspace, plate, data, cfg) if opts.warm_start else None
+        sol = _solve(plate, data, model, cfg, opts, x0)
+        ilt, pre = resimulate(data, model.constants, sol.power_w, sol.idt_s)
+        drift = float(np.max(np.abs(ilt - sol.ilt_k)[plate.active])) if plate.active.any() else 0.0
+        if drift > 0.05:
+            raise PlannerError(f"optimize: the solution violates the model by {drift:.3g} K; no plan written", exit_code=3)
+        rule = switched_rule(data.coefficients(model.constants), plate.active, data.ilt0_k, data.t_ref_k,
+                             opts.buffer_layers, cfg.process.power_min_w, cfg.process.power_max_w,
+                             cfg.process.power_nominal_w, opts.max_idt_s, opts.idt_only, opts.power_only)
+        rule_ilt, rule_power, rule_idt = rule.ilt_k, rule.power_w, rule.idt_s
     m = _metrics(plate, data, cfg, sol.power_w, sol.idt_s, ilt)
-
-    rule = switched_rule(data.coefficients(model.constants), plate.active, data.ilt0_k, data.t_ref_k,
-                         opts.buffer_layers, cfg.process.power_min_w, cfg.process.power_max_w,
-                         cfg.process.power_nominal_w, opts.max_idt_s, opts.idt_only, opts.power_only)
-    rule_m = _metrics(plate, data, cfg, rule.power_w, rule.idt_s, rule.ilt_k)
+    rule_m = _metrics(plate, data, cfg, rule_power, rule_idt, rule_ilt)
+    verdict = plan_verdict(plate, data, ilt)
 
     summary = {
         "plan_csv": str(workspace.path(PLAN_CSV)),
+        **verdict,
         "parts": m["parts"],
         "build_time_h": m["build_time_h"],
         "total_idt_min": m["total_idt_min"],
@@ -285,7 +290,8 @@ def run_optimize(workspace: Workspace, cfg: Config, config_source: str, model: M
             "total_idt_min": rule_m["total_idt_min"], "build_time_h": rule_m["build_time_h"],
             "energy_kj": rule_m["energy_kj"], "max_tracking_error_pct": rule_m["max_tracking_error_pct"],
         },
-        "model": {"source": model.source, "provisional": model.provisional, **model.model.to_json_dict()},
+        "model": {"source": model.source, "provisional": model.provisional, "family": model.family,
+                  **model.planning.to_json_dict()},
     }
     if len(plate.parts) > 1 and opts.compare_sequential:
         summary["sequential"] = _sequential(table, plate, model, cfg, opts, summary)
@@ -306,6 +312,87 @@ def run_optimize(workspace: Workspace, cfg: Config, config_source: str, model: M
     meta["summary"]["total_s"] = summary["total_s"]
     write_artefact(workspace.path(PLAN_CSV), rows.to_csv_text(), meta)
     return summary
+
+
+def plan_verdict(plate: Plate, data: PlateData, ilt: np.ndarray, shown: int = 20) -> dict:
+    """Whether the plan holds T_ref by its own model's prediction: ``plan_status`` "holds" when
+    every tracked layer (after the buffer) is predicted within 1 % of its T_ref, else "misses";
+    ``layers_outside_1pct`` the count, ``outside_layers`` the first ``shown`` of them (part,
+    layer, predicted ILT [K], T_ref [K])."""
+    tracked = plate.active.copy()
+    tracked[:, : data.buffer_layers] = False
+    tref = data.t_ref_k[:, None]
+    outside = tracked & ~within_band(ilt, tref)
+    rows = [{"part": plate.parts[i], "layer": int(k + 1), "ilt_pred_k": float(ilt[i, k]), "t_ref_k": float(tref[i, 0])}
+            for i, k in zip(*np.nonzero(outside))]
+    return {"plan_status": "holds" if not rows else "misses", "layers_outside_1pct": len(rows),
+            "outside_layers": rows[:shown]}
+
+
+def stack_plate(table: LayerTable, plate: Plate, data: PlateData, model: ModelFile):
+    """The plate for the stack NLP (planner.ocp.stackproblem), parts in plate order."""
+    from planner.ocp.stackproblem import StackPlate
+    from planner.thermal.stack import PartStack, stack_system
+
+    systems = [stack_system(PartStack.from_table(table, name), model.stack.params, model.constants, model.stack.layout)
+               for name in plate.parts]
+    return StackPlate(systems, plate.exposure_s, data.other_laser_s, plate.active, data.t_ref_k, data.buffer_layers,
+                      model.constants.recoat_s)
+
+
+def _solve_stack(workspace: Workspace, table: LayerTable, plate: Plate, data: PlateData, model: ModelFile, cfg: Config,
+                 opts: OptimizeOptions):
+    """Plan with the stack model; the plan's and the switched rule's trajectories are the exact
+    model's (simulate_plate), not the NLP's."""
+    from planner.ocp.problem import Solution
+    from planner.ocp.stackproblem import plan_stack
+
+    sp = stack_plate(table, plate, data, model)
+    bounds = bounds_of(cfg, opts)
+    start = _previous_schedule(workspace, plate, cfg) if opts.warm_start else None
+    res = plan_stack(sp, bounds, opts.weights, opts.time_limit_s, start_power_w=None if start is None else start[0],
+                     start_idt_s=None if start is None else start[1], max_iter=opts.max_iter)
+    if not res["success"] and res["status"] != "Solved_To_Acceptable_Level":
+        raise PlannerError(
+            f"optimize: IPOPT did not solve the plan ({res['status']} after {res['iterations']} iterations); "
+            "no plan written (try --time-limit, other --weights or --max-idt)",
+            exit_code=3,
+        )
+    traj = res["traj"]
+    ilt, pre = traj.ilt_k.T.copy(), traj.pre_idt_k.T.copy()
+    ilt[~plate.active] = data.ilt0_k[0]
+    pre[~plate.active] = data.ilt0_k[0]
+    sol = Solution(res["power_w"], res["idt_s"], ilt, res["objective"], res["status"], res["success"], res["iterations"],
+                   res["solve_s"], res["build_s"], res["w"], res["lam_x"], res["lam_g"],
+                   solver=f"ipopt (stack model, {res['outer']} solve(s), NLP vs model {res['drift_k']:.2f} K)")
+    # The paper's rule on the same model: nominal power, the cooling mode's dwell after the buffer.
+    power = np.full(plate.shape, cfg.process.power_nominal_w)
+    rule = sp.simulate(power, t_ref=not opts.power_only, max_idt_s=opts.max_idt_s,
+                       idt_s=np.zeros(plate.shape[1]) if opts.power_only else None)
+    rule_idt = rule.idt_s.copy()
+    rule_ilt = np.where(plate.active, rule.ilt_k.T, data.ilt0_k[0])
+    return sol, ilt, pre, rule_ilt, power, rule_idt, start
+
+
+def _previous_schedule(workspace: Workspace, plate: Plate, cfg: Config):
+    """The power (P, N) and dwell (N,) of the workspace's plan.csv if it has this plate's layers."""
+    path = workspace.path(PLAN_CSV)
+    if not path.exists():
+        return None
+    try:
+        old = Plan.from_csv(path)
+    except PlannerError:
+        return None
+    n_p, n_l = plate.shape
+    power = np.full((n_p, n_l), cfg.process.power_nominal_w)
+    idt = np.zeros(n_l)
+    for i, name in enumerate(plate.parts):
+        mine = old.of_part(name) if name in set(old.part) else None
+        if mine is None or len(mine) != plate.n_layers[i]:
+            return None
+        power[i, mine.layer - 1] = mine.power_w
+        idt[mine.layer - 1] = mine.idt_s
+    return power, idt
 
 
 def _plan_rows(plate: Plate, data: PlateData, sol: Solution, ilt, pre, m, cfg) -> Plan:
@@ -334,8 +421,11 @@ def _sequential(table: LayerTable, plate: Plate, model: ModelFile, cfg: Config, 
     for name in plate.parts:
         alone = arrange(table.of_part(name))
         data = plate_data(alone, model, cfg, opts)
-        sol = _solve(alone, data, model, cfg, replace(opts, order=None))
-        ilt, _ = resimulate(data, model.constants, sol.power_w, sol.idt_s)
+        if model.family == "stack":
+            sol, ilt, *_ = _solve_stack(None, table.of_part(name), alone, data, model, cfg, replace(opts, order=None, warm_start=False))
+        else:
+            sol = _solve(alone, data, model, cfg, replace(opts, order=None))
+            ilt, _ = resimulate(data, model.constants, sol.power_w, sol.idt_s)
         m = _metrics(alone, data, cfg, sol.power_w, sol.idt_s, ilt)
         total_h += m["build_time_h"]
         idt_min.append(m["total_idt_min"])

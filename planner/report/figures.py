@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from planner.tracking import within_band
+
 from planner.report.runs import CONVERGING, DIVERGING, MODE_NAMES, PartRun, Sections
 
 DPI = 100
@@ -330,15 +332,13 @@ def run_figure(pr: PartRun, secs: Sections | None, path: Path) -> FigureInfo:
 
 
 def _within_short(pr: PartRun) -> str:
-    rel = np.abs(pr.ilt_k - pr.t_ref_k) / pr.t_ref_k
-    within = np.isfinite(rel) & (rel <= 0.01)
+    within = within_band(pr.ilt_k, pr.t_ref_k)
     rise = f"rise {int(pr.layer[np.argmax(within)])}" if within.any() else "no rise"
     return f"{int(within.sum())} within 1 %, {rise}"
 
 
 def _within_text(pr: PartRun) -> str:
-    rel = np.abs(pr.ilt_k - pr.t_ref_k) / pr.t_ref_k
-    within = np.isfinite(rel) & (rel <= 0.01)
+    within = within_band(pr.ilt_k, pr.t_ref_k)
     rise = f"rise at layer {int(pr.layer[np.argmax(within)])}" if within.any() else "T_ref not reached"
     return f"within 1 %: {int(within.sum())} layers, {rise}"
 

@@ -9,15 +9,15 @@ from __future__ import annotations
 import numpy as np
 
 from planner.runtime.journal import Journal
+from planner.tracking import WITHIN_REL, within_band
 
-WITHIN = 0.01
+WITHIN = WITHIN_REL
 
 
 def part_metrics(layer: np.ndarray, ilt_k: np.ndarray, t_ref_k: float, mode: np.ndarray, power_w: np.ndarray,
                  power_max_w: float) -> dict:
     """Metrics of one part from its journal columns (arrays over its layers, in order)."""
-    rel = np.abs(ilt_k - t_ref_k) / t_ref_k
-    within = np.isfinite(rel) & (rel <= WITHIN)
+    within = within_band(ilt_k, t_ref_k)
     rise = int(layer[np.argmax(within)]) if within.any() else None
     after = layer >= rise if rise is not None else np.zeros(len(layer), bool)
     # After the rise, layers the window cannot hold up: the layer before was already at P_high.

@@ -584,13 +584,15 @@ class PlateTrajectory:
     """A forward simulation of a plate, arrays (n_layers, n_parts) unless said, NaN where a part
     has no layer: ilt_k before each layer, pre_idt_k after its recoat, idt_needed_s each part's
     own need to reach T_ref (NaN without one, inf if unreachable), idt_s (n_layers,) the dwell
-    applied, fused_at_s (n_layers,) when the plate's layers started [s]."""
+    applied, fused_at_s (n_layers,) when the plate's layers started [s]; states_k: per part
+    (n_layers + 1, nn), the nodes before each layer starts (the last: after the last dwell)."""
 
     ilt_k: np.ndarray
     pre_idt_k: np.ndarray
     idt_needed_s: np.ndarray
     idt_s: np.ndarray
     fused_at_s: np.ndarray
+    states_k: list
 
 
 def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_s, recoat_s: float, active,
@@ -615,9 +617,12 @@ def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_
     dwell = np.zeros(n_layers)
     fused = np.zeros(n_layers)
     plate_laser = np.where(act, te + oth, 0.0).max(axis=1)
+    history = [np.empty((n_layers + 1, s.n_nodes)) for s in systems]
     clock = 0.0
     for i in range(n_layers):
         fused[i] = clock
+        for j in range(n_parts):
+            history[j][i] = states[j]
         modes = {}
         for j, sys_ in enumerate(systems):
             if not act[i, j]:
@@ -650,4 +655,6 @@ def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_
             for j, (V, W, rates, x_inf) in modes.items():
                 states[j] = _phase(V, W, rates, x_inf, states[j], d)
         clock += plate_laser[i] + recoat_s + d
-    return PlateTrajectory(ilt, pre, need, dwell, fused)
+    for j in range(n_parts):
+        history[j][n_layers] = states[j]
+    return PlateTrajectory(ilt, pre, need, dwell, fused, history)

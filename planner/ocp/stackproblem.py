@@ -1,0 +1,313 @@
+"""The feed-forward plan as a CasADi NLP over the layer-stack model (planner.thermal.stack).
+
+Decisions for a plate of P parts and N plate layers: power u[p, k] in [0, 1] (P = P_low + (P_high -
+P_low) u), one dwell d[k] >= 0 per layer for the plate (tau_idt = IDT_SCALE_S d), and the stack's
+state X[p, k] (nn nodes, / T_SCALE_K) before layers k = 1..N-1 (multiple shooting: the layer maps
+are equality constraints, so IPOPT's KKT system stays banded).
+
+The layer map is the stack model's own (:func:`planner.thermal.stack.stack_maps` and
+:func:`planner.thermal.stack.layer_maps`): affine up to the dwell, then the laser-off phase
+``x_inf + V exp(-lambda tau) W (x_pre - x_inf)`` with the dwell as a decision. The top's radiation
+and the powder's age make the exact model slightly nonlinear; the NLP takes both at a reference
+trajectory, and :func:`plan_stack` iterates: solve, simulate the plan with the exact model
+(:func:`planner.thermal.stack.simulate_plate`), take that as the next reference, until the NLP's
+temperatures are the model's. The coefficients are parameters, so one built solver serves every
+iteration and every plate of the same shape.
+
+Objective (sums over cells or layers)::
+
+    w_track  * sum_tracked ((ILT - T_ref) / T_ref / 1 %)^2            after the buffer
+  + w_track  * sum_buffer max(0, (ILT - T_ref) / T_ref / 1 %)^2       in the buffer: no overheating
+  + w_idt    * sum tau_idt [s]
+  + w_energy * sum P tau_e [kJ]
+  + w_dpower * sum ((P[k] - P[k-1]) / 10 W)^2
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from planner.errors import PlannerError
+from planner.ocp.problem import DPOWER_UNIT_W, ENERGY_UNIT_J, IDT_SCALE_S, T_SCALE_K, TRACK_UNIT, Bounds, Weights
+from planner.thermal import stack as st
+
+
+@dataclass(frozen=True)
+class StackPlate:
+    """One plate for the stack NLP, arrays (n_parts, n_layers) unless said: exposure_s (own
+    scan), other_laser_s (the rest of the layer's scan), active; t_ref_k (n_parts,); systems:
+    the parts' :class:`planner.thermal.stack.StackSystem`, in the same order."""
+
+    systems: list
+    exposure_s: np.ndarray
+    other_laser_s: np.ndarray
+    active: np.ndarray
+    t_ref_k: np.ndarray
+    buffer_layers: int
+    recoat_s: float
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.active.shape
+
+    @property
+    def n_nodes(self) -> int:
+        return self.systems[0].n_nodes
+
+    def simulate(self, power_w, idt_s=None, t_ref=False, max_idt_s=math.inf) -> st.PlateTrajectory:
+        """The exact model's trajectory under a schedule (power (P, N) [W], dwell (N,) [s]), or in
+        the cooling mode toward T_ref with ``t_ref=True``."""
+        T = np.transpose
+        return st.simulate_plate(self.systems, T(power_w), T(self.exposure_s), T(self.other_laser_s), self.recoat_s,
+                                 T(self.active), idt_s=idt_s, t_ref_k=self.t_ref_k if t_ref else None, max_idt_s=max_idt_s)
+
+
+def _n_coef(nn: int) -> int:
+    return 3 * nn * nn + 4 * nn
+
+
+def cell_coefficients(plate: StackPlate, ref: st.PlateTrajectory, power_min_w: float, span_w: float) -> np.ndarray:
+    """Each cell's scaled layer-map coefficients, (n_coef, P * (N - 1)), part-major, at the
+    reference trajectory ``ref`` (radiation at its top temperatures, powder at its ages).
+
+    Per cell: A (nn x nn, column-major), c0, cu (pre-dwell state = A x + c0 + cu u, scaled),
+    V, W (column-major), lambda * IDT_SCALE_S, x_inf (scaled). A cell without a layer keeps its
+    state (A = V = W = I, the rest 0).
+    """
+    n_p, n_l = plate.shape
+    nn = plate.n_nodes
+    out = np.zeros((_n_coef(nn), n_p, n_l - 1))
+    eye = np.eye(nn)
+    for j, system in enumerate(plate.systems):
+        n_own = len(system)
+        top = ref.states_k[j][:n_own, 0]
+        maps = st.stack_maps(system, top, ref.fused_at_s[:n_own])
+        lm = st.layer_maps(maps, plate.exposure_s[j, :n_own], plate.other_laser_s[j, :n_own] + plate.recoat_s, 0.0)
+        k = min(n_own, n_l - 1)
+        blocks = [
+            lm.pre[:k].transpose(0, 2, 1).reshape(k, -1),  # column-major
+            (lm.pre_offset_k[:k] + power_min_w * lm.pre_gain_k_per_w[:k]) / T_SCALE_K,
+            lm.pre_gain_k_per_w[:k] * span_w / T_SCALE_K,
+            maps.modes_v[:k].transpose(0, 2, 1).reshape(k, -1),
+            maps.modes_w[:k].transpose(0, 2, 1).reshape(k, -1),
+            maps.rates_per_s[:k] * IDT_SCALE_S,
+            maps.x_inf_k[:k] / T_SCALE_K,
+        ]
+        col = np.concatenate(blocks, axis=1)  # (k, n_coef)
+        idle = np.concatenate([eye.ravel(order="F"), np.zeros(2 * nn), eye.ravel(order="F"), eye.ravel(order="F"),
+                               np.zeros(2 * nn)])
+        full = np.tile(idle, (n_l - 1, 1))
+        act = plate.active[j, : n_l - 1].copy()
+        act[k:] = False
+        full[act] = col[act[:k]] if k else full[act]
+        out[:, j, :] = full.T
+    return out.reshape(_n_coef(nn), -1)
+
+
+@lru_cache(maxsize=1)
+def _cell(nn: int):
+    """x_next (scaled) of one cell from its state x (nn), power u, dwell d and coefficients."""
+    import casadi as ca
+
+    x = ca.SX.sym("x", nn)
+    u, d = ca.SX.sym("u"), ca.SX.sym("d")
+    c = ca.SX.sym("c", _n_coef(nn))
+    i = 0
+
+    def take(m):
+        nonlocal i
+        v = c[i: i + m]
+        i += m
+        return v
+
+    A = ca.reshape(take(nn * nn), nn, nn)
+    c0, cu = take(nn), take(nn)
+    V, W = ca.reshape(take(nn * nn), nn, nn), ca.reshape(take(nn * nn), nn, nn)
+    rate, x_inf = take(nn), take(nn)
+    pre = ca.mtimes(A, x) + c0 + cu * u
+    nxt = x_inf + ca.mtimes(V, ca.exp(-rate * d) * ca.mtimes(W, pre - x_inf))
+    return ca.Function("stack_cell", [x, u, d, c], [nxt])
+
+
+class StackProblem:
+    """The NLP for a plate of a given shape, built once; :meth:`solve` takes the data."""
+
+    def __init__(self, n_parts: int, n_layers: int, nn: int, max_iter: int = 300):
+        import casadi as ca
+
+        t0 = time.perf_counter()
+        if n_layers < 2:
+            raise PlannerError("optimize needs at least 2 layers")
+        self.shape = (n_parts, n_layers)
+        self.nn = nn
+        n_p, n_l = n_parts, n_layers
+        m = n_l - 1
+        n_cells = n_p * n_l
+        n_s = n_p * m  # states (each nn wide) and defects
+        self.n_u, self.n_d, self.n_x = n_cells, n_l, n_s * nn
+        u = ca.MX.sym("u", n_cells)
+        d = ca.MX.sym("d", n_l)
+        X = ca.MX.sym("X", nn, n_s)  # column j = part j // m, state before layer j % m + 1
+        x0 = ca.MX.sym("x0", nn, n_p)
+        coef = ca.MX.sym("coef", _n_coef(nn), n_s)
+        # per state j: tracking factor 1 / T_ref / 1 % (0 if untracked), tracking weight, buffer
+        # (one-sided) weight, power-step weight into layer k+1; per cell: energy weight per unit u.
+        track_a, track_w, buffer_w, dpower_w = (ca.MX.sym(n, n_s) for n in ("track_a", "track_w", "buffer_w", "dpower_w"))
+        energy_w = ca.MX.sym("energy_w", n_cells)
+        const = ca.MX.sym("const", 2)  # objective constant, dwell weight per scaled unit
+
+        x_cell = ca.horzcat(*[ca.horzcat(x0[:, p], X[:, p * m: p * m + m - 1]) for p in range(n_p)])
+        u_cell = ca.vertcat(*[u[p * n_l: p * n_l + m] for p in range(n_p)])
+        u_next = ca.vertcat(*[u[p * n_l + 1: p * n_l + n_l] for p in range(n_p)])
+        d_cell = ca.repmat(d[:m], n_p, 1)
+        nxt = _cell(nn).map(n_s)(x_cell, u_cell.T, d_cell.T, coef)
+        defects = ca.reshape(nxt - X, -1, 1)
+        top = X[0, :].T
+        err = track_a * top - 1.0 / TRACK_UNIT
+        over = ca.fmax(err, 0)
+        step = u_next - u_cell
+        objective = (ca.dot(track_w, err * err) + ca.dot(buffer_w, over * over) + const[1] * ca.sum1(d)
+                     + ca.dot(energy_w, u) + ca.dot(dpower_w, step * step) + const[0])
+        w = ca.vertcat(u, d, ca.reshape(X, -1, 1))
+        pars = [ca.reshape(x0, -1, 1), ca.reshape(coef, -1, 1), track_a, track_w, buffer_w, dpower_w, energy_w, const]
+        p = ca.vertcat(*pars)
+        self._psizes = [v.numel() for v in pars]
+        opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False, "ipopt.max_iter": max_iter,
+                "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-6, "ipopt.mu_strategy": "adaptive",
+                "calc_lam_p": False}
+        # The graph is expanded to SX once: evaluating the mapped MX cells cost ~3x more per iteration.
+        self._nlp = ca.Function("stack_nlp", [w, p], [objective, defects]).expand()
+        self._opts = dict(opts)
+        self._solvers = {}
+        self.n_g = n_s * nn
+        self._solver(None)
+        self.build_s = time.perf_counter() - t0
+
+    def _solver(self, time_limit_s: float | None):
+        import casadi as ca
+
+        if time_limit_s not in self._solvers:
+            w, p = ca.SX.sym("w", self._nlp.size1_in(0)), ca.SX.sym("p", self._nlp.size1_in(1))
+            f, g = self._nlp(w, p)
+            opts = dict(self._opts)
+            if time_limit_s is not None:
+                opts["ipopt.max_wall_time"] = float(time_limit_s)
+            self._solvers[time_limit_s] = ca.nlpsol("stack_plan", "ipopt", {"x": w, "p": p, "f": f, "g": g}, opts)
+        return self._solvers[time_limit_s]
+
+    def solve(self, plate: StackPlate, coef: np.ndarray, bounds: Bounds, weights: Weights, x0_states: np.ndarray,
+              w0: np.ndarray, lam_g0=None, lam_x0=None, time_limit_s: float | None = None) -> dict:
+        """Solve for coefficients ``coef`` (:func:`cell_coefficients`) from the start states
+        x0_states (P, nn) [K] and the initial guess w0 ([u, d, X] scaled)."""
+        n_p, n_l = self.shape
+        m = n_l - 1
+        span = bounds.power_max_w - bounds.power_min_w
+        act = plate.active
+        tref = plate.t_ref_k
+        state_layer = np.tile(np.arange(1, n_l), n_p)  # layer whose ILT state j holds (0-based)
+        state_part = np.repeat(np.arange(n_p), m)
+        on = act[state_part, state_layer]
+        tracked = on & (state_layer >= plate.buffer_layers)
+        in_buffer = on & (state_layer < plate.buffer_layers)
+        track_a = np.where(on, T_SCALE_K / tref[state_part] / TRACK_UNIT, 0.0)
+        track_w = np.where(tracked, weights.track, 0.0)
+        buffer_w = np.where(in_buffer, weights.track, 0.0)
+        # power steps into layer k+1 where both layers exist
+        dpower_w = np.where(on & act[state_part, state_layer - 1], weights.dpower * (span / DPOWER_UNIT_W) ** 2, 0.0)
+        energy_w = (weights.energy * np.where(act, plate.exposure_s, 0.0) * span / ENERGY_UNIT_J).ravel()
+        const0 = float(weights.energy * np.sum(np.where(act, plate.exposure_s, 0.0)) * bounds.power_min_w / ENERGY_UNIT_J)
+        const = np.array([const0, weights.idt * IDT_SCALE_S])
+        p = np.concatenate([(np.asarray(x0_states, float) / T_SCALE_K).T.ravel(order="F"), coef.ravel(order="F"),
+                            track_a, track_w, buffer_w, dpower_w, energy_w, const])
+        lbx = np.concatenate([np.zeros(self.n_u), np.zeros(self.n_d), np.full(self.n_x, 0.1)])
+        ubx = np.concatenate([np.ones(self.n_u), np.full(self.n_d, bounds.max_idt_s / IDT_SCALE_S), np.full(self.n_x, 3.0)])
+        u_nom = (bounds.power_nominal_w - bounds.power_min_w) / span
+        if bounds.fix_power:
+            lbx[: self.n_u] = ubx[: self.n_u] = u_nom
+        if bounds.no_dwell:
+            ubx[self.n_u: self.n_u + self.n_d] = 0.0
+        ubx[self.n_u + self.n_d - 1] = 0.0  # nothing follows the last layer's dwell
+        # a cell without a layer: its power does not matter
+        idle = ~act.ravel()
+        lbx[: self.n_u][idle] = ubx[: self.n_u][idle] = u_nom
+        w0 = np.clip(w0, lbx, ubx)
+        t0 = time.perf_counter()
+        args = dict(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
+        if lam_g0 is not None:
+            args.update(lam_g0=lam_g0, lam_x0=lam_x0)
+        solver = self._solver(time_limit_s)
+        res = solver(**args)
+        stats = solver.stats()
+        w = np.asarray(res["x"]).ravel()
+        # IPOPT's interior point stays a hair inside its bounds (or past them by its tolerance):
+        # the plan states powers in the window and dwells >= 0, and no dwell of a microsecond.
+        u = np.clip(w[: self.n_u], 0.0, 1.0).reshape(n_p, n_l)
+        d = w[self.n_u: self.n_u + self.n_d]
+        d = np.where(d * IDT_SCALE_S < 1e-6, 0.0, d)
+        X = w[self.n_u + self.n_d:].reshape(n_p * m, self.nn)
+        return {
+            "power_w": bounds.power_min_w + span * u, "idt_s": d * IDT_SCALE_S,
+            "ilt_k": np.concatenate([np.asarray(x0_states, float)[:, :1], X[:, 0].reshape(n_p, m) * T_SCALE_K], axis=1),
+            "status": stats.get("return_status", "unknown"), "success": bool(stats.get("success", False)),
+            "iterations": int(stats.get("iter_count", 0)), "solve_s": time.perf_counter() - t0,
+            "objective": float(res["f"]), "w": w, "lam_g": np.asarray(res["lam_g"]).ravel(),
+            "lam_x": np.asarray(res["lam_x"]).ravel(),
+        }
+
+
+@lru_cache(maxsize=4)
+def cached_stack_problem(n_parts: int, n_layers: int, nn: int, max_iter: int = 300) -> StackProblem:
+    return StackProblem(n_parts, n_layers, nn, max_iter)
+
+
+def initial_guess(plate: StackPlate, traj: st.PlateTrajectory, power_w, bounds: Bounds) -> np.ndarray:
+    """The scaled decision vector of a schedule and its trajectory (power (P, N) [W])."""
+    n_p, n_l = plate.shape
+    span = bounds.power_max_w - bounds.power_min_w
+    u = (np.asarray(power_w, float) - bounds.power_min_w) / span
+    X = np.concatenate([traj.states_k[j][1:n_l] for j in range(n_p)], axis=0) / T_SCALE_K
+    return np.concatenate([u.ravel(), traj.idt_s / IDT_SCALE_S, X.ravel()])
+
+
+def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s=None, max_outer: int = 5,
+               tol_k: float = 0.5, start_power_w=None, start_idt_s=None, max_iter: int = 300) -> dict:
+    """Plan a plate with the stack model: the NLP at a reference trajectory, re-taken at the plan's
+    exact simulation until the two agree to ``tol_k`` [K] (at most ``max_outer`` solves).
+
+    Starts from the given schedule, else the cooling mode at nominal power. Returns the last
+    solve's result with ``traj`` (the exact simulation of the plan), ``outer`` (solves made) and
+    ``drift_k`` (the largest difference between the NLP's ILT and the exact model's).
+    """
+    n_p, n_l = plate.shape
+    problem = cached_stack_problem(n_p, n_l, plate.n_nodes, max_iter)
+    if start_power_w is None:
+        power = np.where(plate.active, bounds.power_nominal_w, bounds.power_nominal_w)
+        ref = plate.simulate(power, t_ref=not bounds.no_dwell, max_idt_s=bounds.max_idt_s,
+                             idt_s=np.zeros(n_l) if bounds.no_dwell else None)
+    else:
+        power = np.asarray(start_power_w, float)
+        ref = plate.simulate(power, idt_s=np.asarray(start_idt_s, float))
+    x0 = np.array([ref.states_k[j][0] for j in range(n_p)])
+    span = bounds.power_max_w - bounds.power_min_w
+    w0 = initial_guess(plate, ref, power, bounds)
+    lam_g = lam_x = None
+    total_solve = 0.0
+    for outer in range(1, max_outer + 1):
+        coef = cell_coefficients(plate, ref, bounds.power_min_w, span)
+        sol = problem.solve(plate, coef, bounds, weights, x0, w0, lam_g, lam_x, time_limit_s)
+        total_solve += sol["solve_s"]
+        traj = plate.simulate(sol["power_w"], idt_s=sol["idt_s"])
+        ilt_exact = np.transpose(traj.ilt_k)
+        drift = float(np.nanmax(np.abs(np.where(plate.active, ilt_exact - sol["ilt_k"], 0.0))))
+        sol.update(traj=traj, outer=outer, drift_k=drift, build_s=problem.build_s, solve_s=total_solve)
+        if drift <= tol_k or not sol["success"]:
+            break
+        ref = traj
+        w0 = initial_guess(plate, traj, sol["power_w"], bounds)
+        lam_g, lam_x = sol["lam_g"], sol["lam_x"]
+    return sol
