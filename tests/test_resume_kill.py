@@ -159,3 +159,118 @@ def test_a_machine_that_resumes_by_layer_number_keeps_the_interrupted_layer(tmp_
     assert "dwell cut short by a stop request after 31.2 s" in layers["warnings"][1]
     done = resume_run(ws, cfg, "r", max_layers=3)
     assert done["last_layer"] == 3
+
+
+def test_sigkill_at_any_instant_then_resume_latest_gives_the_uninterrupted_build_log(tmp_path, examples_dir):
+    """Issue 17 item 1: 30 SIGKILLs at random instants over a whole closed-loop pyramid run: in its
+    first second (imports, slicing again, the policy: no journal yet), around the journal's
+    creation, in a resume's start-up, and inside layers (exposure, camera reads, dwell cycles)
+    spread over all 333. After each kill `--resume latest` continues the run, or, when the kill
+    came before the journal was complete, says in one line that the run can be started again
+    (and it is). The journal and the build log end as an uninterrupted run's."""
+    import shutil
+
+    w, ref_w = tmp_path / "w", tmp_path / "ref"
+    assert runner.invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(w)]).exit_code == 0
+    shutil.copytree(w, ref_w)  # its own workspace, so that `--resume latest` can only mean the killed run
+    mode = ["--closed-loop", "--t-ref", "620C", "--seed", "7"]
+    assert runner.invoke(app, ["run", *mode, "--work", str(ref_w), "--id", "cut", "--json"]).exit_code == 0
+    journal = w / "runs" / "cut" / "journal.sqlite"
+    start = [sys.executable, "-m", "planner.cli", "run", *mode, "--work", str(w), "--id", "cut", "--json"]
+    resume = [sys.executable, "-m", "planner.cli", "run", "--resume", "latest", "--work", str(w), "--json"]
+    rng = np.random.default_rng(17)
+    targets = ([("time", float(u)) for u in rng.uniform(0.0, 1.2, 4)]
+               + [("created", float(u)) for u in rng.uniform(0.0, 0.012, 5)]
+               + [("time", float(u)) for u in rng.uniform(0.0, 1.2, 3)]
+               + [("layer", int(k), float(u)) for k, u in zip(np.sort(rng.choice(np.arange(1, 333), 18, replace=False)),
+                                                              rng.uniform(0.0, 0.008, 18))])
+    err = tmp_path / "stderr.txt"
+
+    def launch(cmd):
+        with open(err, "wb") as fh:
+            return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=fh), time.monotonic()
+
+    def after_kill():
+        """`--resume latest`; without a complete journal it says so in one line and the run starts again."""
+        if journal.exists():
+            return launch(resume)
+        done = subprocess.run(resume, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, timeout=60)
+        lines = done.stderr.strip().splitlines()
+        assert done.returncode != 0 and len(lines) == 1 and "Traceback" not in done.stderr, done.stderr
+        assert "run" in lines[0] and "start" in lines[0], lines[0]
+        return launch(start)
+
+    def files():
+        return set(os.listdir(journal.parent)) if journal.parent.is_dir() else set()
+
+    kills, finished = 0, False
+    (proc, t0), before = launch(start), set()
+    for target in targets:
+        kind = target[0]
+        if kind == "created" and journal.exists():
+            kind, target = "time", ("time", target[1] * 100)  # the journal is there: in a resume's start-up
+        if kind == "time":
+            while proc.poll() is None and time.monotonic() - t0 < target[1]:
+                time.sleep(0.001)
+        elif kind == "created":  # from the first new file in the run's folder: the journal being made
+            while proc.poll() is None and not files() - before:
+                time.sleep(0.0002)
+            time.sleep(target[1])
+        else:
+            while proc.poll() is None and committed_layers(journal) < target[1]:
+                time.sleep(0.001)
+            time.sleep(target[2])
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait()
+            kills += 1
+        else:
+            assert proc.returncode == 0, err.read_text()
+            finished = True
+            break
+        before = files()
+        proc, t0 = after_kill()
+    if not finished:
+        assert proc.wait(timeout=120) == 0, err.read_text()
+    assert kills >= 30
+    ref = Journal(ref_w / "runs" / "cut" / "journal.sqlite").dump()
+    cut = Journal(journal).dump()
+    assert len(cut["layers"]) == 333
+    for table in ("layers", "part_layers", "snapshots"):
+        assert cut[table] == ref[table], table
+    for ws in (w, ref_w):
+        assert runner.invoke(app, ["export", "--work", str(ws)]).exit_code == 0
+    assert (w / "runs" / "cut" / "build_log.csv").read_text() == (ref_w / "runs" / "cut" / "build_log.csv").read_text()
+
+
+def test_a_journal_killed_at_its_creation_is_named_and_the_run_starts_again(tmp_path, examples_dir):
+    """What a kill at the journal's creation left before journals were created whole (an empty
+    file, or tables without meta), and a run folder without a journal: `--resume` says in one line
+    that nothing was built and the run can be started again; starting it again replaces the stub."""
+    import sqlite3
+
+    w = tmp_path / "w"
+    assert runner.invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(w)]).exit_code == 0
+    stub = w / "runs" / "s" / "journal.sqlite"
+    stub.parent.mkdir(parents=True)
+    (w / "runs" / "bare").mkdir()
+    for content in ("empty", "schema"):
+        stub.write_bytes(b"")
+        if content == "schema":
+            con = sqlite3.connect(stub)
+            con.executescript("CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);"
+                              "CREATE TABLE layers (layer INTEGER PRIMARY KEY);")
+            con.close()
+        for run in ("s", "bare"):
+            res = runner.invoke(app, ["run", "--resume", run, "--work", str(w)])
+            assert res.exit_code == 2, res.output
+            assert "nothing was built" in res.output and f"--id {run}" in res.output, res.output
+    later = time.time() + 5
+    os.utime(w / "runs" / "bare", (later, later))  # 'bare' was started last
+    res = runner.invoke(app, ["run", "--resume", "latest", "--work", str(w)])
+    assert res.exit_code == 2 and "run bare was stopped before its journal was complete" in res.output, res.output
+    for run in ("s", "bare"):
+        res = runner.invoke(app, ["run", "--uncontrolled", "--work", str(w), "--id", run, "--json"])
+        assert res.exit_code == 0, res.output
+        with Journal(w / "runs" / run / "journal.sqlite") as j:
+            assert j.last_layer() == 333 and j.meta()["run"] == run

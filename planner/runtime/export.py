@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import datetime as dt
 from pathlib import Path
-
 
 from planner.errors import PlannerError
 from planner.runtime.journal import Journal
@@ -14,19 +14,37 @@ def runs_dir(workspace: Workspace) -> Path:
     return workspace.path("runs")
 
 
-def resolve_run(workspace: Workspace, run: str | None) -> Path:
-    """The journal of run ``run`` (an id, or a path), default the latest run in the workspace."""
+def resolve_run(workspace: Workspace, run: str | None, unstarted: bool = False) -> Path:
+    """The journal of run ``run`` (an id, or a path), default the latest run in the workspace.
+
+    ``unstarted`` (for `--resume`): a run whose folder holds no complete journal, because it was
+    stopped before the journal was created whole, counts too (as the latest when it was started
+    last) and is refused with the one line that says it can be started again.
+    """
     base = runs_dir(workspace)
     if run:
         p = Path(run)
         for candidate in (p / "journal.sqlite", p, base / run / "journal.sqlite"):
             if candidate.is_file():
                 return candidate
+        if unstarted and (base / run).is_dir():
+            raise _not_started(run)
         raise PlannerError(f"run {run!r}: no journal in {base / run} (runs: {', '.join(_ids(base)) or 'none'})")
     ids = _ids(base)
-    if not ids:
+    stopped = _unstarted_ids(base) if unstarted else []
+    if not ids and not stopped:
+        if unstarted:
+            raise PlannerError(f"{base}: no runs yet, nothing to resume; start one with `planner run`")
         raise PlannerError(f"{base}: no runs yet; run `planner run` first")
-    return base / by_start(base)[-1] / "journal.sqlite"
+    latest = sorted(ids + stopped, key=lambda i: (_created(base / i / "journal.sqlite"), i))[-1]
+    if latest in stopped:
+        raise _not_started(latest)
+    return base / latest / "journal.sqlite"
+
+
+def _not_started(run: str) -> PlannerError:
+    return PlannerError(f"run {run} was stopped before its journal was complete, so nothing was built: start it "
+                        f"again with the same options (`planner run ... --id {run}`)")
 
 
 def by_start(base: Path) -> list[str]:
@@ -36,12 +54,28 @@ def by_start(base: Path) -> list[str]:
 
 def _created(path: Path) -> str:
     """When the run started (the journal's ISO ``created``), '' if unreadable: the latest run is
-    the one started last, whatever its id (``--run-id`` names need not sort by time)."""
+    the one started last, whatever its id (``--run-id`` names need not sort by time). A run with
+    no journal, or a journal without meta, was started when its folder or file was last changed."""
     try:
         with Journal(path) as j:
-            return str(j.meta().get("created", ""))
+            created = j.meta().get("created")
+        if created:
+            return str(created)
     except PlannerError:
+        pass
+    where = path if path.exists() else path.parent
+    try:
+        return dt.datetime.fromtimestamp(where.stat().st_mtime).isoformat(timespec="seconds")
+    except OSError:
         return ""
+
+
+def _unstarted_ids(base: Path) -> list[str]:
+    """Run folders without a journal (a run stopped before its journal was created whole)."""
+    if not base.is_dir():
+        return []
+    return sorted(p.name for p in base.iterdir()
+                  if p.is_dir() and not p.name.startswith(".") and not (p / "journal.sqlite").exists())
 
 
 def _ids(base: Path) -> list[str]:

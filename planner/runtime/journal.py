@@ -25,13 +25,16 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import sqlite3
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from planner.errors import PlannerError
+from planner.workspace import _UMASK
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -109,6 +112,44 @@ class Journal:
                 self.db.execute("SELECT 1 FROM layers LIMIT 1")
         except sqlite3.DatabaseError as exc:
             raise PlannerError(f"{self.path}: not a readable run journal ({exc})") from None
+
+    @classmethod
+    def create(cls, path: Path, meta: dict) -> "Journal":
+        """A new journal at ``path`` with its schema and ``meta``, complete or not at all.
+
+        Both are written in one transaction to a temporary file beside ``path``, which is renamed
+        into place: a run killed while it creates its journal leaves no journal (and at most a
+        temporary file that the next start removes), never one without tables or meta, which
+        `--resume` could not continue and a new start would not replace (issue 17, item 1).
+        """
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        remove_leftovers(path)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        os.close(fd)
+        try:
+            db = sqlite3.connect(tmp, isolation_level=None)
+            try:
+                db.execute("BEGIN IMMEDIATE")
+                for statement in SCHEMA.split(";"):
+                    if statement.strip():
+                        db.execute(statement)
+                db.executemany("INSERT INTO meta VALUES (?, ?)",
+                               [(k, json.dumps(v, default=_json_default)) for k, v in meta.items()])
+                db.execute("COMMIT")
+            finally:
+                db.close()
+            with open(tmp, "rb+") as fh:  # the pages on disk before the name points at them
+                os.fsync(fh.fileno())
+            os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; a journal is an ordinary file
+            os.replace(tmp, path)
+        except sqlite3.DatabaseError as exc:
+            raise PlannerError(f"{path}: cannot create the run journal ({exc})") from None
+        except OSError as exc:
+            raise PlannerError(f"{path}: cannot create the run journal ({exc.strerror or exc.__class__.__name__})") from None
+        finally:
+            remove_leftovers(path)
+        return cls(path)
 
     def close(self) -> None:
         self.db.close()
@@ -235,6 +276,41 @@ class Journal:
             "events": [tuple(r) for r in self.db.execute(
                 "SELECT layer, time_s, level, message FROM events WHERE level != 'info' ORDER BY layer, time_s, message")],
         }
+
+
+def is_stub(path: Path) -> bool:
+    """Whether ``path`` is the journal of a run killed while it created it, by a planner from before
+    journals were created whole (an empty file, or tables without meta or layers): nothing was built
+    and the run can be started again. Read-only; a damaged file is not a stub."""
+    try:
+        con = sqlite3.connect(f"{Path(path).resolve().as_uri()}?mode=ro", uri=True)
+        try:
+            tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            return not any(name in tables and con.execute(f"SELECT COUNT(*) FROM {name}").fetchone()[0]
+                           for name in ("meta", "layers"))
+        finally:
+            con.close()
+    except sqlite3.Error:
+        return False
+
+
+def remove(path: Path) -> None:
+    """Remove a journal file with its WAL and shared-memory files."""
+    for p in (Path(path), Path(f"{path}-wal"), Path(f"{path}-shm"), Path(f"{path}-journal")):
+        try:
+            p.unlink()
+        except FileNotFoundError:
+            pass
+
+
+def remove_leftovers(path: Path) -> None:
+    """Remove the temporary files of a journal creation that was killed (``.NAME.*.tmp*``)."""
+    path = Path(path)
+    for leftover in path.parent.glob(f".{path.name}.*.tmp*"):
+        try:
+            leftover.unlink()
+        except OSError:
+            pass
 
 
 def _columns(cur) -> dict[str, np.ndarray]:

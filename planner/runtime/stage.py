@@ -11,6 +11,7 @@ import planner
 from planner.config import Config
 from planner.errors import PlannerError
 from planner.runtime.export import resolve_run, runs_dir
+from planner.runtime import journal as journal_file
 from planner.runtime.journal import Journal
 from planner.runtime.machines.base import MachineError
 from planner.runtime.metrics import mpc_law_layers, run_metrics
@@ -172,23 +173,30 @@ def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOp
     run_id = opts.run_id or new_run_id(workspace, opts.mode)
     path = runs_dir(workspace) / run_id / "journal.sqlite"
     if path.exists():
-        raise PlannerError(f"{path}: run {run_id} exists; use --resume {run_id}")
+        if not journal_file.is_stub(path):
+            raise PlannerError(f"{path}: run {run_id} exists; use --resume {run_id}")
+        notify(f"run {run_id}: replacing its empty journal (the run was killed while it created it)")
+        journal_file.remove(path)
+    meta = dict(
+        run=run_id, mode=opts.mode, seed=opts.seed, static_idt_s=opts.static_idt_s, machine=opts.machine,
+        parts=table.parts, t_ref_k=t_ref, power_min_w=cfg.process.power_min_w,
+        power_max_w=cfg.process.power_max_w, config=cfg.to_dict(), config_source=config_source,
+        layers_sha256=sha256_file(layers_path),
+        plan_sha256=sha256_file(workspace.path("plan.csv")) if workspace.path("plan.csv").exists() else None,
+        buffer_layers=opts.buffer_layers, faults=opts.faults, planner_version=planner.__version__,
+        mpc={"mpc": opts.mpc, "mpc_horizon": opts.mpc_horizon, "online_model": opts.online_model,
+             "mpc_budget_s": opts.mpc_budget_s, "mpc_replan_dwell": opts.mpc_replan_dwell,
+             "mpc_model_gain": opts.mpc_model_gain, "mpc_solver": opts.mpc_solver,
+             "mpc_max_offset_k": opts.mpc_max_offset_k},
+        created=dt.datetime.now().isoformat(timespec="seconds"), finished=False,
+    )
     machine = make_machine(opts, cfg, table, loops)
-    journal = Journal(path, create=True)
     try:
-        journal.set_meta(
-            run=run_id, mode=opts.mode, seed=opts.seed, static_idt_s=opts.static_idt_s, machine=opts.machine,
-            parts=table.parts, t_ref_k=t_ref, power_min_w=cfg.process.power_min_w,
-            power_max_w=cfg.process.power_max_w, config=cfg.to_dict(), config_source=config_source,
-            layers_sha256=sha256_file(layers_path),
-            plan_sha256=sha256_file(workspace.path("plan.csv")) if workspace.path("plan.csv").exists() else None,
-            buffer_layers=opts.buffer_layers, faults=opts.faults, planner_version=planner.__version__,
-            mpc={"mpc": opts.mpc, "mpc_horizon": opts.mpc_horizon, "online_model": opts.online_model,
-                 "mpc_budget_s": opts.mpc_budget_s, "mpc_replan_dwell": opts.mpc_replan_dwell,
-                 "mpc_model_gain": opts.mpc_model_gain, "mpc_solver": opts.mpc_solver,
-                 "mpc_max_offset_k": opts.mpc_max_offset_k},
-            created=dt.datetime.now().isoformat(timespec="seconds"), finished=False,
-        )
+        journal = Journal.create(path, meta)
+    except BaseException:
+        machine.stop()
+        raise
+    try:
         from planner.runtime.journal import LayerRecord
         from planner.runtime.run import _snap_and_read
 
@@ -216,7 +224,11 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
                notify=lambda m: None, max_layers: int | None = None) -> dict:
     from planner.config import config_from_dict
 
-    path = resolve_run(workspace, run)
+    path = resolve_run(workspace, run, unstarted=True)
+    if journal_file.is_stub(path):
+        rid = path.parent.name
+        raise PlannerError(f"run {rid} was killed while it created its journal, so nothing was built: start it "
+                           f"again with the same options (`planner run ... --id {rid}`)")
     journal = Journal(path)
     try:
         meta = journal.meta()
