@@ -23,6 +23,8 @@ import planner
 from planner.errors import PlannerError
 
 DEFAULT_WORK = Path("planner-work")
+LOCK_NAME = ".planner.lock"  # planner.locks: writers of artefacts exclusive, a run's inputs shared
+LOCK_WAIT_S = 60.0  # the longest a command waits for the workspace's lock (a run reads for ~1 s)
 _UMASK = os.umask(0)
 os.umask(_UMASK)
 
@@ -40,6 +42,13 @@ class Workspace:
         except OSError as exc:
             raise PlannerError(f"{self.root}: cannot create workspace ({exc.strerror})") from None
         return self
+
+    @contextlib.contextmanager
+    def reading(self) -> Iterator[None]:
+        """Hold the workspace's lock shared: no command renames artefacts into place meanwhile,
+        so what is read (and hashed) in the block is one consistent set of them."""
+        with _locked(self.root / LOCK_NAME, exclusive=False):
+            yield
 
     def require(self, name: str, made_by: str) -> Path:
         """Path of an artefact that an earlier command must have written."""
@@ -84,17 +93,42 @@ def atomic_files(*paths: Path) -> Iterator[list[Path]]:
             os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; artefacts are ordinary files
             temps.append(Path(tmp))
         yield temps
-        # The sidecar (last path) is renamed last: a table without its sidecar is incomplete.
-        for tmp, p in zip(temps, paths):
-            try:
-                os.replace(tmp, p)
-            except OSError as exc:
-                raise PlannerError(f"{p}: cannot write: {exc.strerror or exc.__class__.__name__}") from None
+        # The sidecar (last path) is renamed last: a table without its sidecar is incomplete. In a
+        # workspace the renames hold its lock, so that two commands writing the same artefact
+        # leave one's pair, never a table of one with the sidecar of the other, and a run reading
+        # its inputs sees them all from before or all from after.
+        folder = Path(paths[0]).parent
+        workspace = any(Path(p).name == "layers.csv" for p in paths) or any(
+            (folder / name).exists() for name in (LOCK_NAME, "layers.csv"))
+        with _locked(folder / LOCK_NAME, exclusive=True) if workspace else contextlib.nullcontext():
+            for tmp, p in zip(temps, paths):
+                try:
+                    os.replace(tmp, p)
+                except OSError as exc:
+                    raise PlannerError(f"{p}: cannot write: {exc.strerror or exc.__class__.__name__}") from None
         temps = []
     finally:
         for tmp in temps:
             with contextlib.suppress(FileNotFoundError):
                 tmp.unlink()
+
+
+@contextlib.contextmanager
+def _locked(path: Path, exclusive: bool) -> Iterator[None]:
+    from planner import locks
+
+    try:
+        release = locks.acquire(path, exclusive=exclusive, wait_s=LOCK_WAIT_S,
+                                command="planner (writing artefacts)" if exclusive else "planner run (reading its inputs)")
+    except locks.LockBusy as busy:
+        raise PlannerError(f"{path.parent}: the workspace has been locked by {busy.who()} for {LOCK_WAIT_S:g} s; "
+                           "try again when it is done") from None
+    except OSError as exc:
+        raise PlannerError(f"{path}: cannot lock the workspace ({exc.strerror or exc.__class__.__name__})") from None
+    try:
+        yield
+    finally:
+        release()
 
 
 def write_text_atomic(path: Path, text: str) -> None:

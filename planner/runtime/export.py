@@ -28,7 +28,7 @@ def resolve_run(workspace: Workspace, run: str | None, unstarted: bool = False) 
             if candidate.is_file():
                 return candidate
         if unstarted and (base / run).is_dir():
-            raise _not_started(run)
+            raise _not_started(base, run)
         raise PlannerError(f"run {run!r}: no journal in {base / run} (runs: {', '.join(_ids(base)) or 'none'})")
     ids = _ids(base)
     stopped = _unstarted_ids(base) if unstarted else []
@@ -38,11 +38,16 @@ def resolve_run(workspace: Workspace, run: str | None, unstarted: bool = False) 
         raise PlannerError(f"{base}: no runs yet; run `planner run` first")
     latest = sorted(ids + stopped, key=lambda i: (_created(base / i / "journal.sqlite"), i))[-1]
     if latest in stopped:
-        raise _not_started(latest)
+        raise _not_started(base, latest)
     return base / latest / "journal.sqlite"
 
 
-def _not_started(run: str) -> PlannerError:
+def _not_started(base: Path, run: str) -> PlannerError:
+    from planner import locks
+
+    busy = locks.busy(base / run / "journal.lock")
+    if busy is not None:
+        return PlannerError(f"run {run} is in use by {busy.who()}: it is starting; wait for it to end, or stop it first")
     return PlannerError(f"run {run} was stopped before its journal was complete, so nothing was built: start it "
                         f"again with the same options (`planner run ... --id {run}`)")
 

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -164,53 +166,105 @@ def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOp
               notify=lambda m: None) -> dict:
     if opts.mode not in MODES:
         raise PlannerError(f"run mode {opts.mode!r}: expected one of {', '.join(MODES)}")
-    layers_path = workspace.require("layers.csv", "planner slice PART.stl")
-    table = LayerTable.from_csv(layers_path)
-    loops = _loops(workspace, cfg)
-    t_ref = _t_ref(opts, cfg, table.parts)
-    ctx = _context(table, cfg, t_ref, loops)
-    policy = _policy(opts, cfg, workspace, table, ctx)
-    run_id = opts.run_id or new_run_id(workspace, opts.mode)
-    path = runs_dir(workspace) / run_id / "journal.sqlite"
-    if path.exists():
-        if not journal_file.is_stub(path):
-            raise PlannerError(f"{path}: run {run_id} exists; use --resume {run_id}")
-        notify(f"run {run_id}: replacing its empty journal (the run was killed while it created it)")
-        journal_file.remove(path)
-    meta = dict(
-        run=run_id, mode=opts.mode, seed=opts.seed, static_idt_s=opts.static_idt_s, machine=opts.machine,
-        parts=table.parts, t_ref_k=t_ref, power_min_w=cfg.process.power_min_w,
-        power_max_w=cfg.process.power_max_w, config=cfg.to_dict(), config_source=config_source,
-        layers_sha256=sha256_file(layers_path),
-        plan_sha256=sha256_file(workspace.path("plan.csv")) if workspace.path("plan.csv").exists() else None,
-        buffer_layers=opts.buffer_layers, faults=opts.faults, planner_version=planner.__version__,
-        mpc={"mpc": opts.mpc, "mpc_horizon": opts.mpc_horizon, "online_model": opts.online_model,
-             "mpc_budget_s": opts.mpc_budget_s, "mpc_replan_dwell": opts.mpc_replan_dwell,
-             "mpc_model_gain": opts.mpc_model_gain, "mpc_solver": opts.mpc_solver,
-             "mpc_max_offset_k": opts.mpc_max_offset_k},
-        created=dt.datetime.now().isoformat(timespec="seconds"), finished=False,
-    )
-    machine = make_machine(opts, cfg, table, loops)
-    try:
-        journal = Journal.create(path, meta)
-    except BaseException:
-        machine.stop()
-        raise
-    try:
-        from planner.runtime.journal import LayerRecord
-        from planner.runtime.run import _snap_and_read
-
-        reader = Reader(ctx, cfg.camera)
+    with contextlib.ExitStack() as held:
+        with workspace.reading():  # the inputs, and their hashes in the meta, are one set
+            layers_path = workspace.require("layers.csv", "planner slice PART.stl")
+            table = LayerTable.from_csv(layers_path)
+            loops = _loops(workspace, cfg)
+            t_ref = _t_ref(opts, cfg, table.parts)
+            ctx = _context(table, cfg, t_ref, loops)
+            policy = _policy(opts, cfg, workspace, table, ctx)
+            run_id, path = _claim_run(held, workspace, opts, notify)
+            meta = dict(
+                run=run_id, mode=opts.mode, seed=opts.seed, static_idt_s=opts.static_idt_s, machine=opts.machine,
+                parts=table.parts, t_ref_k=t_ref, power_min_w=cfg.process.power_min_w,
+                power_max_w=cfg.process.power_max_w, config=cfg.to_dict(), config_source=config_source,
+                layers_sha256=sha256_file(layers_path),
+                plan_sha256=sha256_file(workspace.path("plan.csv")) if workspace.path("plan.csv").exists() else None,
+                buffer_layers=opts.buffer_layers, faults=opts.faults, planner_version=planner.__version__,
+                mpc={"mpc": opts.mpc, "mpc_horizon": opts.mpc_horizon, "online_model": opts.online_model,
+                     "mpc_budget_s": opts.mpc_budget_s, "mpc_replan_dwell": opts.mpc_replan_dwell,
+                     "mpc_model_gain": opts.mpc_model_gain, "mpc_solver": opts.mpc_solver,
+                     "mpc_max_offset_k": opts.mpc_max_offset_k},
+                created=dt.datetime.now().isoformat(timespec="seconds"), finished=False,
+            )
+        machine = make_machine(opts, cfg, table, loops)
         try:
-            machine.start_job(1)
-            # The ILT before the first layer: a frame of the plate before anything is exposed.
-            first, _ = _snap_and_read(machine, reader, 1, LayerRecord(0, "", 0.0), 0, ctx.snapshot_s)
-        except MachineError as exc:
-            _machine_failed(machine, journal, run_id, exc)
-        return _drive(machine, policy, journal, ctx, reader, 1, first, opts, progress, notify)
-    finally:
-        machine.stop()
-        journal.close()
+            journal = Journal.create(path, meta)
+        except BaseException:
+            machine.stop()
+            raise
+        try:
+            from planner.runtime.journal import LayerRecord
+            from planner.runtime.run import _snap_and_read
+
+            reader = Reader(ctx, cfg.camera)
+            try:
+                machine.start_job(1)
+                # The ILT before the first layer: a frame of the plate before anything is exposed.
+                first, _ = _snap_and_read(machine, reader, 1, LayerRecord(0, "", 0.0), 0, ctx.snapshot_s)
+            except MachineError as exc:
+                _machine_failed(machine, journal, run_id, exc)
+            return _drive(machine, policy, journal, ctx, reader, 1, first, opts, progress, notify)
+        finally:
+            machine.stop()
+            journal.close()
+
+
+def _journal_lock(path: Path) -> Path:
+    return path.with_name("journal.lock")
+
+
+def _lock_run(held: contextlib.ExitStack, path: Path, command: str) -> None:
+    """Hold run ``path``'s journal lock until ``held`` closes; another holder is one line naming it."""
+    from planner import locks
+
+    try:
+        held.callback(locks.acquire(_journal_lock(path), command=command))
+    except locks.LockBusy as busy:
+        raise PlannerError(f"run {path.parent.name} is in use by {busy.who()}: wait for it to end, or stop it "
+                           "first") from None
+    except OSError as exc:
+        raise PlannerError(f"{_journal_lock(path)}: cannot lock the run ({exc.strerror or exc.__class__.__name__})") from None
+
+
+def _claim_run(held: contextlib.ExitStack, workspace: Workspace, opts: RunOptions, notify) -> tuple[str, Path]:
+    """The new run's id and journal path, its lock held in ``held``. Until its journal exists, the
+    run's folder is removed again if the start fails (a kill leaves it: `--resume` names it)."""
+    for _ in range(100):
+        run_id = opts.run_id or new_run_id(workspace, opts.mode)
+        path = runs_dir(workspace) / run_id / "journal.sqlite"
+        attempt = contextlib.ExitStack()
+        try:
+            _lock_run(attempt, path, f"planner run --{opts.mode} --id {run_id}")
+        except PlannerError:
+            if opts.run_id:
+                raise
+            continue  # another run took this time stamp's id just now: the next one
+        with attempt:
+            if path.exists():
+                if not opts.run_id:
+                    continue
+                if not journal_file.is_stub(path):
+                    raise PlannerError(f"{path}: run {run_id} exists; use --resume {run_id}")
+                notify(f"run {run_id}: replacing its empty journal (the run was killed while it created it)")
+                journal_file.remove(path)
+            held.enter_context(attempt.pop_all())
+            held.callback(_remove_unstarted, path)  # runs before the lock's release
+            return run_id, path
+    raise PlannerError(f"{runs_dir(workspace)}: no free run id; give one with --id")
+
+
+def _remove_unstarted(path: Path) -> None:
+    """A start that failed before its journal was created leaves no run folder behind."""
+    if path.exists():
+        return
+    journal_file.remove_leftovers(path)
+    _journal_lock(path).unlink(missing_ok=True)
+    try:
+        path.parent.rmdir()
+    except OSError:
+        pass
 
 
 def _machine_failed(machine, journal: Journal, run_id: str, exc: Exception):
@@ -224,12 +278,19 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
                notify=lambda m: None, max_layers: int | None = None) -> dict:
     from planner.config import config_from_dict
 
+    held = contextlib.ExitStack()
     path = resolve_run(workspace, run, unstarted=True)
+    _lock_run(held, path, f"planner run --resume {path.parent.name}")
     if journal_file.is_stub(path):
+        held.close()
         rid = path.parent.name
         raise PlannerError(f"run {rid} was killed while it created its journal, so nothing was built: start it "
                            f"again with the same options (`planner run ... --id {rid}`)")
-    journal = Journal(path)
+    try:
+        journal = Journal(path)
+    except BaseException:
+        held.close()
+        raise
     try:
         meta = journal.meta()
         if meta.get("finished"):
@@ -271,6 +332,7 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
         if "machine" in locals():
             machine.stop()
         journal.close()
+        held.close()
 
 
 def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, first: int, pending, opts: RunOptions,
