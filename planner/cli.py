@@ -405,7 +405,8 @@ def run_cmd(
             if any([closed_loop, heating_only, open_loop, uncontrolled, static_idt is not None, excite, mpc,
                     online_model, mpc_replan_dwell, mpc_model_gain, mpc_max_offset != 50.0]):
                 raise PlannerError("--resume continues a run with its own mode; give no mode with it")
-            summary = resume_run(ws, cfg, None if resume == "latest" else resume, progress, notify)
+            summary = resume_run(ws, cfg, None if resume == "latest" else resume, progress, notify,
+                                 config_source=source)
         else:
             modes = [m for m, on in (("closed-loop", closed_loop), ("heating-only", heating_only),
                                      ("open-loop", open_loop), ("uncontrolled", uncontrolled),

@@ -186,6 +186,7 @@ def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOp
                      "mpc_budget_s": opts.mpc_budget_s, "mpc_replan_dwell": opts.mpc_replan_dwell,
                      "mpc_model_gain": opts.mpc_model_gain, "mpc_solver": opts.mpc_solver,
                      "mpc_max_offset_k": opts.mpc_max_offset_k},
+                inputs=_inputs(workspace, opts),
                 created=dt.datetime.now().isoformat(timespec="seconds"), finished=False,
             )
         machine = make_machine(opts, cfg, table, loops)
@@ -209,6 +210,61 @@ def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOp
         finally:
             machine.stop()
             journal.close()
+
+
+def _inputs(workspace: Workspace, opts: RunOptions) -> dict[str, str | None]:
+    """The workspace files the run reads, name -> SHA-256 (None: absent, a built-in default stands
+    in), recorded at the start so that a resume continues on the same ones (_check_inputs)."""
+    names = ["layers.csv", "layers.json"]
+    if opts.mode in ("open-loop", "closed-loop", "heating-only"):
+        names.append("plan.csv")  # the open loop's schedule, the controller's feed-forward when there
+    if opts.mode in ("closed-loop", "heating-only"):
+        names.append("heating_model.json")
+    if opts.mpc:
+        names.append("model.json")
+    return {n: sha256_file(workspace.path(n)) if workspace.path(n).is_file() else None for n in names}
+
+
+def _check_inputs(workspace: Workspace, meta: dict, cfg_now: Config, config_source: str | None) -> None:
+    """Refuse to resume on an input (layer table, plan, models, config) other than the run's own."""
+    rid = meta["run"]
+    recorded = meta.get("inputs")
+    if recorded is None:  # a journal from before the inputs were recorded: what it has
+        recorded = {"layers.csv": meta["layers_sha256"]}
+        if meta["mode"] in ("open-loop", "closed-loop", "heating-only") and "plan_sha256" in meta:
+            recorded["plan.csv"] = meta["plan_sha256"]
+    for name, then in recorded.items():
+        path = workspace.path(name)
+        now = sha256_file(path) if path.is_file() else None
+        if now == then:
+            continue
+        if then is None:
+            why = (f"was not in the workspace when run {rid} started (it ran without it); move it away to "
+                   "resume the run, or start a new one")
+        elif now is None:
+            why = f"is gone since run {rid} started; put it back (SHA-256 {then[:12]}...) to resume the run"
+        else:
+            why = (f"changed since run {rid} started (SHA-256 {then[:12]}... then, {now[:12]}... now); restore it "
+                   "to resume the run, or start a new one")
+        raise PlannerError(f"{path}: {why}")
+    from planner.config import config_from_dict
+
+    then_cfg = config_from_dict(meta["config"], source=f"run {rid}'s journal").to_dict()
+    now_cfg = cfg_now.to_dict()
+    changed = [(f"{sec}.{key}", now_cfg.get(sec, {}).get(key), value)
+               for sec, keys in then_cfg.items() for key, value in keys.items()
+               if now_cfg.get(sec, {}).get(key) != value]
+    if changed:
+        key, now, then = changed[0]
+        more = f" (and {len(changed) - 1} more)" if len(changed) > 1 else ""
+        source = config_source or "the config given"
+        started = meta.get("config_source") or "its config"
+        raise PlannerError(f"{source}: {key} = {_shown(now)} now, {_shown(then)} when run {rid} started{more} (from "
+                           f"{started}); resume with the run's config (--config FILE), or start a new run")
+
+
+def _shown(value) -> str:
+    return f"{value:g}" if isinstance(value, float) else repr(value)
 
 
 def _journal_lock(path: Path) -> Path:
@@ -275,7 +331,9 @@ def _machine_failed(machine, journal: Journal, run_id: str, exc: Exception):
 
 
 def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progress=lambda i: None,
-               notify=lambda m: None, max_layers: int | None = None) -> dict:
+               notify=lambda m: None, max_layers: int | None = None, config_source: str | None = None) -> dict:
+    """Continue run ``run`` (None: the latest) from its journal, on the inputs and with the settings
+    it started with: ``cfg_default`` (loaded from ``config_source``) must be the run's config."""
     from planner.config import config_from_dict
 
     held = contextlib.ExitStack()
@@ -296,17 +354,17 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
         if meta.get("finished"):
             raise PlannerError(f"run {meta['run']} is finished ({journal.last_layer()} layers); nothing to resume")
         cfg = config_from_dict(meta["config"], source=f"{path} (config of the run)")
-        layers_path = workspace.require("layers.csv", "planner slice PART.stl")
-        if sha256_file(layers_path) != meta["layers_sha256"]:
-            raise PlannerError(f"{layers_path}: changed since run {meta['run']} started; cannot resume it")
-        table = LayerTable.from_csv(layers_path)
-        loops = _loops(workspace, cfg)
-        opts = RunOptions(mode=meta["mode"], seed=int(meta["seed"]), static_idt_s=float(meta["static_idt_s"]),
-                          t_ref_k=meta["t_ref_k"], buffer_layers=meta.get("buffer_layers"), machine=meta["machine"],
-                          run_id=meta["run"], faults=meta.get("faults"), max_layers=max_layers,
-                          **(meta.get("mpc") or {}))
-        ctx = _context(table, cfg, {p: float(v) for p, v in meta["t_ref_k"].items()}, loops)
-        policy = _policy(opts, cfg, workspace, table, ctx)
+        with workspace.reading():  # the inputs checked are the inputs read
+            layers_path = workspace.require("layers.csv", "planner slice PART.stl")
+            _check_inputs(workspace, meta, cfg_default, config_source)
+            table = LayerTable.from_csv(layers_path)
+            loops = _loops(workspace, cfg)
+            opts = RunOptions(mode=meta["mode"], seed=int(meta["seed"]), static_idt_s=float(meta["static_idt_s"]),
+                              t_ref_k=meta["t_ref_k"], buffer_layers=meta.get("buffer_layers"), machine=meta["machine"],
+                              run_id=meta["run"], faults=meta.get("faults"), max_layers=max_layers,
+                              **(meta.get("mpc") or {}))
+            ctx = _context(table, cfg, {p: float(v) for p, v in meta["t_ref_k"].items()}, loops)
+            policy = _policy(opts, cfg, workspace, table, ctx)
         machine = make_machine(opts, cfg, table, loops)
         last, mstate, cstate = journal.last_state()
         pending = {p: None for p in ctx.parts}
