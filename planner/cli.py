@@ -368,6 +368,7 @@ def predict_cmd(
 @app.command("run")
 @_command
 def run_cmd(
+    ctx: typer.Context,
     work: WorkOpt = DEFAULT_WORK,
     config: ConfigOpt = None,
     as_json: JsonOpt = False,
@@ -402,11 +403,19 @@ def run_cmd(
     ws = Workspace(work)
     with _progress(console, as_json) as progress:
         if resume is not None:
-            if any([closed_loop, heating_only, open_loop, uncontrolled, static_idt is not None, excite, mpc,
-                    online_model, mpc_replan_dwell, mpc_model_gain, mpc_max_offset != 50.0]):
-                raise PlannerError("--resume continues a run with its own mode; give no mode with it")
+            # The run's settings given again: resume_run refuses those that differ from its journal.
+            values = {"--closed-loop": closed_loop, "--heating-only": heating_only, "--open-loop": open_loop,
+                      "--uncontrolled": uncontrolled, "--static-idt": static_idt, "--excite": excite,
+                      "--seed": seed, "--t-ref": (t_ref, _t_ref_map(t_ref, None)), "--buffer-layers": buffer_layers,
+                      "--machine": machine, "--id": run_id, "--mpc": mpc, "--mpc-horizon": mpc_horizon or None,
+                      "--mpc-budget": mpc_budget, "--mpc-replan-dwell": mpc_replan_dwell,
+                      "--online-model": online_model, "--mpc-model-gain": mpc_model_gain, "--mpc-solver": mpc_solver,
+                      "--mpc-max-offset": None if math.isinf(mpc_max_offset) else mpc_max_offset}
+            given = {opt: value for opt, value in values.items()
+                     if ctx.get_parameter_source(opt[2:].replace("-", "_") if opt != "--id" else "run_id").name
+                     in ("COMMANDLINE", "ENVIRONMENT")}
             summary = resume_run(ws, cfg, None if resume == "latest" else resume, progress, notify,
-                                 config_source=source)
+                                 config_source=source, given=given)
         else:
             modes = [m for m, on in (("closed-loop", closed_loop), ("heating-only", heating_only),
                                      ("open-loop", open_loop), ("uncontrolled", uncontrolled),

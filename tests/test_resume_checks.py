@@ -102,3 +102,28 @@ def test_resume_refuses_a_config_changed_since_the_start_naming_the_key(w):
     (w / "config.toml").write_text("[machine]\nmax_idt_s = 90\n")  # as at the start: it goes on
     res = runner.invoke(app, ["run", "--resume", "c", "--work", str(w), "--json"])
     assert res.exit_code == 0, res.output
+
+
+@pytest.mark.parametrize("extra, given, journal", [
+    # Row 3: rc 0 on the old settings, silently.
+    (["--machine", "exec:/bin/false", "--seed", "9", "--t-ref", "500C"],
+     "--seed 9, --t-ref 500C, --machine exec:/bin/false", "--seed 7, --t-ref 620C, --machine virtual"),
+    (["--buffer-layers", "5", "--id", "other"], "--buffer-layers 5, --id other", "--buffer-layers 100, --id r"),
+    (["--open-loop"], "--open-loop", "--closed-loop"),
+    (["--closed-loop", "--mpc", "--mpc-horizon", "50"], "--mpc, --mpc-horizon 50", "no --mpc, --mpc-horizon 200"),
+    (["--t-ref", "inverted_pyramid=600C"], "--t-ref inverted_pyramid=600C", "--t-ref inverted_pyramid=620C"),
+])
+def test_resume_refuses_options_that_conflict_with_the_journal_in_one_line(w, extra, given, journal):
+    stopped_run(w, "closed-loop", "r", 3, t_ref_k={"": 893.15}, seed=7)
+    code, line = resume(w, "r", *extra)
+    assert code == 2, line
+    assert f"--resume r: {given} given, the run's journal has {journal}" in line, line
+    with Journal(w / "runs" / "r" / "journal.sqlite") as j:
+        assert j.last_layer() == 3
+
+
+def test_resume_takes_options_that_agree_with_the_journal(w):
+    stopped_run(w, "closed-loop", "r", 3, t_ref_k={"": 893.15}, seed=7)
+    res = runner.invoke(app, ["run", "--resume", "r", "--closed-loop", "--seed", "7", "--t-ref", "620C",
+                              "--machine", "virtual", "--id", "r", "--buffer-layers", "100", "--work", str(w), "--json"])
+    assert res.exit_code == 0, res.output

@@ -267,6 +267,57 @@ def _shown(value) -> str:
     return f"{value:g}" if isinstance(value, float) else repr(value)
 
 
+MODE_FLAGS = {"closed-loop": "--closed-loop", "heating-only": "--heating-only", "open-loop": "--open-loop",
+              "uncontrolled": "--uncontrolled", "static-idt": "--static-idt", "excite": "--excite"}
+
+
+def _conflicts(meta: dict, cfg: Config, given: dict) -> list[tuple[str, str]]:
+    """(given, the journal's) for each option of `planner run` given with --resume that differs
+    from the run's journal. ``given``: option -> value as the run command takes it (--t-ref:
+    (texts, {part or '': kelvin or None}); --mpc-horizon 0 and --mpc-max-offset inf as None)."""
+    mpc = meta.get("mpc") or {}
+    mode = meta["mode"]
+    ran = MODE_FLAGS[mode] + (f" {float(meta['static_idt_s']):g}" if mode == "static-idt" else "")
+    journal = {"--seed": meta["seed"], "--machine": meta["machine"], "--id": meta["run"],
+               "--buffer-layers": cfg.controller.buffer_layers if meta.get("buffer_layers") is None
+               else meta["buffer_layers"],
+               "--mpc": mpc.get("mpc", False), "--mpc-horizon": mpc.get("mpc_horizon", 200),
+               "--mpc-budget": mpc.get("mpc_budget_s", 0.5), "--mpc-replan-dwell": mpc.get("mpc_replan_dwell", False),
+               "--online-model": mpc.get("online_model", False), "--mpc-model-gain": mpc.get("mpc_model_gain", False),
+               "--mpc-solver": mpc.get("mpc_solver", "newton"), "--mpc-max-offset": mpc.get("mpc_max_offset_k", 50.0)}
+    shown = {"--mpc-horizon": lambda v: "0" if v is None else str(v), "--mpc-max-offset": lambda v: "inf" if v is None else f"{v:g}"}
+    out = []
+    for opt, value in given.items():
+        if opt in MODE_FLAGS.values():
+            if opt == "--static-idt":
+                if mode != "static-idt" or abs(float(value) - float(meta["static_idt_s"])) > 1e-9:
+                    out.append((f"--static-idt {float(value):g}", ran))
+            elif value and opt != MODE_FLAGS[mode]:
+                out.append((opt, ran))
+        elif opt == "--t-ref":
+            texts, kelvin = value
+            t_ref = {p: float(k) for p, k in meta["t_ref_k"].items()}
+            asked = {p: kelvin.get(p, kelvin.get("")) for p in t_ref}
+            if any(k is not None and abs(k - t_ref[p]) > 1e-6 for p, k in asked.items()):
+                named = [p for p in kelvin if p and kelvin[p] is not None]
+                if kelvin.get("") is not None and len(set(t_ref.values())) == 1:
+                    had = f"--t-ref {next(iter(t_ref.values())) - 273.15:g}C"
+                else:
+                    had = " ".join(f"--t-ref {p}={t_ref[p] - 273.15:g}C" for p in (named or t_ref) if p in t_ref)
+                out.append((" ".join(f"--t-ref {t}" for t in texts), had))
+        elif opt in journal:
+            then = journal[opt]
+            same = (abs(float(value) - float(then)) <= 1e-9 if isinstance(value, float) and then is not None
+                    else value == then)
+            if not same:
+                show = shown.get(opt, lambda v: f"{v:g}" if isinstance(v, float) else str(v))
+                if isinstance(value, bool):
+                    out.append((opt, opt if then else f"no {opt}"))
+                else:
+                    out.append((f"{opt} {show(value)}", f"{opt} {show(then)}"))
+    return out
+
+
 def _journal_lock(path: Path) -> Path:
     return path.with_name("journal.lock")
 
@@ -331,9 +382,11 @@ def _machine_failed(machine, journal: Journal, run_id: str, exc: Exception):
 
 
 def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progress=lambda i: None,
-               notify=lambda m: None, max_layers: int | None = None, config_source: str | None = None) -> dict:
+               notify=lambda m: None, max_layers: int | None = None, config_source: str | None = None,
+               given: dict | None = None) -> dict:
     """Continue run ``run`` (None: the latest) from its journal, on the inputs and with the settings
-    it started with: ``cfg_default`` (loaded from ``config_source``) must be the run's config."""
+    it started with: ``cfg_default`` (loaded from ``config_source``) must be the run's config, and
+    the options ``given`` again (CLI spelling -> value, see _conflicts) must agree with the journal."""
     from planner.config import config_from_dict
 
     held = contextlib.ExitStack()
@@ -354,6 +407,11 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
         if meta.get("finished"):
             raise PlannerError(f"run {meta['run']} is finished ({journal.last_layer()} layers); nothing to resume")
         cfg = config_from_dict(meta["config"], source=f"{path} (config of the run)")
+        conflicts = _conflicts(meta, cfg, given or {})
+        if conflicts:
+            raise PlannerError(f"--resume {meta['run']}: {', '.join(g for g, _ in conflicts)} given, the run's journal "
+                               f"has {', '.join(j for _, j in conflicts)}; a run resumes with its own settings: drop "
+                               "them, or start a new run")
         with workspace.reading():  # the inputs checked are the inputs read
             layers_path = workspace.require("layers.csv", "planner slice PART.stl")
             _check_inputs(workspace, meta, cfg_default, config_source)
