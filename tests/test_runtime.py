@@ -135,7 +135,8 @@ def test_a_part_the_camera_cannot_see_is_a_warning_not_a_traceback(tmp_path):
     trimesh.creation.box(extents=(0.2, 10.0, 0.9)).apply_translation((0, 0, 0.45)).export(stl)
     work = str(tmp_path / "w")
     assert runner.invoke(app, ["slice", str(stl), "--work", work]).exit_code == 0
-    res = runner.invoke(app, ["run", "--closed-loop", "--t-ref", "620C", "--work", work])
+    # 30 layers: a buffer shorter than the default 100, which would leave the controller nothing
+    res = runner.invoke(app, ["run", "--closed-loop", "--t-ref", "620C", "--buffer-layers", "10", "--work", work])
     assert res.exit_code == 0, res.output
     assert "camera read no ILT of part wall in any layer" in " ".join(res.output.split())
     with Journal(next((tmp_path / "w" / "runs").glob("*/journal.sqlite"))) as j:
@@ -196,6 +197,10 @@ def test_every_t_ref_option_refuses_absurd_references(pyramid_ws, examples_dir, 
     (["--uncontrolled", "--id", "a/b"], "--id 'a/b': expected a folder name"),
     # a part the plate does not have was silently ignored
     (["--closed-loop", "--t-ref", "nope=620C"], "--t-ref nope=...: no part 'nope' in layers.csv (parts: inverted_pyramid)"),
+    # the controller never started, rc 0, no word (issue 18 row 15); `optimize` refuses the same value
+    (["--closed-loop", "--buffer-layers", "400"], "--buffer-layers 400: the plate has only 333 layers; nothing left "
+                                                  "to control"),
+    (["--heating-only", "--buffer-layers", "332"], "--buffer-layers 332: the plate has only 333 layers"),
 ])
 def test_bad_run_options_are_one_line_errors(tmp_path, examples_dir, args, message):
     assert run("slice", examples_dir / "inverted_pyramid.stl", "--work", tmp_path).exit_code == 0
@@ -204,3 +209,12 @@ def test_bad_run_options_are_one_line_errors(tmp_path, examples_dir, args, messa
     assert len(res.output.strip().splitlines()) == 1
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
     assert not (tmp_path / "journal.sqlite").exists()
+
+
+def test_a_config_buffer_longer_than_the_plate_is_refused_naming_the_key(tmp_path, examples_dir):
+    assert run("slice", examples_dir / "inverted_pyramid.stl", "--work", tmp_path).exit_code == 0
+    (tmp_path / "config.toml").write_text("[controller]\nbuffer_layers = 1000\n")
+    res = run("run", "--closed-loop", "--work", tmp_path)
+    assert res.exit_code == 2, res.output
+    assert "controller.buffer_layers = 1000: the plate has only 333 layers; nothing left to control" in res.output
+    assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())

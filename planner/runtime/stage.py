@@ -173,6 +173,7 @@ def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOp
             loops = _loops(workspace, cfg)
             t_ref = _t_ref(opts, cfg, table.parts)
             ctx = _context(table, cfg, t_ref, loops)
+            _check_buffer(opts, cfg, ctx)
             policy = _policy(opts, cfg, workspace, table, ctx)
             run_id, path = _claim_run(held, workspace, opts, notify)
             meta = dict(
@@ -210,6 +211,21 @@ def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOp
         finally:
             machine.stop()
             journal.close()
+
+
+def _check_buffer(opts: RunOptions, cfg: Config, ctx: RunContext) -> None:
+    """The controller starts after its buffer layers: a buffer as long as the plate leaves it
+    nothing to do. Refused as `planner optimize` refuses it (one layer after the buffer is not a
+    loop either)."""
+    if opts.mode not in ("closed-loop", "heating-only"):
+        return
+    n = max(ctx.n_layers.values())
+    given = opts.buffer_layers is not None
+    b = opts.buffer_layers if given else cfg.controller.buffer_layers
+    if b >= n - 1:
+        what = f"--buffer-layers {b}" if given else f"controller.buffer_layers = {b}"
+        raise PlannerError(f"{what}: the plate has only {n} layers; nothing left to control (give --buffer-layers "
+                           f"{max(n - 2, 0)} or fewer)")
 
 
 def _inputs(workspace: Workspace, opts: RunOptions) -> dict[str, str | None]:
