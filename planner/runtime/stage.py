@@ -52,6 +52,19 @@ def _loops(workspace: Workspace, cfg: Config) -> dict[str, list[list[np.ndarray]
     return {sp.part.part_id: [sp.sections.loops_of_layer(i) for i in range(sp.n_layers)] for sp in result.parts}
 
 
+def _check_sliced(layers_path: Path, table: LayerTable, loops: dict) -> None:
+    """The layer table against what its sidecar says was sliced (the sections the camera's regions
+    of interest come from): the same parts in the same order, as many layers each."""
+    if list(loops) != table.parts:
+        raise PlannerError(f"{layers_path}: parts {', '.join(table.parts)}; its sidecar {layers_path.with_suffix('.json').name} "
+                           f"(what was sliced): {', '.join(loops)}: the table was edited after `planner slice`; rerun it")
+    for p in table.parts:
+        n = int(np.sum(table.part == p))
+        if len(loops[p]) != n:
+            raise PlannerError(f"{layers_path}: part {p} has {n} layers; its sidecar's sliced file {len(loops[p])}: the "
+                               "table was edited after `planner slice`; rerun it")
+
+
 def _context(table: LayerTable, cfg: Config, t_ref_k: dict[str, float], loops) -> RunContext:
     parts = table.parts
     return RunContext(
@@ -104,9 +117,15 @@ def _plan_grid(workspace: Workspace, ctx: RunContext):
     power, idt = {}, np.zeros(n)
     for p in ctx.parts:
         mine = plan.of_part(p)
-        if len(mine) != ctx.n_layers[p]:
-            raise PlannerError(f"plan.csv has {len(mine)} layers of part {p}, the layer table {ctx.n_layers[p]}: "
-                               "run `planner optimize` again")
+        n = ctx.n_layers[p]
+        # Layer k's power goes to grid row k - 1: a layer 0 would be the last layer's, 1151 an IndexError.
+        wrong = [int(k) for k in mine.layer if not 1 <= k <= n]
+        if wrong:
+            raise PlannerError(f"plan.csv: part {p}, layer {wrong[0]}: expected layers 1..{n} (as in layers.csv); run "
+                               "`planner optimize` again")
+        if len(mine) != n or len(set(mine.layer.tolist())) != n:
+            raise PlannerError(f"plan.csv has {len(set(mine.layer.tolist()))} distinct layers in {len(mine)} rows of "
+                               f"part {p}, the layer table {n}: run `planner optimize` again")
         for name, values, lo, hi, unit in (("idt_s", mine.idt_s, 0.0, ctx.max_idt_s, "s (machine.max_idt_s)"),
                                             ("power_w", mine.power_w, ctx.power_min_w - 1e-6, ctx.power_max_w + 1e-6,
                                              "W (the process window)")):
@@ -171,6 +190,7 @@ def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOp
             layers_path = workspace.require("layers.csv", "planner slice PART.stl")
             table = LayerTable.from_csv(layers_path)
             loops = _loops(workspace, cfg)
+            _check_sliced(layers_path, table, loops)
             t_ref = _t_ref(opts, cfg, table.parts)
             ctx = _context(table, cfg, t_ref, loops)
             _check_buffer(opts, cfg, ctx)
@@ -433,6 +453,7 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
             _check_inputs(workspace, meta, cfg_default, config_source)
             table = LayerTable.from_csv(layers_path)
             loops = _loops(workspace, cfg)
+            _check_sliced(layers_path, table, loops)
             opts = RunOptions(mode=meta["mode"], seed=int(meta["seed"]), static_idt_s=float(meta["static_idt_s"]),
                               t_ref_k=meta["t_ref_k"], buffer_layers=meta.get("buffer_layers"), machine=meta["machine"],
                               run_id=meta["run"], faults=meta.get("faults"), max_layers=max_layers,

@@ -114,6 +114,9 @@ class LayerTable:
         from planner.workspace import read_csv_rows, whole_numbers
 
         header, body = read_csv_rows(path, COLUMNS, "layer table", "planner slice PART.stl", "planner slice")
+        # A spreadsheet's padding is not part of a value (part ids cannot start or end with a space).
+        header = [c.strip() for c in header]
+        body = [[v.strip() for v in r] for r in body]
         idx = {c: header.index(c) for c in COLUMNS}
         data = {}
         for name in COLUMNS:
@@ -130,7 +133,31 @@ class LayerTable:
                 raise PlannerError(f"{path}: line {bad[0] + 2}: {name} = {values[bad[0]]}: expected a finite number >= 0 "
                                    "(damaged; rerun `planner slice`)")
             data[name] = whole_numbers(path, name, values, arr, "planner slice") if name in _INT else arr
-        return LayerTable(**data)
+        return LayerTable(**data)._in_order(path)
+
+    def _in_order(self, path: Path) -> "LayerTable":
+        """The rows by part (in the order the parts first appear) and layer, whatever order the file
+        has them in; each part's layers must be 1..N, no gap, no duplicate (a line of the file
+        named otherwise): readers index layer k at row k - 1 of its part."""
+        parts = self.parts
+        rank = np.array([parts.index(str(p)) for p in self.part])
+        for p in parts:
+            rows = np.flatnonzero(rank == parts.index(p))
+            layers = self.layer[rows]
+            n = rows.size
+            seen: set[int] = set()
+            for row, k in zip(rows.tolist(), layers.tolist()):
+                if not 1 <= k <= n:
+                    raise PlannerError(f"{path}: line {row + 2}: part {p}, layer {k}: expected layers 1..{n} (no gap; "
+                                       "damaged or edited, rerun `planner slice`)")
+                if k in seen:
+                    raise PlannerError(f"{path}: line {row + 2}: part {p}, layer {k} again (a duplicate row; damaged or "
+                                       "edited, rerun `planner slice`)")
+                seen.add(k)
+        order = np.lexsort((self.layer, rank))
+        if np.array_equal(order, np.arange(len(order))):
+            return self
+        return LayerTable(**{f.name: getattr(self, f.name)[order] for f in fields(self)})
 
     def units(self) -> dict[str, str]:
         return {name: unit for name, (unit, _) in COLUMNS.items() if unit}
