@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -11,6 +13,7 @@ import planner
 from planner.config import Config
 from planner.errors import PlannerError
 from planner.runtime.export import resolve_run, runs_dir
+from planner.runtime import journal as journal_file
 from planner.runtime.journal import Journal
 from planner.runtime.machines.base import MachineError
 from planner.runtime.metrics import mpc_law_layers, run_metrics
@@ -47,6 +50,19 @@ def _loops(workspace: Workspace, cfg: Config) -> dict[str, list[list[np.ndarray]
 
     result = reslice_from_sidecar(workspace, cfg)
     return {sp.part.part_id: [sp.sections.loops_of_layer(i) for i in range(sp.n_layers)] for sp in result.parts}
+
+
+def _check_sliced(layers_path: Path, table: LayerTable, loops: dict) -> None:
+    """The layer table against what its sidecar says was sliced (the sections the camera's regions
+    of interest come from): the same parts in the same order, as many layers each."""
+    if list(loops) != table.parts:
+        raise PlannerError(f"{layers_path}: parts {', '.join(table.parts)}; its sidecar {layers_path.with_suffix('.json').name} "
+                           f"(what was sliced): {', '.join(loops)}: the table was edited after `planner slice`; rerun it")
+    for p in table.parts:
+        n = int(np.sum(table.part == p))
+        if len(loops[p]) != n:
+            raise PlannerError(f"{layers_path}: part {p} has {n} layers; its sidecar's sliced file {len(loops[p])}: the "
+                               "table was edited after `planner slice`; rerun it")
 
 
 def _context(table: LayerTable, cfg: Config, t_ref_k: dict[str, float], loops) -> RunContext:
@@ -101,9 +117,15 @@ def _plan_grid(workspace: Workspace, ctx: RunContext):
     power, idt = {}, np.zeros(n)
     for p in ctx.parts:
         mine = plan.of_part(p)
-        if len(mine) != ctx.n_layers[p]:
-            raise PlannerError(f"plan.csv has {len(mine)} layers of part {p}, the layer table {ctx.n_layers[p]}: "
-                               "run `planner optimize` again")
+        n = ctx.n_layers[p]
+        # Layer k's power goes to grid row k - 1: a layer 0 would be the last layer's, 1151 an IndexError.
+        wrong = [int(k) for k in mine.layer if not 1 <= k <= n]
+        if wrong:
+            raise PlannerError(f"plan.csv: part {p}, layer {wrong[0]}: expected layers 1..{n} (as in layers.csv); run "
+                               "`planner optimize` again")
+        if len(mine) != n or len(set(mine.layer.tolist())) != n:
+            raise PlannerError(f"plan.csv has {len(set(mine.layer.tolist()))} distinct layers in {len(mine)} rows of "
+                               f"part {p}, the layer table {n}: run `planner optimize` again")
         for name, values, lo, hi, unit in (("idt_s", mine.idt_s, 0.0, ctx.max_idt_s, "s (machine.max_idt_s)"),
                                             ("power_w", mine.power_w, ctx.power_min_w - 1e-6, ctx.power_max_w + 1e-6,
                                              "W (the process window)")):
@@ -163,46 +185,229 @@ def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOp
               notify=lambda m: None) -> dict:
     if opts.mode not in MODES:
         raise PlannerError(f"run mode {opts.mode!r}: expected one of {', '.join(MODES)}")
-    layers_path = workspace.require("layers.csv", "planner slice PART.stl")
-    table = LayerTable.from_csv(layers_path)
-    loops = _loops(workspace, cfg)
-    t_ref = _t_ref(opts, cfg, table.parts)
-    ctx = _context(table, cfg, t_ref, loops)
-    policy = _policy(opts, cfg, workspace, table, ctx)
-    run_id = opts.run_id or new_run_id(workspace, opts.mode)
-    path = runs_dir(workspace) / run_id / "journal.sqlite"
-    if path.exists():
-        raise PlannerError(f"{path}: run {run_id} exists; use --resume {run_id}")
-    machine = make_machine(opts, cfg, table, loops)
-    journal = Journal(path, create=True)
-    try:
-        journal.set_meta(
-            run=run_id, mode=opts.mode, seed=opts.seed, static_idt_s=opts.static_idt_s, machine=opts.machine,
-            parts=table.parts, t_ref_k=t_ref, power_min_w=cfg.process.power_min_w,
-            power_max_w=cfg.process.power_max_w, config=cfg.to_dict(), config_source=config_source,
-            layers_sha256=sha256_file(layers_path),
-            plan_sha256=sha256_file(workspace.path("plan.csv")) if workspace.path("plan.csv").exists() else None,
-            buffer_layers=opts.buffer_layers, faults=opts.faults, planner_version=planner.__version__,
-            mpc={"mpc": opts.mpc, "mpc_horizon": opts.mpc_horizon, "online_model": opts.online_model,
-                 "mpc_budget_s": opts.mpc_budget_s, "mpc_replan_dwell": opts.mpc_replan_dwell,
-                 "mpc_model_gain": opts.mpc_model_gain, "mpc_solver": opts.mpc_solver,
-                 "mpc_max_offset_k": opts.mpc_max_offset_k},
-            created=dt.datetime.now().isoformat(timespec="seconds"), finished=False,
-        )
-        from planner.runtime.journal import LayerRecord
-        from planner.runtime.run import _snap_and_read
-
-        reader = Reader(ctx, cfg.camera)
+    with contextlib.ExitStack() as held:
+        with workspace.reading():  # the inputs, and their hashes in the meta, are one set
+            layers_path = workspace.require("layers.csv", "planner slice PART.stl")
+            table = LayerTable.from_csv(layers_path)
+            loops = _loops(workspace, cfg)
+            _check_sliced(layers_path, table, loops)
+            t_ref = _t_ref(opts, cfg, table.parts)
+            ctx = _context(table, cfg, t_ref, loops)
+            _check_buffer(opts, cfg, ctx)
+            policy = _policy(opts, cfg, workspace, table, ctx)
+            run_id, path = _claim_run(held, workspace, opts, notify)
+            meta = dict(
+                run=run_id, mode=opts.mode, seed=opts.seed, static_idt_s=opts.static_idt_s, machine=opts.machine,
+                parts=table.parts, t_ref_k=t_ref, power_min_w=cfg.process.power_min_w,
+                power_max_w=cfg.process.power_max_w, config=cfg.to_dict(), config_source=config_source,
+                layers_sha256=sha256_file(layers_path),
+                plan_sha256=sha256_file(workspace.path("plan.csv")) if workspace.path("plan.csv").exists() else None,
+                buffer_layers=opts.buffer_layers, faults=opts.faults, planner_version=planner.__version__,
+                mpc={"mpc": opts.mpc, "mpc_horizon": opts.mpc_horizon, "online_model": opts.online_model,
+                     "mpc_budget_s": opts.mpc_budget_s, "mpc_replan_dwell": opts.mpc_replan_dwell,
+                     "mpc_model_gain": opts.mpc_model_gain, "mpc_solver": opts.mpc_solver,
+                     "mpc_max_offset_k": opts.mpc_max_offset_k},
+                inputs=_inputs(workspace, opts),
+                created=dt.datetime.now().isoformat(timespec="seconds"), finished=False,
+            )
+        machine = make_machine(opts, cfg, table, loops)
         try:
-            machine.start_job(1)
-            # The ILT before the first layer: a frame of the plate before anything is exposed.
-            first, _ = _snap_and_read(machine, reader, 1, LayerRecord(0, "", 0.0), 0, ctx.snapshot_s)
-        except MachineError as exc:
-            _machine_failed(machine, journal, run_id, exc)
-        return _drive(machine, policy, journal, ctx, reader, 1, first, opts, progress, notify)
-    finally:
-        machine.stop()
-        journal.close()
+            journal = Journal.create(path, meta)
+        except BaseException:
+            machine.stop()
+            raise
+        try:
+            from planner.runtime.journal import LayerRecord
+            from planner.runtime.run import _snap_and_read
+
+            reader = Reader(ctx, cfg.camera)
+            try:
+                machine.start_job(1)
+                # The ILT before the first layer: a frame of the plate before anything is exposed.
+                first, _ = _snap_and_read(machine, reader, 1, LayerRecord(0, "", 0.0), 0, ctx.snapshot_s)
+            except MachineError as exc:
+                _machine_failed(machine, journal, run_id, exc)
+            return _drive(machine, policy, journal, ctx, reader, 1, first, opts, progress, notify)
+        finally:
+            machine.stop()
+            journal.close()
+
+
+def _check_buffer(opts: RunOptions, cfg: Config, ctx: RunContext) -> None:
+    """The controller starts after its buffer layers: a buffer as long as the plate leaves it
+    nothing to do. Refused as `planner optimize` refuses it (one layer after the buffer is not a
+    loop either)."""
+    if opts.mode not in ("closed-loop", "heating-only"):
+        return
+    n = max(ctx.n_layers.values())
+    given = opts.buffer_layers is not None
+    b = opts.buffer_layers if given else cfg.controller.buffer_layers
+    if b >= n - 1:
+        what = f"--buffer-layers {b}" if given else f"controller.buffer_layers = {b}"
+        raise PlannerError(f"{what}: the plate has only {n} layers; nothing left to control (give --buffer-layers "
+                           f"{max(n - 2, 0)} or fewer)")
+
+
+def _inputs(workspace: Workspace, opts: RunOptions) -> dict[str, str | None]:
+    """The workspace files the run reads, name -> SHA-256 (None: absent, a built-in default stands
+    in), recorded at the start so that a resume continues on the same ones (_check_inputs)."""
+    names = ["layers.csv", "layers.json"]
+    if opts.mode in ("open-loop", "closed-loop", "heating-only"):
+        names.append("plan.csv")  # the open loop's schedule, the controller's feed-forward when there
+    if opts.mode in ("closed-loop", "heating-only"):
+        names.append("heating_model.json")
+    if opts.mpc:
+        names.append("model.json")
+    return {n: sha256_file(workspace.path(n)) if workspace.path(n).is_file() else None for n in names}
+
+
+def _check_inputs(workspace: Workspace, meta: dict, cfg_now: Config, config_source: str | None) -> None:
+    """Refuse to resume on an input (layer table, plan, models, config) other than the run's own."""
+    rid = meta["run"]
+    recorded = meta.get("inputs")
+    if recorded is None:  # a journal from before the inputs were recorded: what it has
+        recorded = {"layers.csv": meta["layers_sha256"]}
+        if meta["mode"] in ("open-loop", "closed-loop", "heating-only") and "plan_sha256" in meta:
+            recorded["plan.csv"] = meta["plan_sha256"]
+    for name, then in recorded.items():
+        path = workspace.path(name)
+        now = sha256_file(path) if path.is_file() else None
+        if now == then:
+            continue
+        if then is None:
+            why = (f"was not in the workspace when run {rid} started (it ran without it); move it away to "
+                   "resume the run, or start a new one")
+        elif now is None:
+            why = f"is gone since run {rid} started; put it back (SHA-256 {then[:12]}...) to resume the run"
+        else:
+            why = (f"changed since run {rid} started (SHA-256 {then[:12]}... then, {now[:12]}... now); restore it "
+                   "to resume the run, or start a new one")
+        raise PlannerError(f"{path}: {why}")
+    from planner.config import config_from_dict
+
+    then_cfg = config_from_dict(meta["config"], source=f"run {rid}'s journal").to_dict()
+    now_cfg = cfg_now.to_dict()
+    changed = [(f"{sec}.{key}", now_cfg.get(sec, {}).get(key), value)
+               for sec, keys in then_cfg.items() for key, value in keys.items()
+               if now_cfg.get(sec, {}).get(key) != value]
+    if changed:
+        key, now, then = changed[0]
+        more = f" (and {len(changed) - 1} more)" if len(changed) > 1 else ""
+        source = config_source or "the config given"
+        started = meta.get("config_source") or "its config"
+        raise PlannerError(f"{source}: {key} = {_shown(now)} now, {_shown(then)} when run {rid} started{more} (from "
+                           f"{started}); resume with the run's config (--config FILE), or start a new run")
+
+
+def _shown(value) -> str:
+    return f"{value:g}" if isinstance(value, float) else repr(value)
+
+
+MODE_FLAGS = {"closed-loop": "--closed-loop", "heating-only": "--heating-only", "open-loop": "--open-loop",
+              "uncontrolled": "--uncontrolled", "static-idt": "--static-idt", "excite": "--excite"}
+
+
+def _conflicts(meta: dict, cfg: Config, given: dict) -> list[tuple[str, str]]:
+    """(given, the journal's) for each option of `planner run` given with --resume that differs
+    from the run's journal. ``given``: option -> value as the run command takes it (--t-ref:
+    (texts, {part or '': kelvin or None}); --mpc-horizon 0 and --mpc-max-offset inf as None)."""
+    mpc = meta.get("mpc") or {}
+    mode = meta["mode"]
+    ran = MODE_FLAGS[mode] + (f" {float(meta['static_idt_s']):g}" if mode == "static-idt" else "")
+    journal = {"--seed": meta["seed"], "--machine": meta["machine"], "--id": meta["run"],
+               "--buffer-layers": cfg.controller.buffer_layers if meta.get("buffer_layers") is None
+               else meta["buffer_layers"],
+               "--mpc": mpc.get("mpc", False), "--mpc-horizon": mpc.get("mpc_horizon", 200),
+               "--mpc-budget": mpc.get("mpc_budget_s", 0.5), "--mpc-replan-dwell": mpc.get("mpc_replan_dwell", False),
+               "--online-model": mpc.get("online_model", False), "--mpc-model-gain": mpc.get("mpc_model_gain", False),
+               "--mpc-solver": mpc.get("mpc_solver", "newton"), "--mpc-max-offset": mpc.get("mpc_max_offset_k", 50.0)}
+    shown = {"--mpc-horizon": lambda v: "0" if v is None else str(v), "--mpc-max-offset": lambda v: "inf" if v is None else f"{v:g}"}
+    out = []
+    for opt, value in given.items():
+        if opt in MODE_FLAGS.values():
+            if opt == "--static-idt":
+                if mode != "static-idt" or abs(float(value) - float(meta["static_idt_s"])) > 1e-9:
+                    out.append((f"--static-idt {float(value):g}", ran))
+            elif value and opt != MODE_FLAGS[mode]:
+                out.append((opt, ran))
+        elif opt == "--t-ref":
+            texts, kelvin = value
+            t_ref = {p: float(k) for p, k in meta["t_ref_k"].items()}
+            asked = {p: kelvin.get(p, kelvin.get("")) for p in t_ref}
+            if any(k is not None and abs(k - t_ref[p]) > 1e-6 for p, k in asked.items()):
+                named = [p for p in kelvin if p and kelvin[p] is not None]
+                if kelvin.get("") is not None and len(set(t_ref.values())) == 1:
+                    had = f"--t-ref {next(iter(t_ref.values())) - 273.15:g}C"
+                else:
+                    had = " ".join(f"--t-ref {p}={t_ref[p] - 273.15:g}C" for p in (named or t_ref) if p in t_ref)
+                out.append((" ".join(f"--t-ref {t}" for t in texts), had))
+        elif opt in journal:
+            then = journal[opt]
+            same = (abs(float(value) - float(then)) <= 1e-9 if isinstance(value, float) and then is not None
+                    else value == then)
+            if not same:
+                show = shown.get(opt, lambda v: f"{v:g}" if isinstance(v, float) else str(v))
+                if isinstance(value, bool):
+                    out.append((opt, opt if then else f"no {opt}"))
+                else:
+                    out.append((f"{opt} {show(value)}", f"{opt} {show(then)}"))
+    return out
+
+
+def _journal_lock(path: Path) -> Path:
+    return path.with_name("journal.lock")
+
+
+def _lock_run(held: contextlib.ExitStack, path: Path, command: str) -> None:
+    """Hold run ``path``'s journal lock until ``held`` closes; another holder is one line naming it."""
+    from planner import locks
+
+    try:
+        held.callback(locks.acquire(_journal_lock(path), command=command))
+    except locks.LockBusy as busy:
+        raise PlannerError(f"run {path.parent.name} is in use by {busy.who()}: wait for it to end, or stop it "
+                           "first") from None
+    except OSError as exc:
+        raise PlannerError(f"{_journal_lock(path)}: cannot lock the run ({exc.strerror or exc.__class__.__name__})") from None
+
+
+def _claim_run(held: contextlib.ExitStack, workspace: Workspace, opts: RunOptions, notify) -> tuple[str, Path]:
+    """The new run's id and journal path, its lock held in ``held``. Until its journal exists, the
+    run's folder is removed again if the start fails (a kill leaves it: `--resume` names it)."""
+    for _ in range(100):
+        run_id = opts.run_id or new_run_id(workspace, opts.mode)
+        path = runs_dir(workspace) / run_id / "journal.sqlite"
+        attempt = contextlib.ExitStack()
+        try:
+            _lock_run(attempt, path, f"planner run --{opts.mode} --id {run_id}")
+        except PlannerError:
+            if opts.run_id:
+                raise
+            continue  # another run took this time stamp's id just now: the next one
+        with attempt:
+            if path.exists():
+                if not opts.run_id:
+                    continue
+                if not journal_file.is_stub(path):
+                    raise PlannerError(f"{path}: run {run_id} exists; use --resume {run_id}")
+                notify(f"run {run_id}: replacing its empty journal (the run was killed while it created it)")
+                journal_file.remove(path)
+            held.enter_context(attempt.pop_all())
+            held.callback(_remove_unstarted, path)  # runs before the lock's release
+            return run_id, path
+    raise PlannerError(f"{runs_dir(workspace)}: no free run id; give one with --id")
+
+
+def _remove_unstarted(path: Path) -> None:
+    """A start that failed before its journal was created leaves no run folder behind."""
+    if path.exists():
+        return
+    journal_file.remove_leftovers(path)
+    _journal_lock(path).unlink(missing_ok=True)
+    try:
+        path.parent.rmdir()
+    except OSError:
+        pass
 
 
 def _machine_failed(machine, journal: Journal, run_id: str, exc: Exception):
@@ -213,27 +418,48 @@ def _machine_failed(machine, journal: Journal, run_id: str, exc: Exception):
 
 
 def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progress=lambda i: None,
-               notify=lambda m: None, max_layers: int | None = None) -> dict:
+               notify=lambda m: None, max_layers: int | None = None, config_source: str | None = None,
+               given: dict | None = None) -> dict:
+    """Continue run ``run`` (None: the latest) from its journal, on the inputs and with the settings
+    it started with: ``cfg_default`` (loaded from ``config_source``) must be the run's config, and
+    the options ``given`` again (CLI spelling -> value, see _conflicts) must agree with the journal."""
     from planner.config import config_from_dict
 
-    path = resolve_run(workspace, run)
-    journal = Journal(path)
+    held = contextlib.ExitStack()
+    path = resolve_run(workspace, run, unstarted=True)
+    _lock_run(held, path, f"planner run --resume {path.parent.name}")
+    if journal_file.is_stub(path):
+        held.close()
+        rid = path.parent.name
+        raise PlannerError(f"run {rid} was killed while it created its journal, so nothing was built: start it "
+                           f"again with the same options (`planner run ... --id {rid}`)")
+    try:
+        journal = Journal(path)
+    except BaseException:
+        held.close()
+        raise
     try:
         meta = journal.meta()
         if meta.get("finished"):
             raise PlannerError(f"run {meta['run']} is finished ({journal.last_layer()} layers); nothing to resume")
         cfg = config_from_dict(meta["config"], source=f"{path} (config of the run)")
-        layers_path = workspace.require("layers.csv", "planner slice PART.stl")
-        if sha256_file(layers_path) != meta["layers_sha256"]:
-            raise PlannerError(f"{layers_path}: changed since run {meta['run']} started; cannot resume it")
-        table = LayerTable.from_csv(layers_path)
-        loops = _loops(workspace, cfg)
-        opts = RunOptions(mode=meta["mode"], seed=int(meta["seed"]), static_idt_s=float(meta["static_idt_s"]),
-                          t_ref_k=meta["t_ref_k"], buffer_layers=meta.get("buffer_layers"), machine=meta["machine"],
-                          run_id=meta["run"], faults=meta.get("faults"), max_layers=max_layers,
-                          **(meta.get("mpc") or {}))
-        ctx = _context(table, cfg, {p: float(v) for p, v in meta["t_ref_k"].items()}, loops)
-        policy = _policy(opts, cfg, workspace, table, ctx)
+        conflicts = _conflicts(meta, cfg, given or {})
+        if conflicts:
+            raise PlannerError(f"--resume {meta['run']}: {', '.join(g for g, _ in conflicts)} given, the run's journal "
+                               f"has {', '.join(j for _, j in conflicts)}; a run resumes with its own settings: drop "
+                               "them, or start a new run")
+        with workspace.reading():  # the inputs checked are the inputs read
+            layers_path = workspace.require("layers.csv", "planner slice PART.stl")
+            _check_inputs(workspace, meta, cfg_default, config_source)
+            table = LayerTable.from_csv(layers_path)
+            loops = _loops(workspace, cfg)
+            _check_sliced(layers_path, table, loops)
+            opts = RunOptions(mode=meta["mode"], seed=int(meta["seed"]), static_idt_s=float(meta["static_idt_s"]),
+                              t_ref_k=meta["t_ref_k"], buffer_layers=meta.get("buffer_layers"), machine=meta["machine"],
+                              run_id=meta["run"], faults=meta.get("faults"), max_layers=max_layers,
+                              **(meta.get("mpc") or {}))
+            ctx = _context(table, cfg, {p: float(v) for p, v in meta["t_ref_k"].items()}, loops)
+            policy = _policy(opts, cfg, workspace, table, ctx)
         machine = make_machine(opts, cfg, table, loops)
         last, mstate, cstate = journal.last_state()
         pending = {p: None for p in ctx.parts}
@@ -259,6 +485,7 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
         if "machine" in locals():
             machine.stop()
         journal.close()
+        held.close()
 
 
 def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, first: int, pending, opts: RunOptions,
