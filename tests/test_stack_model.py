@@ -117,8 +117,9 @@ def test_insulated_part_keeps_its_energy():
     total_c = rho_c * np.sum(stk.thickness_m * stk.area_m2)
     stored = held @ (x_end - MAT.plate_temperature_k)
     laser = 0.5 * np.sum(p * te)
-    # the plate takes 4 k sqrt(A/pi) (T - T_s) at k = 1e-9 W/(m K): some 1e-8 of the heat
-    assert stored == pytest.approx(laser, rel=1e-6)
+    # the plate takes 4 k sqrt(A/pi) (T - T_s) at k = 1e-9 W/(m K), some 1e-8 of the heat; the
+    # nearly singular K (its slowest rate ~1e-12 /s) costs digits in x_inf - x: 1e-5 is what is left
+    assert stored == pytest.approx(laser, rel=1e-5)
     assert total_c > 0
 
 

@@ -109,14 +109,20 @@ def cell_coefficients(plate: StackPlate, ref: st.PlateTrajectory, power_min_w: f
     return out.reshape(_n_coef(nn), -1)
 
 
-@lru_cache(maxsize=1)
-def _cell(nn: int):
-    """x_next (scaled) of one cell from its state x (nn), power u, dwell d and coefficients."""
+@lru_cache(maxsize=4)
+def _cell_functions(nn: int):
+    """One cell's next state (scaled) from its state x (nn), power u, dwell d and coefficients c
+    (:func:`cell_coefficients`), its derivatives, and lam^T times its second derivatives.
+
+    The cell is affine in x and u; only the dwell enters through exp(-lambda d), so the only
+    second derivatives are d-d, d-x and d-u (checked here, once, on CasADi's AD).
+    """
     import casadi as ca
 
     x = ca.SX.sym("x", nn)
     u, d = ca.SX.sym("u"), ca.SX.sym("d")
     c = ca.SX.sym("c", _n_coef(nn))
+    lam = ca.SX.sym("lam", nn)
     i = 0
 
     def take(m):
@@ -131,14 +137,34 @@ def _cell(nn: int):
     rate, x_inf = take(nn), take(nn)
     pre = ca.mtimes(A, x) + c0 + cu * u
     nxt = x_inf + ca.mtimes(V, ca.exp(-rate * d) * ca.mtimes(W, pre - x_inf))
-    return ca.Function("stack_cell", [x, u, d, c], [nxt])
+    z = ca.vertcat(x, u, d)
+    jac = ca.jacobian(nxt, z)
+    hess = ca.hessian(ca.dot(lam, nxt), z)[0]
+    for a in range(nn + 1):
+        for b in range(nn + 1):
+            if hess.sparsity().has_nz(a, b) and not hess[a, b].is_zero():
+                raise AssertionError("stack cell: a second derivative other than in the dwell")
+    return {
+        "nxt": ca.Function("cell_nxt", [x, u, d, c], [nxt]),
+        "jac": ca.Function("cell_jac", [x, u, d, c], [nxt, ca.reshape(jac[:, :nn], -1, 1), jac[:, nn], jac[:, nn + 1]]),
+        "hess": ca.Function("cell_hess", [x, u, d, c, lam], [hess[nn + 1, nn + 1], hess[:nn, nn + 1], hess[nn, nn + 1]]),
+    }
 
 
 class StackProblem:
-    """The NLP for a plate of a given shape, built once; :meth:`solve` takes the data."""
+    """The NLP for a plate of a given shape, built once; :meth:`solve` takes the data.
+
+    As in :class:`planner.ocp.problem.PlateProblem`, the derivatives IPOPT needs are assembled
+    here: each defect depends on its cell's state, power and dwell and on the next state, so one
+    cell's derivatives (CasADi AD, :func:`_cell_functions`) mapped over the cells fill
+    sparsities known in advance. CasADi's own Hessian of the whole expanded graph took seconds
+    to build for the totem's 7000 variables.
+    """
 
     def __init__(self, n_parts: int, n_layers: int, nn: int, max_iter: int = 300):
         import casadi as ca
+
+        from planner.ocp.problem import _sparse
 
         t0 = time.perf_counter()
         if n_layers < 2:
@@ -148,11 +174,13 @@ class StackProblem:
         n_p, n_l = n_parts, n_layers
         m = n_l - 1
         n_cells = n_p * n_l
-        n_s = n_p * m  # states (each nn wide) and defects
+        n_s = n_p * m  # states (each nn wide) and defect blocks
         self.n_u, self.n_d, self.n_x = n_cells, n_l, n_s * nn
-        u = ca.MX.sym("u", n_cells)
-        d = ca.MX.sym("d", n_l)
-        X = ca.MX.sym("X", nn, n_s)  # column j = part j // m, state before layer j % m + 1
+        o_d, o_x = n_cells, n_cells + n_l
+        n_w = o_x + n_s * nn
+        w = ca.MX.sym("w", n_w)
+        u, d = w[:o_d], w[o_d:o_x]
+        X = ca.reshape(w[o_x:], nn, n_s)  # column j: part j // m, the state before layer j % m + 1
         x0 = ca.MX.sym("x0", nn, n_p)
         coef = ca.MX.sym("coef", _n_coef(nn), n_s)
         # per state j: tracking factor 1 / T_ref / 1 % (0 if untracked), tracking weight, buffer
@@ -160,45 +188,105 @@ class StackProblem:
         track_a, track_w, buffer_w, dpower_w = (ca.MX.sym(n, n_s) for n in ("track_a", "track_w", "buffer_w", "dpower_w"))
         energy_w = ca.MX.sym("energy_w", n_cells)
         const = ca.MX.sym("const", 2)  # objective constant, dwell weight per scaled unit
+        pars = [ca.reshape(x0, -1, 1), ca.reshape(coef, -1, 1), track_a, track_w, buffer_w, dpower_w, energy_w, const]
+        p = ca.vertcat(*pars)
 
-        x_cell = ca.horzcat(*[ca.horzcat(x0[:, p], X[:, p * m: p * m + m - 1]) for p in range(n_p)])
-        u_cell = ca.vertcat(*[u[p * n_l: p * n_l + m] for p in range(n_p)])
-        u_next = ca.vertcat(*[u[p * n_l + 1: p * n_l + n_l] for p in range(n_p)])
+        x_cell = ca.horzcat(*[ca.horzcat(x0[:, q], X[:, q * m: q * m + m - 1]) for q in range(n_p)])
+        u_cell = ca.vertcat(*[u[q * n_l: q * n_l + m] for q in range(n_p)])
+        u_next = ca.vertcat(*[u[q * n_l + 1: q * n_l + n_l] for q in range(n_p)])
         d_cell = ca.repmat(d[:m], n_p, 1)
-        nxt = _cell(nn).map(n_s)(x_cell, u_cell.T, d_cell.T, coef)
-        defects = ca.reshape(nxt - X, -1, 1)
+        fns = _cell_functions(nn)
+        args = (x_cell, u_cell.T, d_cell.T, coef)
+        nxt = fns["nxt"].map(n_s)(*args)
+        nxt_j, dx, du, dd = fns["jac"].map(n_s)(*args)
+        lam_g = ca.MX.sym("lam_g", n_s * nn)
+        sigma = ca.MX.sym("sigma")
+        h_dd, h_dx, h_du = fns["hess"].map(n_s)(*args, ca.reshape(lam_g, nn, n_s))
+
         top = X[0, :].T
         err = track_a * top - 1.0 / TRACK_UNIT
         over = ca.fmax(err, 0)
         step = u_next - u_cell
         objective = (ca.dot(track_w, err * err) + ca.dot(buffer_w, over * over) + const[1] * ca.sum1(d)
                      + ca.dot(energy_w, u) + ca.dot(dpower_w, step * step) + const[0])
-        w = ca.vertcat(u, d, ca.reshape(X, -1, 1))
-        pars = [ca.reshape(x0, -1, 1), ca.reshape(coef, -1, 1), track_a, track_w, buffer_w, dpower_w, energy_w, const]
-        p = ca.vertcat(*pars)
-        self._psizes = [v.numel() for v in pars]
-        opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False, "ipopt.max_iter": max_iter,
-                "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-6, "ipopt.mu_strategy": "adaptive",
-                "calc_lam_p": False}
-        # The graph is expanded to SX once: evaluating the mapped MX cells cost ~3x more per iteration.
-        self._nlp = ca.Function("stack_nlp", [w, p], [objective, defects]).expand()
-        self._opts = dict(opts)
+        push = 2 * dpower_w * step
+        grad_u = energy_w + ca.vertcat(*[ca.vertcat(0, push[q * m: (q + 1) * m]) - ca.vertcat(push[q * m: (q + 1) * m], 0)
+                                         for q in range(n_p)])
+        grad_top = 2 * track_a * (track_w * err + buffer_w * over)
+        grad_x = ca.reshape(ca.vertcat(grad_top.T, ca.MX.zeros(nn - 1, n_s)), -1, 1)
+        grad = ca.vertcat(grad_u, const[1] * ca.DM.ones(n_l), grad_x)
+
+        # Index maps of cell j = (part q, layer k): its power, dwell, and states before and after.
+        qq, kk = np.repeat(np.arange(n_p), m), np.tile(np.arange(m), n_p)
+        j = np.arange(n_s)
+        u_idx, d_idx = qq * n_l + kk, o_d + kk
+        sel = np.nonzero(kk >= 1)[0]  # cells whose state before is a variable (not x0)
+        i_n = np.arange(nn)
+        rows_blk = (j[:, None] * nn + i_n[None, :]).ravel()  # defect rows, cell-major
+        # dF/dx of cell j, column-major (entry (i, l) at l * nn + i), at row j nn + i and the
+        # column of X[l, j - 1].
+        ii, ll = np.meshgrid(i_n, i_n, indexing="xy")  # ii varies fastest: column-major order
+        jr = (sel[:, None] * nn + ii.ravel()[None, :]).ravel()
+        jc = (o_x + (sel[:, None] - 1) * nn + ll.ravel()[None, :]).ravel()
+        jac = _sparse(
+            ca,
+            np.concatenate([jr, rows_blk, rows_blk, rows_blk]),
+            np.concatenate([jc, np.repeat(u_idx, nn), np.repeat(d_idx, nn), o_x + rows_blk]),
+            ca.vertcat(ca.reshape(dx[:, sel.tolist()], -1, 1), ca.reshape(du, -1, 1), ca.reshape(dd, -1, 1),
+                       -ca.DM.ones(n_s * nn)),
+            (n_s * nn, n_w),
+        )
+        # Hessian of the Lagrangian, upper triangle: the cells' d-d, d-x (the state before) and
+        # d-u terms; the objective's tracking (diagonal on the top nodes) and power steps
+        # (tridiagonal in u).
+        hr, hc, hv, hs = [], [], [], []
+
+        def add(r, c, v, sign=None):
+            hr.append(np.minimum(r, c))
+            hc.append(np.maximum(r, c))
+            hv.append(v)
+            hs.append(np.ones(len(r)) if sign is None else sign)
+
+        add(d_idx, d_idx, ca.reshape(h_dd, -1, 1))
+        add(np.repeat(d_idx[sel], nn), (o_x + (sel[:, None] - 1) * nn + i_n[None, :]).ravel(),
+            ca.reshape(h_dx[:, sel.tolist()], -1, 1))
+        add(u_idx, d_idx, ca.reshape(h_du, -1, 1))
+        cell = qq * n_l + kk
+        h_step = 2 * sigma * dpower_w
+        for r, cl, sg in ((cell + 1, cell + 1, 1.0), (cell, cell, 1.0), (cell, cell + 1, -1.0)):
+            add(r, cl, h_step, np.full(n_s, sg))
+        hot = ca.if_else(over > 0, 1, 0)
+        add(o_x + j * nn, o_x + j * nn, 2 * sigma * track_a * track_a * (track_w + buffer_w * hot))
+        hess = _sparse(ca, np.concatenate(hr), np.concatenate(hc), ca.vertcat(*hv), (n_w, n_w), np.concatenate(hs))
+
+        g = ca.reshape(nxt - X, -1, 1)
+        self._opts = {
+            "ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False, "ipopt.max_iter": max_iter,
+            "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-6, "ipopt.mu_strategy": "adaptive", "calc_lam_p": False,
+            "no_nlp_grad": True,
+            "grad_f": ca.Function("stack_grad_f", [w, p], [objective, grad]),
+            "jac_g": ca.Function("stack_jac_g", [w, p], [ca.reshape(nxt_j - X, -1, 1), jac]),
+            "hess_lag": ca.Function("stack_hess_l", [w, p, sigma, lam_g], [hess]),
+        }
+        self._nlp = {"x": w, "p": p, "f": objective, "g": g}
         self._solvers = {}
         self.n_g = n_s * nn
         self._solver(None)
         self.build_s = time.perf_counter() - t0
 
-    def _solver(self, time_limit_s: float | None):
+    def _solver(self, time_limit_s: float | None, warm: bool = False):
         import casadi as ca
 
-        if time_limit_s not in self._solvers:
-            w, p = ca.SX.sym("w", self._nlp.size1_in(0)), ca.SX.sym("p", self._nlp.size1_in(1))
-            f, g = self._nlp(w, p)
+        key = (time_limit_s, warm)
+        if key not in self._solvers:
             opts = dict(self._opts)
+            if warm:
+                opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-9,
+                             "ipopt.warm_start_mult_bound_push": 1e-9, "ipopt.mu_init": 1e-6})
             if time_limit_s is not None:
                 opts["ipopt.max_wall_time"] = float(time_limit_s)
-            self._solvers[time_limit_s] = ca.nlpsol("stack_plan", "ipopt", {"x": w, "p": p, "f": f, "g": g}, opts)
-        return self._solvers[time_limit_s]
+            self._solvers[key] = ca.nlpsol("stack_plan", "ipopt", self._nlp, opts)
+        return self._solvers[key]
 
     def solve(self, plate: StackPlate, coef: np.ndarray, bounds: Bounds, weights: Weights, x0_states: np.ndarray,
               w0: np.ndarray, lam_g0=None, lam_x0=None, time_limit_s: float | None = None) -> dict:
@@ -240,7 +328,7 @@ class StackProblem:
         args = dict(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
         if lam_g0 is not None:
             args.update(lam_g0=lam_g0, lam_x0=lam_x0)
-        solver = self._solver(time_limit_s)
+        solver = self._solver(time_limit_s, warm=lam_g0 is not None)
         res = solver(**args)
         stats = solver.stats()
         w = np.asarray(res["x"]).ravel()
@@ -297,6 +385,7 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
     w0 = initial_guess(plate, ref, power, bounds)
     lam_g = lam_x = None
     total_solve = 0.0
+    history = []
     for outer in range(1, max_outer + 1):
         coef = cell_coefficients(plate, ref, bounds.power_min_w, span)
         sol = problem.solve(plate, coef, bounds, weights, x0, w0, lam_g, lam_x, time_limit_s)
@@ -305,6 +394,8 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
         ilt_exact = np.transpose(traj.ilt_k)
         drift = float(np.nanmax(np.abs(np.where(plate.active, ilt_exact - sol["ilt_k"], 0.0))))
         sol.update(traj=traj, outer=outer, drift_k=drift, build_s=problem.build_s, solve_s=total_solve)
+        history.append((sol["iterations"], round(drift, 3), round(sol["solve_s"], 3)))
+        sol["history"] = history
         if drift <= tol_k or not sol["success"]:
             break
         ref = traj

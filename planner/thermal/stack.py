@@ -428,8 +428,11 @@ def _modes(K, q, capacity, absorbed):
     sym = d[..., :, None] * K * d[..., None, :]
     rates, Q = np.linalg.eigh(sym)
     V = d[..., :, None] * Q
-    W = np.swapaxes(Q, -1, -2) * np.sqrt(capacity)[..., None, :]
-    both = np.linalg.solve(K, np.stack([q, np.broadcast_to(absorbed, q.shape)], axis=-1))
+    Qt = np.swapaxes(Q, -1, -2)
+    W = Qt * np.sqrt(capacity)[..., None, :]
+    # K^-1 = C^-1/2 Q diag(1 / rates) Q^T C^-1/2 = V diag(1 / rates) Q^T C^-1/2: no second factorisation.
+    rhs = np.stack([q, np.broadcast_to(absorbed, q.shape)], axis=-1) * d[..., :, None]
+    both = V @ ((Qt @ rhs) / rates[..., :, None])
     return V, W, rates, both[..., 0], both[..., 1]
 
 
