@@ -1,7 +1,8 @@
 """The switched heating/cooling controller (domain.md, "Runtime"; the paper's Algorithm 1).
 
-Each part has its own mode. After ``buffer_layers`` (run at the feed-forward power) a part
-starts in HEATING:
+Each part has its own mode. The first ``buffer_layers`` are open loop: with a plan in the
+workspace each of them gets the plan's power and the plan's dwell (the feed-forward alone),
+without one nominal power and no dwell. Then a part starts in HEATING:
 
 * HEATING: if the previous layer's power was above P_low, the feedback-optimisation law sets
   the power (a projected, preconditioned gradient step on the tracking error of an identified
@@ -10,14 +11,28 @@ starts in HEATING:
   part's ILT is at or below T_ref, then starts the layer. When the previous layer needed at
   most one snapshot (no wait), the part switches back to HEATING.
 
-The modes never act at once. With a plan in the workspace, its power is the feed-forward the
-heating law corrects (``u`` is the deviation from it) and its dwell is what cooling expects.
-
-Heating law (Kavas et al. 2023), with the model xi+ = A xi + B u, y = C xi::
+The modes never act at once. The law integrates a correction around the feed-forward power
+P_ff[k] (the plan's power; nominal power without a plan), not the power itself::
 
     u_k = Proj_U[ u_{k-1} - alpha P^-1 ((CB)^T Q (y_hat_k - r) + R u_{k-1}) ],
     P = (CB)^T Q (CB) + R,   y_hat_k = mean of the last w ILT measurements,
-    U = [P_low - P_ff, P_high - P_ff]
+    U = [P_low - P_ff[k], P_high - P_ff[k]],   P_k = P_ff[k] + u_k   (Kavas et al. 2023)
+
+so a step of the plan's power reaches the output the layer it is planned, and the projection
+onto U is the anti-windup: the correction never asks for more than the window gives.
+u_{k-1} is the correction the layer before was built with, whatever its mode: P_{k-1} -
+P_ff[k-1]. After the buffer that is 0 (the plan's power was applied), so control starts at
+the plan; after cooling it is P_low - P_ff[k-1], so heating resumes from P_low plus the
+plan's change since (Algorithm 1 resumes from P_low; without a plan P_ff is flat and this is
+exactly that). The R term pulls the correction back towards the plan.
+
+Where the plan's power is P_low (the plan asks to cool), the switch stays Algorithm 1's: on
+the applied power, not the plan's. There U = [0, P_high - P_low]: a part measured at or above
+T_ref gets P_low (the law's step is clipped at u = 0) and cools from the next layer on, one
+heating layer at P_low first as without a plan; a part measured below it is heated above the
+plan. A buffer that ends at P_low hands over straight to COOLING (the previous power was
+P_low). Cooling waits for T_ref as always; the plan's dwell is only what it expects (the
+fallback on camera faults and the dwell warning).
 """
 
 from __future__ import annotations
@@ -108,7 +123,7 @@ class ControllerParams:
 @dataclass
 class PartState:
     mode: str = BUFFER
-    u_w: float = 0.0  # power deviation applied at the last layer
+    u_w: float = 0.0  # the law's state: correction to the feed-forward power at the last layer [W]
     power_w: float | None = None  # power of the last layer
     history: list = field(default_factory=list)  # last w ILT measurements [K]
     snapshots: int = 0  # N of the last layer
@@ -133,15 +148,21 @@ class SwitchedController:
 
     # -- the law ---------------------------------------------------------------------------
 
+    def feedforward_w(self, part: str, layer: int) -> float:
+        """The feed-forward power [W] of a part's layer: the plan's (nominal without a plan)."""
+        ff = self.ff[part]
+        return float(ff[min(layer, len(ff)) - 1])
+
     def heating_power(self, part: str, layer: int) -> float:
+        """The law's power for the layer; its state ``u_w`` is the correction to the feed-forward."""
         st = self.s[part]
         cb = self.model.cb_k_per_w
         q, r, alpha = self.p.q, self.p.r, self.p.step
         y_hat = float(np.mean(st.history)) if st.history else self.t_ref[part]
         grad = cb * q * (y_hat - self.t_ref[part]) + r * st.u_w
         u = st.u_w - alpha * grad / (cb * q * cb + r)
-        ff = float(self.ff[part][layer - 1])
-        u = float(np.clip(u, self.lo - ff, self.hi - ff))  # Proj_U
+        ff = self.feedforward_w(part, layer)
+        u = float(np.clip(u, self.lo - ff, self.hi - ff))  # Proj_U: the anti-windup
         st.u_w = u
         return ff + u
 
@@ -154,19 +175,17 @@ class SwitchedController:
             if ilt_k.get(part) is not None:
                 st.history.append(float(ilt_k[part]))
                 del st.history[:-self.p.window_layers]
-            ff = float(self.ff[part][min(layer, len(self.ff[part])) - 1])
             if layer <= self.p.buffer_layers:
                 st.mode = BUFFER
-                power[part] = ff
+                power[part] = self.feedforward_w(part, layer)
             else:
                 if st.mode == BUFFER:
-                    st.mode = HEATING
-                    st.u_w = (st.power_w - ff) if st.power_w is not None else 0.0
+                    st.mode = HEATING  # u_w = 0: the buffer built the plan's power (observe)
                 if st.mode == COOLING and st.snapshots <= 1:
-                    # No wait was needed: back to heating, whose law takes this layer from P_low
-                    # (the P_low test below is for a heating layer that ended at P_low).
+                    # No wait was needed: back to heating, whose law takes this layer on from the
+                    # cooling layer's correction (P_low there; the P_low test below is for a
+                    # heating layer that ended at P_low).
                     st.mode = HEATING
-                    st.u_w = self.lo - ff
                     power[part] = self.heating_power(part, layer)
                 elif st.mode == HEATING:
                     if st.power_w is not None and st.power_w <= self.lo + 1e-9 and not self.p.heating_only:
@@ -178,8 +197,17 @@ class SwitchedController:
                     power[part] = self.lo
             mode[part] = st.mode
         cooling = any(m == COOLING for m in mode.values())
-        expected = float(self.plan_idt[layer - 1]) if self.plan_idt is not None and layer <= len(self.plan_idt) else 0.0
-        return Decision(power_w=power, mode=mode, wait_for_t_ref=cooling, expected_idt_s=expected)
+        planned = float(self.plan_idt[layer - 1]) if self.plan_idt is not None and layer <= len(self.plan_idt) else 0.0
+        # The buffer is the feed-forward alone: the plan's dwell is held (0 without a plan).
+        buffer = layer <= self.p.buffer_layers
+        record = None
+        if self.plan_idt is not None:
+            record = {"feedforward": {p: {"power_w": self.feedforward_w(p, layer),
+                                          "correction_w": float(power[p]) - self.feedforward_w(p, layer)}
+                                      for p in self.parts},
+                      "plan_idt_s": planned}
+        return Decision(power_w=power, mode=mode, wait_for_t_ref=cooling, idt_s=planned if buffer else 0.0,
+                        expected_idt_s=planned, record=record)
 
     def warn_dwell(self, layer: int, idt_s: float) -> str | None:
         """A warning when a layer's dwell is far above what the plan expected."""
@@ -194,6 +222,10 @@ class SwitchedController:
         for part in self.parts:
             st = self.s[part]
             st.power_w = float(decision.power_w[part])
+            if decision.mode.get(part) != HEATING:
+                # The correction this layer was built with (the law set it in a heating layer):
+                # 0 in the buffer, P_low - P_ff in cooling; the next heating layer goes on from it.
+                st.u_w = st.power_w - self.feedforward_w(part, layer)
             n = snapshots.get(part, 1) if isinstance(snapshots, dict) else int(snapshots)
             st.snapshots = n if decision.mode.get(part) == COOLING else 0
 

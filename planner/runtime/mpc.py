@@ -453,7 +453,7 @@ class MpcController(SwitchedController):
             self._record["model"] = self.estimator.params()
         if self.mp.bias_gain > 0:
             self._record["bias_k"] = dict(self.bias)
-        decision.record = self._record
+        decision.record = {**(decision.record or {}), **self._record}  # (the feed-forward's, with a plan)
         self._prev = (layer, {p: ilt_k.get(p) for p in self.parts}, dict(decision.power_w))
         return decision
 
