@@ -17,10 +17,28 @@ from planner.runtime.journal import Journal
 runner = CliRunner()
 
 
-@pytest.mark.parametrize("mode", [["--static-idt", "2"], ["--closed-loop", "--t-ref", "620C"]])
+def write_plan(w):
+    """A plan.csv for the pyramid that the closed loop acts on: power steps, a dwell in the
+    buffer, P_low with a dwell after it (the feed-forward, issue 14)."""
+    from planner.ocp.plan import Plan
+
+    k = np.arange(1, 334)
+    power = np.select([k <= 60, k <= 100, k <= 180], [170.0, 150.0, 140.0], 165.0)
+    idt = np.select([k <= 60, k <= 100, k <= 180], [0.0, 2.0, 6.0], 1.0)
+    z = np.zeros(len(k))
+    plan = Plan(np.array(["inverted_pyramid"] * len(k), dtype=object), k, power, idt, z, z, z, z, z)
+    (w / "plan.csv").write_text(plan.to_csv_text(), encoding="utf-8")
+
+
+@pytest.mark.parametrize("mode", [["--static-idt", "2"], ["--closed-loop", "--t-ref", "620C"],
+                                  ["--closed-loop", "--t-ref", "620C", "plan"]],
+                         ids=["static-idt", "closed-loop", "closed-loop-plan"])
 def test_sigkill_then_resume_gives_the_uninterrupted_journal(tmp_path, examples_dir, mode):
     w = tmp_path / "w"
     assert runner.invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(w)]).exit_code == 0
+    if mode[-1] == "plan":
+        mode = mode[:-1]
+        write_plan(w)
     res = runner.invoke(app, ["run", *mode, "--work", str(w), "--id", "ref", "--seed", "7"])
     assert res.exit_code == 0, res.output
     rng = np.random.default_rng(len(mode))
@@ -47,6 +65,7 @@ def test_sigkill_then_resume_gives_the_uninterrupted_journal(tmp_path, examples_
     assert cut["layers"] == ref["layers"]
     assert cut["part_layers"] == ref["part_layers"]
     assert cut["snapshots"] == ref["snapshots"]
+    assert Journal(journal).policy_layers() == Journal(w / "runs" / "ref" / "journal.sqlite").policy_layers()
 
 
 def test_ctrl_c_stops_after_the_layer_and_resumes(tmp_path, examples_dir):

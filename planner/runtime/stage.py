@@ -19,6 +19,7 @@ from planner.slicing.table import LayerTable
 from planner.workspace import Workspace, sha256_file
 
 MODES = ("uncontrolled", "static-idt", "open-loop", "excite", "closed-loop", "heating-only")
+PLAN_MODES = ("open-loop", "closed-loop", "heating-only")  # the modes that build plan.csv (if any)
 
 
 @dataclass(frozen=True)
@@ -226,6 +227,14 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
         layers_path = workspace.require("layers.csv", "planner slice PART.stl")
         if sha256_file(layers_path) != meta["layers_sha256"]:
             raise PlannerError(f"{layers_path}: changed since run {meta['run']} started; cannot resume it")
+        plan_path = workspace.path("plan.csv")
+        plan_sha = sha256_file(plan_path) if plan_path.exists() else None
+        if meta["mode"] in PLAN_MODES and plan_sha != meta.get("plan_sha256"):
+            # The plan is the run's feed-forward (buffer power and dwell, the power the law
+            # corrects): another one would build the rest of the part with another controller.
+            now = "was removed" if plan_sha is None else ("appeared" if meta.get("plan_sha256") is None else "changed")
+            raise PlannerError(f"{plan_path}: {now} since run {meta['run']} started (it is the run's feed-forward); "
+                               "cannot resume it")
         table = LayerTable.from_csv(layers_path)
         loops = _loops(workspace, cfg)
         opts = RunOptions(mode=meta["mode"], seed=int(meta["seed"]), static_idt_s=float(meta["static_idt_s"]),
