@@ -379,7 +379,7 @@ def run_cmd(
     excite: Annotated[bool, typer.Option("--excite", help="PRBS power in the window (data for `planner identify`).")] = False,
     seed: Annotated[int, typer.Option(help="Seed of the virtual machine and camera (bit-for-bit repeatable).")] = 0,
     t_ref: Annotated[Optional[list[str]], typer.Option("--t-ref", help="Reference ILT, e.g. 650C; PART=620C for one part.")] = None,
-    buffer_layers: Annotated[Optional[int], typer.Option("--buffer-layers", help="Layers before the controller starts.")] = None,
+    buffer_layers: Annotated[Optional[int], typer.Option("--buffer-layers", help="Layers before the controller starts: the plan's power and dwell (nominal power, no dwell without a plan).")] = None,
     resume: Annotated[Optional[str], typer.Option("--resume", help="Continue a stopped or killed run (id; 'latest' for the last).")] = None,
     machine: Annotated[str, typer.Option(help="'virtual' (in process) or 'exec:COMMAND' (docs/machine-protocol.md).")] = "virtual",
     run_id: Annotated[Optional[str], typer.Option("--id", help="Name of the run (default: time stamp and mode).")] = None,
