@@ -372,7 +372,7 @@ def run_cmd(
     config: ConfigOpt = None,
     as_json: JsonOpt = False,
     closed_loop: Annotated[bool, typer.Option("--closed-loop", help="Switched heating/cooling controller (Algorithm 1).")] = False,
-    heating_only: Annotated[bool, typer.Option("--heating-only", help="Controller's heating law only, no dwell.")] = False,
+    heating_only: Annotated[bool, typer.Option("--heating-only", help="Controller's heating law only, no cooling mode.")] = False,
     open_loop: Annotated[bool, typer.Option("--open-loop", help="Apply WORK/plan.csv as it is.")] = False,
     uncontrolled: Annotated[bool, typer.Option("--uncontrolled", help="Nominal power, no dwell.")] = False,
     static_idt: Annotated[Optional[float], typer.Option("--static-idt", help="Nominal power and this dwell [s] every layer.")] = None,

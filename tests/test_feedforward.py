@@ -252,6 +252,9 @@ def _dump(ws, run_id):
     with Journal(ws.root / "runs" / run_id / "journal.sqlite") as j:
         out = j.dump()
         out["policy_layers"] = j.policy_layers()
+        for rec in out["policy_layers"].values():  # wall-clock times of the MPC's solves differ run to run
+            for key in ("solve_ms", "total_ms"):
+                rec.get("mpc", {}).pop(key, None)
         out["state"] = j.last_state()[2]
         out["metrics"] = j.meta()["metrics"]
     return out
@@ -261,17 +264,23 @@ def _dump(ws, run_id):
     dict(ws="pyramid", mode="closed-loop", t_ref_k={"": 893.15}),
     dict(ws="pyramid", mode="heating-only", t_ref_k={"": 893.15}, max_layers=160),
     dict(ws="plate", mode="closed-loop", t_ref_k={"a": 893.15, "b": 873.15}, buffer_layers=30, max_layers=200),
-], ids=["pyramid-closed-loop", "pyramid-heating-only", "plate-buffer-30"])
+    dict(ws="pyramid", mode="closed-loop", t_ref_k={"": 893.15}, mpc=True, mpc_replan_dwell=True, max_layers=200),
+], ids=["pyramid-closed-loop", "pyramid-heating-only", "plate-buffer-30", "pyramid-mpc-replan-dwell"])
 def test_without_a_plan_the_closed_loop_journals_what_mains_did(case, pyramid_ws, plate_ws, monkeypatch):
+    from planner.runtime import mpc
+
     ws = pyramid_ws if case.pop("ws") == "pyramid" else plate_ws
     assert not ws.path("plan.csv").exists()
-    name = "-".join([case["mode"], str(case.get("buffer_layers")), str(case.get("max_layers"))])
+    name = "-".join([case["mode"], str(case.get("buffer_layers")), str(case.get("max_layers")), str(case.get("mpc"))])
     start_run(ws, Config(), "defaults", RunOptions(run_id=f"{name}-now", **case))
     monkeypatch.setattr(ctl, "SwitchedController", MainController)
+    # the MPC on main's switched controller: its super() calls reach MainController
+    monkeypatch.setattr(mpc, "MpcController", type("MainMpc", (mpc.MpcController, MainController), {}))
     start_run(ws, Config(), "defaults", RunOptions(run_id=f"{name}-main", **case))
     now, main = _dump(ws, f"{name}-now"), _dump(ws, f"{name}-main")
-    assert now["policy_layers"] == {} and main["policy_layers"] == {}
-    for key in ("layers", "part_layers", "snapshots", "events", "metrics", "state"):
+    if not case.get("mpc"):
+        assert now["policy_layers"] == {}
+    for key in ("layers", "part_layers", "snapshots", "events", "metrics", "state", "policy_layers"):
         assert now[key] == main[key], key
     modes = {row[7] for row in now["part_layers"]}
     assert {"buffer", "heating"} <= modes and (case["mode"] == "heating-only" or "cooling" in modes)

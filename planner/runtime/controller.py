@@ -138,7 +138,8 @@ class SwitchedController:
         self.parts = parts
         self.t_ref = t_ref_k
         self.ff = feedforward_w
-        self.plan_idt = plan_idt_s
+        self.plan_idt = plan_idt_s  # what cooling expects (the MPC may replan it: --mpc-replan-dwell)
+        self.plan_dwell_s = plan_idt_s  # the plan's own dwell (None: no plan), built in the buffer
         self.model = model
         self.p = params
         self.lo, self.hi = power_min_w, power_max_w
@@ -197,17 +198,18 @@ class SwitchedController:
                     power[part] = self.lo
             mode[part] = st.mode
         cooling = any(m == COOLING for m in mode.values())
-        planned = float(self.plan_idt[layer - 1]) if self.plan_idt is not None and layer <= len(self.plan_idt) else 0.0
-        # The buffer is the feed-forward alone: the plan's dwell is held (0 without a plan).
-        buffer = layer <= self.p.buffer_layers
+        expected = float(self.plan_idt[layer - 1]) if self.plan_idt is not None and layer <= len(self.plan_idt) else 0.0
+        plan = self.plan_dwell_s
+        dwell = float(plan[layer - 1]) if plan is not None and layer <= len(plan) else 0.0
         record = None
-        if self.plan_idt is not None:
+        if plan is not None:
             record = {"feedforward": {p: {"power_w": self.feedforward_w(p, layer),
                                           "correction_w": float(power[p]) - self.feedforward_w(p, layer)}
                                       for p in self.parts},
-                      "plan_idt_s": planned}
-        return Decision(power_w=power, mode=mode, wait_for_t_ref=cooling, idt_s=planned if buffer else 0.0,
-                        expected_idt_s=planned, record=record)
+                      "plan_idt_s": dwell}
+        # The buffer is the feed-forward alone: the plan's dwell is held (none without a plan).
+        return Decision(power_w=power, mode=mode, wait_for_t_ref=cooling,
+                        idt_s=dwell if layer <= self.p.buffer_layers else 0.0, expected_idt_s=expected, record=record)
 
     def warn_dwell(self, layer: int, idt_s: float) -> str | None:
         """A warning when a layer's dwell is far above what the plan expected."""
