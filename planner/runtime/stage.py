@@ -22,6 +22,7 @@ from planner.slicing.table import LayerTable
 from planner.workspace import Workspace, sha256_file
 
 MODES = ("uncontrolled", "static-idt", "open-loop", "excite", "closed-loop", "heating-only")
+PLAN_MODES = ("open-loop", "closed-loop", "heating-only")  # the modes that build plan.csv (if any)
 
 
 @dataclass(frozen=True)
@@ -252,7 +253,7 @@ def _inputs(workspace: Workspace, opts: RunOptions) -> dict[str, str | None]:
     """The workspace files the run reads, name -> SHA-256 (None: absent, a built-in default stands
     in), recorded at the start so that a resume continues on the same ones (_check_inputs)."""
     names = ["layers.csv", "layers.json"]
-    if opts.mode in ("open-loop", "closed-loop", "heating-only"):
+    if opts.mode in PLAN_MODES:
         names.append("plan.csv")  # the open loop's schedule, the controller's feed-forward when there
     if opts.mode in ("closed-loop", "heating-only"):
         names.append("heating_model.json")
@@ -267,7 +268,7 @@ def _check_inputs(workspace: Workspace, meta: dict, cfg_now: Config, config_sour
     recorded = meta.get("inputs")
     if recorded is None:  # a journal from before the inputs were recorded: what it has
         recorded = {"layers.csv": meta["layers_sha256"]}
-        if meta["mode"] in ("open-loop", "closed-loop", "heating-only") and "plan_sha256" in meta:
+        if meta["mode"] in PLAN_MODES and "plan_sha256" in meta:
             recorded["plan.csv"] = meta["plan_sha256"]
     for name, then in recorded.items():
         path = workspace.path(name)
