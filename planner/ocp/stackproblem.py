@@ -50,6 +50,11 @@ class StackPlate:
     t_ref_k: np.ndarray
     buffer_layers: int
     recoat_s: float
+    controller_pause_s: float = 0.0
+
+    def pauses(self, power_w) -> np.ndarray:
+        """The machine's power-change pause before each layer [s] (N,) for powers (P, N) [W]."""
+        return st.power_change_pauses(np.transpose(power_w), self.controller_pause_s, np.transpose(self.active))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -64,16 +69,19 @@ class StackPlate:
         the cooling mode toward T_ref with ``t_ref=True``."""
         T = np.transpose
         return st.simulate_plate(self.systems, T(power_w), T(self.exposure_s), T(self.other_laser_s), self.recoat_s,
-                                 T(self.active), idt_s=idt_s, t_ref_k=self.t_ref_k if t_ref else None, max_idt_s=max_idt_s)
+                                 T(self.active), idt_s=idt_s, t_ref_k=self.t_ref_k if t_ref else None, max_idt_s=max_idt_s,
+                                 pause_s=self.pauses(power_w))
 
 
 def _n_coef(nn: int) -> int:
     return 3 * nn * nn + 4 * nn
 
 
-def cell_coefficients(plate: StackPlate, ref: st.PlateTrajectory, power_min_w: float, span_w: float) -> np.ndarray:
+def cell_coefficients(plate: StackPlate, ref: st.PlateTrajectory, power_min_w: float, span_w: float,
+                      pause_s=None) -> np.ndarray:
     """Each cell's scaled layer-map coefficients, (n_coef, P * (N - 1)), part-major, at the
-    reference trajectory ``ref`` (radiation at its top temperatures, powder at its ages).
+    reference trajectory ``ref`` (radiation at its top temperatures, powder at its ages), with
+    the machine's pause pause_s (N,) [s] before each layer's exposure (the reference plan's).
 
     Per cell: A (nn x nn, column-major), c0, cu (pre-dwell state = A x + c0 + cu u, scaled),
     V, W (column-major), lambda * IDT_SCALE_S, x_inf (scaled). A cell without a layer keeps its
@@ -87,7 +95,8 @@ def cell_coefficients(plate: StackPlate, ref: st.PlateTrajectory, power_min_w: f
         n_own = len(system)
         top = ref.states_k[j][:n_own, 0]
         maps = st.stack_maps(system, top, ref.fused_at_s[:n_own])
-        lm = st.layer_maps(maps, plate.exposure_s[j, :n_own], plate.other_laser_s[j, :n_own] + plate.recoat_s, 0.0)
+        pause = 0.0 if pause_s is None else np.asarray(pause_s, float)[:n_own]
+        lm = st.layer_maps(maps, plate.exposure_s[j, :n_own], plate.other_laser_s[j, :n_own] + plate.recoat_s, 0.0, pause)
         k = min(n_own, n_l - 1)
         blocks = [
             lm.pre[:k].transpose(0, 2, 1).reshape(k, -1),  # column-major
@@ -339,7 +348,8 @@ class StackProblem:
         d = np.where(d * IDT_SCALE_S < 1e-6, 0.0, d)
         X = w[self.n_u + self.n_d:].reshape(n_p * m, self.nn)
         return {
-            "power_w": bounds.power_min_w + span * u, "idt_s": d * IDT_SCALE_S,
+            # as plan.csv states them (4 decimals): the machine pauses on any change of power
+            "power_w": np.round(bounds.power_min_w + span * u, 4), "idt_s": d * IDT_SCALE_S,
             "ilt_k": np.concatenate([np.asarray(x0_states, float)[:, :1], X[:, 0].reshape(n_p, m) * T_SCALE_K], axis=1),
             "status": stats.get("return_status", "unknown"), "success": bool(stats.get("success", False)),
             "iterations": int(stats.get("iter_count", 0)), "solve_s": time.perf_counter() - t0,
@@ -387,7 +397,7 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
     total_solve = 0.0
     history = []
     for outer in range(1, max_outer + 1):
-        coef = cell_coefficients(plate, ref, bounds.power_min_w, span)
+        coef = cell_coefficients(plate, ref, bounds.power_min_w, span, plate.pauses(power))
         sol = problem.solve(plate, coef, bounds, weights, x0, w0, lam_g, lam_x, time_limit_s)
         total_solve += sol["solve_s"]
         traj = plate.simulate(sol["power_w"], idt_s=sol["idt_s"])
@@ -398,7 +408,7 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
         sol["history"] = history
         if drift <= tol_k or not sol["success"]:
             break
-        ref = traj
+        ref, power = traj, sol["power_w"]
         w0 = initial_guess(plate, traj, sol["power_w"], bounds)
         lam_g, lam_x = sol["lam_g"], sol["lam_x"]
     return sol

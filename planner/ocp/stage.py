@@ -15,6 +15,7 @@ from planner.slicing.table import LayerTable
 from planner.thermal.affine import next_ilt
 from planner.thermal.model import ThermalConstants, effective_g
 from planner.thermal.modelfile import ModelFile
+from planner.thermal.stack import power_change_pauses
 from planner.tracking import relative_error, within_band
 from planner.workspace import Workspace, read_sidecar, sidecar, write_artefact
 
@@ -148,7 +149,8 @@ def _metrics(plate: Plate, data: PlateData, cfg: Config, power: np.ndarray, idt:
     rel = relative_error(ilt, tref)
     scan = np.where(act, plate.exposure_s, 0.0) + plate.support_exposure_s
     any_active = act.any(axis=0)
-    layer_time = np.where(any_active, scan.sum(axis=0) + cfg.machine.recoat_s + idt, 0.0)
+    pause = power_change_pauses(power.T, cfg.machine.controller_pause_s, act.T)  # the machine's, on a change of power
+    layer_time = np.where(any_active, scan.sum(axis=0) + cfg.machine.recoat_s + idt + pause, 0.0)
     energy = np.where(act, power * plate.exposure_s, 0.0) + plate.support_energy_j
     # A cold layer is out of the window's reach when the layer before was already at P_high,
     # or was a buffer layer (its power is not the plan's to choose).
@@ -183,6 +185,7 @@ def _metrics(plate: Plate, data: PlateData, cfg: Config, power: np.ndarray, idt:
     return {
         "build_time_h": float(layer_time.sum() / 3600),
         "total_idt_min": float(idt.sum() / 60),
+        "power_change_pause_min": float(pause.sum() / 60),
         "energy_kj": float(energy.sum() / 1000),
         "max_tracking_error_pct": max(pp["max_tracking_error_pct"] for pp in per_part),
         "mean_tracking_error_pct": float(100 * rel[tracked].mean()) if tracked.any() else 0.0,
@@ -274,6 +277,7 @@ def run_optimize(workspace: Workspace, cfg: Config, config_source: str, model: M
         "parts": m["parts"],
         "build_time_h": m["build_time_h"],
         "total_idt_min": m["total_idt_min"],
+        "power_change_pause_min": m["power_change_pause_min"],
         "energy_kj": m["energy_kj"],
         "max_tracking_error_pct": m["max_tracking_error_pct"],
         "mean_tracking_error_pct": m["mean_tracking_error_pct"],
@@ -329,7 +333,7 @@ def plan_verdict(plate: Plate, data: PlateData, ilt: np.ndarray, shown: int = 20
             "outside_layers": rows[:shown]}
 
 
-def stack_plate(table: LayerTable, plate: Plate, data: PlateData, model: ModelFile):
+def stack_plate(table: LayerTable, plate: Plate, data: PlateData, model: ModelFile, cfg: Config):
     """The plate for the stack NLP (planner.ocp.stackproblem), parts in plate order."""
     from planner.ocp.stackproblem import StackPlate
     from planner.thermal.stack import PartStack, stack_system
@@ -337,7 +341,7 @@ def stack_plate(table: LayerTable, plate: Plate, data: PlateData, model: ModelFi
     systems = [stack_system(PartStack.from_table(table, name), model.stack.params, model.constants, model.stack.layout)
                for name in plate.parts]
     return StackPlate(systems, plate.exposure_s, data.other_laser_s, plate.active, data.t_ref_k, data.buffer_layers,
-                      model.constants.recoat_s)
+                      model.constants.recoat_s, cfg.machine.controller_pause_s)
 
 
 def _solve_stack(workspace: Workspace, table: LayerTable, plate: Plate, data: PlateData, model: ModelFile, cfg: Config,
@@ -347,7 +351,7 @@ def _solve_stack(workspace: Workspace, table: LayerTable, plate: Plate, data: Pl
     from planner.ocp.problem import Solution
     from planner.ocp.stackproblem import plan_stack
 
-    sp = stack_plate(table, plate, data, model)
+    sp = stack_plate(table, plate, data, model, cfg)
     bounds = bounds_of(cfg, opts)
     start = _previous_schedule(workspace, plate, cfg) if opts.warm_start else None
     res = plan_stack(sp, bounds, opts.weights, opts.time_limit_s, start_power_w=None if start is None else start[0],

@@ -173,6 +173,9 @@ def _numbers(d, prefix=""):
     if isinstance(d, dict):
         for k, v in d.items():
             yield from _numbers(v, f"{prefix}{k}.")
+    elif isinstance(d, list) and any(isinstance(v, dict) for v in d):
+        for i, v in enumerate(d):
+            yield from _numbers(v, f"{prefix}{i}.")
     else:
         yield prefix.rstrip("."), d
 

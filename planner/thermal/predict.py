@@ -31,7 +31,7 @@ from planner.thermal.model import (
     simulate,
     simulate_cooled,
 )
-from planner.thermal.stack import StackModel, simulate_plate
+from planner.thermal.stack import StackModel, power_change_pauses, simulate_plate
 
 
 @dataclass(frozen=True)
@@ -163,13 +163,15 @@ def predict(
     idt_s=0.0,
     t_ref_k: float | None = None,
     max_idt_s: float = 600.0,
+    pause_s: float = 0.0,
 ) -> Prediction:
     """Predicted ILT per row of ``table`` (a ``LayerTable``) and the dwell needed to reach ``t_ref_k``.
 
     power_w [W]: scalar (default: the nominal 150 W; pass ``process.power_nominal_w``) or one per
     table row. idt_s [s]: scalar, one per table row, or one per plate layer (the dwell is
     plate-wide; with several parts per-row values must agree on each layer). t_ref_k [K]: the
-    reference; None skips the dwell prediction (NaN columns).
+    reference; None skips the dwell prediction (NaN columns). pause_s [s]: the machine's pause
+    before a layer whose power differs from the layer before (the stack model counts it).
     """
     grid, k0, parts = _grid(table)
     n_rows = len(table)
@@ -190,7 +192,8 @@ def predict(
     if len(parts) > 1 and not np.allclose(idt, idt_plate[plate_row]):
         raise PlannerError("idt_s: the dwell is plate-wide; give one value per plate layer")
     if isinstance(model, StackModel):
-        return _predict_stack(table, model, mat, grid, power, idt, idt_plate, area, exposure, other, t_ref_k, max_idt_s)
+        return _predict_stack(table, model, mat, grid, power, idt, idt_plate, area, exposure, other, t_ref_k, max_idt_s,
+                              pause_s)
     g_raw = model.g_w_per_k(area)
     g = effective_g(model, area)
     note = np.full(n_rows, "", dtype=object)
@@ -254,7 +257,7 @@ def predict(
 
 
 def _predict_stack(table, model: StackModel, mat: ThermalConstants, grid, power, idt, idt_plate, area, exposure, other,
-                   t_ref_k, max_idt_s) -> Prediction:
+                   t_ref_k, max_idt_s, pause_s) -> Prediction:
     """:func:`predict` with the layer-stack model (:func:`planner.thermal.stack.simulate_plate`)."""
     n_rows = len(table)
     present = grid >= 0
@@ -265,7 +268,8 @@ def _predict_stack(table, model: StackModel, mat: ThermalConstants, grid, power,
 
     systems = model.systems(table, mat)
     p_g, te_g, oth_g = gridded(power, 0.0), gridded(exposure, 0.0), gridded(other, 0.0)
-    traj = simulate_plate(systems, p_g, te_g, oth_g, mat.recoat_s, present, idt_s=idt_plate)
+    pauses = power_change_pauses(p_g, pause_s, present)
+    traj = simulate_plate(systems, p_g, te_g, oth_g, mat.recoat_s, present, idt_s=idt_plate, pause_s=pauses)
     order = grid[present]
 
     def rows_of(values):
@@ -280,7 +284,7 @@ def _predict_stack(table, model: StackModel, mat: ThermalConstants, grid, power,
         if not (t_ref > 0 and math.isfinite(t_ref)):
             raise PlannerError(f"t_ref = {t_ref_k!r}: expected a temperature in kelvin")
         cool = simulate_plate(systems, p_g, te_g, oth_g, mat.recoat_s, present, t_ref_k=np.full(len(systems), t_ref),
-                              max_idt_s=max_idt_s)
+                              max_idt_s=max_idt_s, pause_s=pauses)
         need_rows, cooled_rows = rows_of(cool.idt_needed_s), rows_of(cool.ilt_k)
         plate_need_rows = rows_of(cool.idt_s[:, None])
         for i in np.nonzero(~np.isfinite(need_rows))[0]:

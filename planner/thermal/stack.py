@@ -487,23 +487,27 @@ class StackLayerMaps:
     full_gain_k_per_w: np.ndarray
 
 
-def layer_maps(maps: StackMaps, exposure_s, off_s, idt_s) -> StackLayerMaps:
-    """Compose remap, exposure (exposure_s), laser off (off_s: other laser time + recoat) and dwell
-    (idt_s) of every layer into one affine map each; arrays (n,) [s]."""
+def layer_maps(maps: StackMaps, exposure_s, off_s, idt_s, pause_s=0.0) -> StackLayerMaps:
+    """Compose the pause before the exposure (pause_s: the machine's power change, after the ILT
+    is read), remap, exposure (exposure_s), laser off (off_s: other laser time + recoat) and
+    dwell (idt_s) of every layer into one affine map each; arrays (n,) [s]."""
     pe = maps.propagator(exposure_s)
     po = maps.propagator(off_s)
     pd = maps.propagator(idt_s)
+    pp = maps.propagator(pause_s)
     eye = np.eye(maps.rates_per_s.shape[1])[None]
     xi, g = maps.x_inf_k, maps.gain_k_per_w
 
     def mv(A, x):
         return np.einsum("nij,nj->ni", A, x)
 
-    # Exposure: x_e = x_inf + P g + pe (x_s - x_inf - P g); laser off: x_o = x_inf + po (x_e - x_inf).
-    # With x_s = M x + m: x_o = po pe M x + [po pe (m - x_inf) + x_inf] + P [po (I - pe) g].
+    # Pause: x_p = x_inf + pp (x - x_inf); then x_s = M x_p + m. Exposure: x_e = x_inf + P g +
+    # pe (x_s - x_inf - P g); laser off: x_o = x_inf + po (x_e - x_inf). Together:
+    # x_o = po pe M pp x + [po pe (M (I - pp) x_inf + m - x_inf) + x_inf] + P [po (I - pe) g].
     pope = np.einsum("nij,njk->nik", po, pe)
-    a_pre = np.einsum("nij,njk->nik", pope, maps.remap)
-    c_pre = mv(pope, maps.remap_offset_k - xi) + xi
+    mpp = np.einsum("nij,njk->nik", maps.remap, pp)
+    a_pre = np.einsum("nij,njk->nik", pope, mpp)
+    c_pre = mv(pope, mv(maps.remap - mpp, xi) + maps.remap_offset_k - xi) + xi
     g_pre = mv(np.einsum("nij,njk->nik", po, eye - pe), g)
     a_full = np.einsum("nij,njk->nik", pd, a_pre)
     c_full = mv(pd, c_pre - xi) + xi
@@ -526,11 +530,11 @@ def initial_state(mat: ThermalConstants, layout: StackLayout = StackLayout()) ->
     return np.full(layout.n_nodes, mat.initial_temperature_k)
 
 
-def simulate_maps(maps: StackMaps, power_w, exposure_s, off_s, idt_s, x0) -> StackTrajectory:
+def simulate_maps(maps: StackMaps, power_w, exposure_s, off_s, idt_s, x0, pause_s=0.0) -> StackTrajectory:
     """Forward simulation of one part through fixed maps from state x0 (nn,) [K] (numpy)."""
     n = len(maps)
     p = np.broadcast_to(np.asarray(power_w, dtype=float), (n,))
-    lm = layer_maps(maps, exposure_s, off_s, idt_s)
+    lm = layer_maps(maps, exposure_s, off_s, idt_s, pause_s)
     c = lm.full_offset_k + p[:, None] * lm.full_gain_k_per_w
     cp = lm.pre_offset_k[:, 0] + p * lm.pre_gain_k_per_w[:, 0]
     x = np.asarray(x0, dtype=float).copy()
@@ -582,6 +586,19 @@ def dwell_to_reach(V0, coef, rates, y_inf, y_target) -> float:
     return float(0.5 * (lo + hi))
 
 
+def power_change_pauses(power_w, pause_s: float, active=None, tol_w: float = 1e-9) -> np.ndarray:
+    """The machine's pause before each plate layer [s], (n_layers,): ``pause_s`` where some
+    part's power differs from its power on the layer before (as a machine pauses to upload a
+    new power), else 0; none before the first layer. power_w: (n_layers, n_parts) [W]."""
+    p = np.asarray(power_w, dtype=float)
+    if p.ndim == 1:
+        p = p[:, None]
+    act = np.ones(p.shape, bool) if active is None else np.asarray(active, bool).reshape(p.shape)
+    changed = np.zeros(p.shape[0], dtype=bool)
+    changed[1:] = (act[1:] & act[:-1] & (np.abs(p[1:] - p[:-1]) > tol_w)).any(axis=1)
+    return np.where(changed, float(pause_s), 0.0)
+
+
 @dataclass(frozen=True)
 class PlateTrajectory:
     """A forward simulation of a plate, arrays (n_layers, n_parts) unless said, NaN where a part
@@ -599,7 +616,7 @@ class PlateTrajectory:
 
 
 def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_s, recoat_s: float, active,
-                   idt_s=None, t_ref_k=None, max_idt_s: float = math.inf, x0=None) -> PlateTrajectory:
+                   idt_s=None, t_ref_k=None, max_idt_s: float = math.inf, x0=None, pause_s=None) -> PlateTrajectory:
     """Forward simulation of every part of a plate layer by layer (numpy), with each layer's
     radiation at its top temperature when the layer starts and the powder loss at the layers'
     true ages.
@@ -608,6 +625,8 @@ def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_
     layer i is plate layer i. The dwell is plate-wide: ``idt_s`` (n_layers,) [s] given, or,
     with ``t_ref_k`` (n_parts,) [K], the cooling mode: after each recoat the plate waits until
     every part is at or below its T_ref, at most ``max_idt_s``. x0: (n_parts, nn) start states.
+    pause_s (n_layers,) [s]: the machine's pause before a layer's exposure, after its ILT is
+    read (a power change: :func:`power_change_pauses`); it counts in the layers' time.
     """
     p, te, oth = (np.asarray(v, dtype=float) for v in (power_w, exposure_s, other_laser_s))
     act = np.asarray(active, dtype=bool)
@@ -620,6 +639,7 @@ def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_
     dwell = np.zeros(n_layers)
     fused = np.zeros(n_layers)
     plate_laser = np.where(act, te + oth, 0.0).max(axis=1)
+    pauses = np.zeros(n_layers) if pause_s is None else np.broadcast_to(np.asarray(pause_s, dtype=float), (n_layers,))
     history = [np.empty((n_layers + 1, s.n_nodes)) for s in systems]
     clock = 0.0
     for i in range(n_layers):
@@ -641,6 +661,8 @@ def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_
             K[0, 0] += g_rad
             q[0] += g_rad * sys_.ambient_k
             V, W, rates, x_inf, gain = _modes(K, q, sys_.capacity[i], sys_.absorbed)
+            if pauses[i] > 0.0:
+                x = _phase(V, W, rates, x_inf, x, pauses[i])
             x = sys_.remap[i] @ x + sys_.remap_offset_k[i]
             x = _phase(V, W, rates, x_inf + p[i, j] * gain, x, te[i, j])
             x = _phase(V, W, rates, x_inf, x, oth[i, j] + recoat_s)
@@ -657,7 +679,7 @@ def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_
         if d > 0.0:
             for j, (V, W, rates, x_inf) in modes.items():
                 states[j] = _phase(V, W, rates, x_inf, states[j], d)
-        clock += plate_laser[i] + recoat_s + d
+        clock += pauses[i] + plate_laser[i] + recoat_s + d
     for j in range(n_parts):
         history[j][n_layers] = states[j]
     return PlateTrajectory(ilt, pre, need, dwell, fused, history)

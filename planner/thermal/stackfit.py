@@ -48,6 +48,7 @@ class PartRun:
     ilt_k: np.ndarray
     pre_idt_k: np.ndarray
     rows: np.ndarray  # the log's row of each layer
+    pause_s: np.ndarray = field(default=None)  # the machine's power-change pause before each layer
     fused_at_s: np.ndarray = field(default=None)
     exposure_cache: dict = field(default_factory=dict)
 
@@ -57,8 +58,12 @@ class PartRun:
         return (self.layer >= layers[0]) & (self.layer <= layers[1])
 
 
-def part_runs(log: BuildLog, table, mat: ThermalConstants, parts=None) -> list[PartRun]:
-    """The parts of a log with their geometry from the layer table (checked: from layer 1 on)."""
+def part_runs(log: BuildLog, table, mat: ThermalConstants, parts=None, pause_s: float = 0.0) -> list[PartRun]:
+    """The parts of a log with their geometry from the layer table (checked: from layer 1 on).
+
+    pause_s [s]: the machine's pause before a layer whose power differs from the layer before
+    (machine.controller_pause_s: a build log does not record it).
+    """
     geo = log_geometry(log, table)
     out = []
     for part in log.parts:
@@ -81,7 +86,9 @@ def part_runs(log: BuildLog, table, mat: ThermalConstants, parts=None) -> list[P
             ilt_k=log.ilt_k[idx],
             pre_idt_k=log.pre_idt_k[idx] if log.pre_idt_k is not None else np.full(len(idx), np.nan), rows=idx,
         )
-        run.fused_at_s = st.fused_times_s(run.exposure_s + run.other_laser_s + mat.recoat_s + run.idt_s)
+        run.pause_s = st.power_change_pauses(run.power_w, pause_s)
+        run.fused_at_s = st.fused_times_s(run.exposure_s + run.other_laser_s + mat.recoat_s + run.idt_s
+                                          + np.concatenate([run.pause_s[1:], [0.0]]))
         out.append(run)
     return out
 
@@ -104,7 +111,7 @@ def fit_maps_trajectory(run: PartRun, model: st.StackModel, mat: ThermalConstant
         run.exposure_cache[key] = st.side_exposure(system, run.fused_at_s)
     maps = st.stack_maps(system, _measured_top(run, mat), run.fused_at_s, run.exposure_cache[key])
     return st.simulate_maps(maps, run.power_w, run.exposure_s, run.other_laser_s + mat.recoat_s, run.idt_s,
-                            st.initial_state(mat, model.layout))
+                            st.initial_state(mat, model.layout), run.pause_s)
 
 
 def forward(run: PartRun, model: st.StackModel, mat: ThermalConstants) -> st.PlateTrajectory:
@@ -112,7 +119,7 @@ def forward(run: PartRun, model: st.StackModel, mat: ThermalConstants) -> st.Pla
     system = st.stack_system(run.stack, model.params, mat, model.layout)
     col = (slice(None), None)
     return st.simulate_plate([system], run.power_w[col], run.exposure_s[col], run.other_laser_s[col], mat.recoat_s,
-                             np.ones((len(run.layer), 1), dtype=bool), idt_s=run.idt_s)
+                             np.ones((len(run.layer), 1), dtype=bool), idt_s=run.idt_s, pause_s=run.pause_s)
 
 
 @dataclass(frozen=True)

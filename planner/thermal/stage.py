@@ -64,7 +64,8 @@ def run_fit(log_path: Path | list[Path], workspace: Workspace, cfg: Config, conf
     mat = ThermalConstants.from_config(cfg)
     result = fit_log(logs[0], tables[0][1], mat, layers, residual=residual, parts=parts, select=select)
     body = result.to_json_dict()
-    runs = [r for log, (_, table) in zip(logs, tables) for r in part_runs(log, table, mat, parts)]
+    runs = [r for log, (_, table) in zip(logs, tables)
+            for r in part_runs(log, table, mat, parts, cfg.machine.controller_pause_s)]
     stack_fit = fit_stack(runs, mat, st.StackModel.from_config(cfg), layers=None, report_layers=(layers[0] + 1, layers[1]))
     stack_body = stack_fit.to_json_dict()
     chosen = _choose_family(family, body, stack_body)
@@ -131,6 +132,7 @@ def run_predict(workspace: Workspace, cfg: Config, config_source: str, model: Mo
     if np.any(np.asarray(power) < p.power_min_w - 1e-9) or np.any(np.asarray(power) > p.power_max_w + 1e-9):
         raise PlannerError(f"--power {power_w:g}: outside the process window [{p.power_min_w:g}, {p.power_max_w:g}] W")
     pred = predict(table, model.planning, model.constants, power_w=power, idt_s=idt, t_ref_k=t_ref_k,
+                   pause_s=cfg.machine.controller_pause_s,
                    max_idt_s=cfg.machine.max_idt_s)
     totals = pred.totals()
     meta = sidecar("ILT prediction", {"ilt_k": "K", "idt_needed_s": "s", "pre_idt_k": "K"},
