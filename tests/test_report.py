@@ -164,7 +164,7 @@ def test_plan_and_fit_beside_the_runs(work, report):
     assert part["actual_run"] == "c-switched"
     with Journal(work / "runs" / "c-switched" / "journal.sqlite") as j:
         assert part["actual_idt_min"] == pytest.approx(float(np.sum(j.layers()["idt_s"])) / 60, rel=1e-12)
-    assert set(part["predicted_idt_min"]) == {"constant", "area", "linear"}
+    assert set(part["predicted_idt_min"]) == {"constant", "area", "linear", "stack"}
 
 
 def test_fit_view_draws_what_the_fit_computes(work, report):

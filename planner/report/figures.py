@@ -484,7 +484,8 @@ def fit_figure(fit, part: str, predictions: dict, actual: PartRun | None, secs: 
     for a in axs[:, 0]:
         a.axvspan(first, last, color="0.55", alpha=0.2, linewidth=0, zorder=0)
         _mark_transitions(a, trans)
-    colors = {"constant": "#1f77b4", "area": "#ff7f0e", "linear": "#2ca02c"}
+    colors = {"constant": "#1f77b4", "area": "#ff7f0e", "linear": "#2ca02c", "stack": "#9467bd"}
+    names = {"stack": "stack model"}
 
     a = ax["g"]
     g_id = fit.g_identified_w_per_k[rows_p] * 1e3
@@ -537,14 +538,14 @@ def fit_figure(fit, part: str, predictions: dict, actual: PartRun | None, secs: 
         if not pf.converged:
             continue
         a.plot(x, _celsius(pf.ilt_pred_k[rows_p]), color=colors[kind], linewidth=1.1,
-               label=f"{kind} fit: MAPE {pf.mape_pct:.2f} %\n(in fit range {pf.mape_in_pct:.2f} %)")
+               label=f"{names.get(kind, kind + ' fit')}: MAPE {pf.mape_pct:.2f} %\n(in fit range {pf.mape_in_pct:.2f} %)")
     _ylabel(a, "ILT [°C]")
 
     if "dwell" in ax:
         a = ax["dwell"]
         for kind, (layer, need) in predictions.items():
             a.plot(layer, need, color=colors[kind], linewidth=1.0, drawstyle="steps-mid",
-                   label=f"predicted, {kind} fit: total {_hm(float(np.nansum(need)) / 60)}")
+                   label=f"predicted, {names.get(kind, kind + ' fit')}: total {_hm(float(np.nansum(need)) / 60)}")
         if actual is not None:
             a.plot(actual.layer, actual.idt_s, color="#d62728", linewidth=0.9, drawstyle="steps-mid",
                    label=f"actual, run {actual.run}: {_dwell_total(actual)}")

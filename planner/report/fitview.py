@@ -2,9 +2,10 @@
 
 The fitted parameters and the MAPEs are model.json's own (no refit): the report shows the
 numbers `planner fit` reported. The per-layer curves are not in model.json, so they are
-recomputed with the thermal kernels `planner fit` uses (planner.thermal.model): the identified
-G_k of every consecutive layer pair (``g_from_ilt_pair``) and each fit's forward ILT prediction
-from the measured ILT at the first fitted layer (as ``planner.thermal.fit.predict_log_forward``).
+recomputed with the functions `planner fit` uses: the identified G_k of every consecutive layer
+pair (``g_from_ilt_pair``), each lumped fit's forward ILT prediction from the measured ILT at
+the first fitted layer (``planner.thermal.predict.predict_log_forward``) and the layer-stack
+model's from each part's first layer (``planner.thermal.stackfit.forward``).
 The MAPE of that recomputed prediction is checked against model.json's; a difference is a note.
 
 Not importing planner.thermal.fit keeps scipy.optimize (about 1 s of import) out of `planner
@@ -19,15 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.thermal.log import BuildLog, log_geometry
-from planner.thermal.model import (
-    MODEL_PARAMS,
-    ConductanceModel,
-    ThermalConstants,
-    effective_g,
-    g_from_ilt_pair,
-    layer_affine,
-    off_time_s,
-)
+from planner.thermal.model import MODEL_PARAMS, ConductanceModel, ThermalConstants, g_from_ilt_pair, off_time_s
+from planner.thermal.predict import predict_log_forward
+from planner.thermal.stack import StackModel
 
 KINDS = ("constant", "area", "linear")  # a model.json from before "linear" has no such fit: drawn as not converged
 
@@ -43,10 +38,7 @@ class FitLine:
     mape_in_pct: float
     ilt_pred_k: np.ndarray
     mape_recomputed_pct: float
-
-    @property
-    def model(self) -> ConductanceModel:
-        return ConductanceModel(self.kind, **self.params)
+    model: ConductanceModel | StackModel | None = None
 
 
 @dataclass(frozen=True)
@@ -70,30 +62,25 @@ def _num(v) -> float:
     return math.nan if v is None else float(v)
 
 
-def forward(log: BuildLog, geo, model: ConductanceModel, mat: ThermalConstants, first_layer: int) -> np.ndarray:
-    """ILT [K] per log row predicted from each part's first measured ILT at or after first_layer."""
-    off = off_time_s(log.idt_s, mat, geo.other_laser_s)
-    slope, offset = layer_affine(geo.area_m2, log.power_w, geo.exposure_s, off, effective_g(model, geo.area_m2), mat)
+def _stack_line(data: dict, log: BuildLog, table, mat: ThermalConstants, first: int, pause_s: float) -> FitLine:
+    """The layer-stack model's forward prediction of the log (from each part's first layer)."""
+    from planner.thermal.stackfit import forward, part_runs
+
+    body = data["stack"]
+    model = StackModel.from_json_dict(body)
     pred = np.full(len(log), np.nan)
-    for p in log.parts:
-        rows = np.nonzero(log.part == p)[0]
-        rows = rows[log.layer[rows] >= first_layer]
-        measured = np.nonzero(np.isfinite(log.ilt_k[rows]))[0]
-        if measured.size == 0:
-            continue
-        rows = rows[measured[0]:]
-        t = float(log.ilt_k[rows[0]])
-        s, c = slope[rows].tolist(), offset[rows].tolist()
-        out = np.empty(rows.size)
-        for j in range(rows.size):  # sequential: each layer starts where the last one ended
-            out[j] = t
-            t = s[j] * t + c[j]
-        pred[rows] = out
-    return pred
+    for run in part_runs(log, table, mat, pause_s=pause_s):
+        pred[run.rows] = forward(run, model, mat).ilt_k[:, 0]
+    m = (log.layer > first) & np.isfinite(pred) & np.isfinite(log.ilt_k)
+    mine = float(100 * np.mean(np.abs(log.ilt_k[m] - pred[m]) / log.ilt_k[m])) if m.any() else math.nan
+    first_log = (body.get("logs") or [{}])[0]
+    return FitLine("stack", dict(model.params.to_json_dict()), bool(body.get("converged")),
+                   _num(first_log.get("mape_after_pct")), _num(first_log.get("mape_in_pct")), pred, mine, model)
 
 
-def fit_view(data: dict, log: BuildLog, table, mat: ThermalConstants) -> FitView:
-    """``data``: model.json as a dict; ``log``: its build log; ``table``: its layer table."""
+def fit_view(data: dict, log: BuildLog, table, mat: ThermalConstants, pause_s: float = 0.0) -> FitView:
+    """``data``: model.json as a dict; ``log``: its build log; ``table``: its layer table;
+    pause_s: the machine's power-change pause [s] (the stack model counts it)."""
     parts = data.get("parts")
     if parts:
         log = log.select_rows(np.isin(log.part, list(parts)))
@@ -113,9 +100,12 @@ def fit_view(data: dict, log: BuildLog, table, mat: ThermalConstants) -> FitView
         names = MODEL_PARAMS[kind]
         params = {k: _num(d.get(k)) for k in names}
         ok = bool(d.get("converged")) and all(math.isfinite(v) for v in params.values())
-        pred = forward(log, geo, ConductanceModel(kind, **params), mat, first) if ok else np.full(n, np.nan)
+        model = ConductanceModel(kind, **params) if ok else None
+        pred = predict_log_forward(log, geo, model, mat, first) if ok else np.full(n, np.nan)
         m = (log.layer > first) & np.isfinite(pred) & np.isfinite(log.ilt_k)
         mine = float(100 * np.mean(np.abs(log.ilt_k[m] - pred[m]) / log.ilt_k[m])) if m.any() else math.nan
-        fits[kind] = FitLine(kind, params, ok, _num(d.get("mape_pct")), _num(d.get("mape_in_pct")), pred, mine)
+        fits[kind] = FitLine(kind, params, ok, _num(d.get("mape_pct")), _num(d.get("mape_in_pct")), pred, mine, model)
+    if isinstance(data.get("stack"), dict):
+        fits["stack"] = _stack_line(data, log, table, mat, first, pause_s)
     return FitView(log.source, str(data.get("residual", "")), (first, last), tuple(log.parts), log.part, log.layer,
                    geo.area_m2, log.ilt_k, g_id, fits)

@@ -172,7 +172,7 @@ def _fit_figures(workspace: Workspace, cfg: Config, loaded: list[Run], out_dir: 
         notes.append(f"{mpath}: its layer table {table_path} is not readable; no fit figure")
         return [], None
     log = BuildLog.from_csv(log_path, ambient_k=mf.constants.ambient_temperature_k)
-    view = fit_view(data, log, LayerTable.from_csv(table_path), mf.constants)
+    view = fit_view(data, log, LayerTable.from_csv(table_path), mf.constants, cfg.machine.controller_pause_s)
     for kind, line in view.fits.items():
         if line.converged and not np.isclose(line.mape_recomputed_pct, line.mape_pct, rtol=1e-6, atol=1e-9):
             notes.append(f"{mpath}: the {kind} fit's prediction recomputed from its log has MAPE "
@@ -250,7 +250,7 @@ def _predicted_dwell(table, part: str, view, constants, cfg: Config, t_ref_k: fl
         if not line.converged:
             continue
         pred = predict(table, line.model, constants, power_w=cfg.process.power_nominal_w, idt_s=0.0,
-                       t_ref_k=t_ref_k, max_idt_s=cfg.machine.max_idt_s)
+                       t_ref_k=t_ref_k, max_idt_s=cfg.machine.max_idt_s, pause_s=cfg.machine.controller_pause_s)
         m = pred.part == part
         need = np.minimum(pred.idt_needed_s[m], pred.max_idt_s)
         out[kind] = (pred.layer[m], need)

@@ -35,18 +35,17 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from planner.errors import PlannerError
-from planner.thermal.log import BuildLog, LogGeometry, log_geometry
+from planner.thermal.log import BuildLog, log_geometry
 from planner.thermal.model import (
     MODEL_PARAMS,
     PARAM_UNITS,
     ConductanceModel,
     ThermalConstants,
-    effective_g,
     g_from_ilt_pair,
-    layer_affine,
     layer_map,
     off_time_s,
 )
+from planner.thermal.predict import predict_log_forward  # noqa: F401  (re-exported: its home before)
 
 RESIDUALS = ("ilt", "g")
 KINDS = ("constant", "area", "linear")  # the paper's two, and G = beta + kappa A
@@ -158,32 +157,6 @@ def _mape(measured, predicted, mask) -> float:
     if not m.any():
         return math.nan
     return float(100.0 * np.mean(np.abs(measured[m] - predicted[m]) / measured[m]))
-
-
-def predict_log_forward(log: BuildLog, geo: LogGeometry, model: ConductanceModel, mat: ThermalConstants, first_layer: int) -> np.ndarray:
-    """ILT [K] per log row predicted from each part's measured ILT at ``first_layer`` onward.
-
-    Rows before ``first_layer`` are NaN; a part whose log starts later starts at its first row.
-    """
-    off = off_time_s(log.idt_s, mat, geo.other_laser_s)
-    g = effective_g(model, geo.area_m2)
-    slope, offset = layer_affine(geo.area_m2, log.power_w, geo.exposure_s, off, g, mat)
-    pred = np.full(len(log), np.nan)
-    for p in log.parts:
-        rows = np.nonzero(log.part == p)[0]
-        rows = rows[log.layer[rows] >= first_layer]
-        measured = np.nonzero(np.isfinite(log.ilt_k[rows]))[0]
-        if measured.size == 0:
-            continue
-        rows = rows[measured[0]:]  # start from the first measured ILT at or after first_layer
-        t = float(log.ilt_k[rows[0]])
-        s, c = slope[rows].tolist(), offset[rows].tolist()
-        out = np.empty(rows.size)
-        for j in range(rows.size):
-            out[j] = t
-            t = s[j] * t + c[j]
-        pred[rows] = out
-    return pred
 
 
 def fit_log(

@@ -22,12 +22,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.errors import PlannerError
-from planner.thermal.log import BuildLog
+from planner.thermal.log import BuildLog, LogGeometry
 from planner.thermal.model import (
     ConductanceModel,
     ThermalConstants,
     effective_g,
     idt_reason,
+    layer_affine,
+    off_time_s,
     simulate,
     simulate_cooled,
 )
@@ -340,3 +342,29 @@ def simulated_log(
         source="simulated log",
         ambient_k=mat.ambient_temperature_k,
     )
+
+
+def predict_log_forward(log: BuildLog, geo: LogGeometry, model: ConductanceModel, mat: ThermalConstants, first_layer: int) -> np.ndarray:
+    """ILT [K] per log row predicted from each part's measured ILT at ``first_layer`` onward.
+
+    Rows before ``first_layer`` are NaN; a part whose log starts later starts at its first row.
+    """
+    off = off_time_s(log.idt_s, mat, geo.other_laser_s)
+    g = effective_g(model, geo.area_m2)
+    slope, offset = layer_affine(geo.area_m2, log.power_w, geo.exposure_s, off, g, mat)
+    pred = np.full(len(log), np.nan)
+    for p in log.parts:
+        rows = np.nonzero(log.part == p)[0]
+        rows = rows[log.layer[rows] >= first_layer]
+        measured = np.nonzero(np.isfinite(log.ilt_k[rows]))[0]
+        if measured.size == 0:
+            continue
+        rows = rows[measured[0]:]  # start from the first measured ILT at or after first_layer
+        t = float(log.ilt_k[rows[0]])
+        s, c = slope[rows].tolist(), offset[rows].tolist()
+        out = np.empty(rows.size)
+        for j in range(rows.size):
+            out[j] = t
+            t = s[j] * t + c[j]
+        pred[rows] = out
+    return pred

@@ -24,7 +24,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from planner.errors import PlannerError
 from planner.thermal import stack as st
@@ -212,6 +211,8 @@ def fit_stack(runs: list[PartRun], mat: ThermalConstants, start: st.StackModel, 
             out.append(tr.pre_idt_k[m_pre] - run.pre_idt_k[m_pre])
         r = np.concatenate(out)
         return np.where(np.isfinite(r), r, 1e4)
+
+    from scipy.optimize import least_squares  # here: `planner report` reads this module and must stay quick
 
     lo, hi = _bounds(names)
     u0 = np.clip(np.log([max(base[n], 1e-6) for n in names]), lo + 1e-9, hi - 1e-9)
