@@ -372,43 +372,66 @@ def initial_guess(plate: StackPlate, traj: st.PlateTrajectory, power_w, bounds: 
     return np.concatenate([u.ravel(), traj.idt_s / IDT_SCALE_S, X.ravel()])
 
 
-def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s=None, max_outer: int = 5,
-               tol_k: float = 0.5, start_power_w=None, start_idt_s=None, max_iter: int = 300) -> dict:
-    """Plan a plate with the stack model: the NLP at a reference trajectory, re-taken at the plan's
-    exact simulation until the two agree to ``tol_k`` [K] (at most ``max_outer`` solves).
+def nlp_trajectory(plate: StackPlate, sol: dict, x0: np.ndarray) -> st.PlateTrajectory:
+    """An NLP solution as a trajectory: its states, and when its schedule fuses each layer (its
+    dwell, the pauses of its power changes); no pre-dwell temperatures (NaN)."""
+    n_p, n_l = plate.shape
+    m, nn = n_l - 1, plate.n_nodes
+    X = sol["w"][n_p * n_l + n_l:].reshape(n_p * m, nn) * T_SCALE_K
+    states = [np.vstack([x0[j], X[j * m:(j + 1) * m], X[(j + 1) * m - 1]]) for j in range(n_p)]
+    act = plate.active
+    plate_laser = np.where(act, plate.exposure_s + plate.other_laser_s, 0.0).max(axis=0)
+    period = plate.pauses(sol["power_w"]) + plate_laser + plate.recoat_s + sol["idt_s"]
+    fused = np.concatenate([[0.0], np.cumsum(period)[:-1]])
+    ilt = np.where(act.T, np.stack([s_[:n_l, 0] for s_ in states], axis=1), np.nan)
+    nan = np.full((n_l, n_p), np.nan)
+    return st.PlateTrajectory(ilt, nan, nan.copy(), sol["idt_s"], fused, states)
+
+
+def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s=None, max_outer: int = 6,
+               tol_k: float = 1.0, start_power_w=None, start_idt_s=None, max_iter: int = 300) -> dict:
+    """Plan a plate with the stack model: the NLP along a reference trajectory, re-taken along its
+    own solution until that stops moving (``tol_k`` [K], at most ``max_outer`` solves): there the
+    radiation, the powder's ages and the pauses the NLP assumed are its plan's own, i.e. the
+    exact model's. The plan is then simulated exactly (:meth:`StackPlate.simulate`) once.
 
     Starts from the given schedule, else the cooling mode at nominal power. Returns the last
-    solve's result with ``traj`` (the exact simulation of the plan), ``outer`` (solves made) and
-    ``drift_k`` (the largest difference between the NLP's ILT and the exact model's).
+    solve's result with ``traj`` (the exact simulation of the plan), ``start`` (the start's
+    exact trajectory), ``outer`` (solves made) and ``drift_k`` (the largest difference between
+    the NLP's ILT and the exact model's).
     """
     n_p, n_l = plate.shape
     problem = cached_stack_problem(n_p, n_l, plate.n_nodes, max_iter)
     if start_power_w is None:
-        power = np.where(plate.active, bounds.power_nominal_w, bounds.power_nominal_w)
+        power = np.full((n_p, n_l), bounds.power_nominal_w)
         ref = plate.simulate(power, t_ref=not bounds.no_dwell, max_idt_s=bounds.max_idt_s,
                              idt_s=np.zeros(n_l) if bounds.no_dwell else None)
     else:
         power = np.asarray(start_power_w, float)
         ref = plate.simulate(power, idt_s=np.asarray(start_idt_s, float))
+    start = ref
     x0 = np.array([ref.states_k[j][0] for j in range(n_p)])
     span = bounds.power_max_w - bounds.power_min_w
     w0 = initial_guess(plate, ref, power, bounds)
     lam_g = lam_x = None
     total_solve = 0.0
     history = []
+    act = plate.active.T
     for outer in range(1, max_outer + 1):
-        coef = cell_coefficients(plate, ref, bounds.power_min_w, span, plate.pauses(power))
+        pauses = plate.pauses(power)
+        coef = cell_coefficients(plate, ref, bounds.power_min_w, span, pauses)
         sol = problem.solve(plate, coef, bounds, weights, x0, w0, lam_g, lam_x, time_limit_s)
         total_solve += sol["solve_s"]
-        traj = plate.simulate(sol["power_w"], idt_s=sol["idt_s"])
-        ilt_exact = np.transpose(traj.ilt_k)
-        drift = float(np.nanmax(np.abs(np.where(plate.active, ilt_exact - sol["ilt_k"], 0.0))))
-        sol.update(traj=traj, outer=outer, drift_k=drift, build_s=problem.build_s, solve_s=total_solve)
-        history.append((sol["iterations"], round(drift, 3), round(sol["solve_s"], 3)))
-        sol["history"] = history
-        if drift <= tol_k or not sol["success"]:
+        new = nlp_trajectory(plate, sol, x0)
+        moved = float(np.nanmax(np.abs(np.where(act, new.ilt_k - ref.ilt_k, 0.0))))
+        same_pauses = np.array_equal(plate.pauses(sol["power_w"]), pauses)
+        history.append((sol["iterations"], round(moved, 3), round(sol["solve_s"], 3)))
+        if not sol["success"] or (moved <= tol_k and same_pauses):
             break
-        ref, power = traj, sol["power_w"]
-        w0 = initial_guess(plate, traj, sol["power_w"], bounds)
-        lam_g, lam_x = sol["lam_g"], sol["lam_x"]
+        ref, power = new, sol["power_w"]
+        w0, lam_g, lam_x = sol["w"], sol["lam_g"], sol["lam_x"]
+    traj = plate.simulate(sol["power_w"], idt_s=sol["idt_s"])
+    drift = float(np.nanmax(np.abs(np.where(plate.active, traj.ilt_k.T - sol["ilt_k"], 0.0))))
+    sol.update(traj=traj, start=start, outer=outer, drift_k=drift, build_s=problem.build_s, solve_s=total_solve,
+               history=history)
     return sol
