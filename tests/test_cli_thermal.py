@@ -132,3 +132,57 @@ def test_predict_bad_options_are_one_line_errors(work, args, message):
     assert len(res.output.strip().splitlines()) == 1
     after = (work / "prediction.csv").read_bytes() if (work / "prediction.csv").exists() else None
     assert after == before  # nothing written
+
+
+def _stack_log(tmp_path, power_scale=1.0, idt=15.0, name="log.csv"):
+    """A build log of the default model's own stack prediction on a small pyramid (no camera)."""
+    from planner.thermal.modelfile import load_model
+    from planner.thermal.predict import predict
+
+    work = tmp_path / "w"
+    table = LayerTable.from_csv(work / "layers.csv")
+    mf = load_model(work)
+    pred = predict(table, mf.planning, mf.constants, power_w=150.0, idt_s=idt)
+    rows = ["part,layer,power_w,idt_s,ilt_k,pre_idt_k"]
+    for p, k, pw, d, t, q in zip(pred.part, pred.layer, pred.power_w, pred.idt_s, pred.ilt_k, pred.pre_idt_k):
+        rows.append(f"{p},{k},{pw * power_scale:.6f},{d:.4f},{t:.4f},{q:.4f}")
+    path = tmp_path / name
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+def test_fit_stack_from_two_logs_and_the_family(tmp_path, examples_dir):
+    """planner fit LOG LOG2: the stack model fitted on both (its own prediction comes back: MAPE ~0),
+    family 'stack' by default, --family linear plans with the lumped fit, --family best chooses."""
+    work = tmp_path / "w"
+    assert run("slice", examples_dir / "inverted_pyramid.stl", "--work", work).exit_code == 0
+    a, b = _stack_log(tmp_path, idt=15.0, name="a.csv"), _stack_log(tmp_path, idt=5.0, name="b.csv")
+    res = run("fit", a, b, "--work", work, "--json")
+    assert res.exit_code == 0, res.output
+    s = json.loads(res.stdout)
+    assert s["family"] == "stack"
+    assert [lg["log"] for lg in s["stack"]["logs"]] == [str(a), str(b)]
+    assert all(lg["mape_pct"] < 0.01 for lg in s["stack"]["logs"])
+    model = json.loads((work / "model.json").read_text())
+    assert model["family"] == "stack" and set(model["stack"]["fitted"]) <= set(model["stack"]["params"])
+    assert run("predict", "--work", work, "--t-ref", "620C").exit_code == 0
+    assert json.loads((work / "prediction.json").read_text())["inputs"]["family"] == "stack"
+    res = run("fit", a, "--work", work, "--family", "linear", "--json")
+    assert res.exit_code == 0 and json.loads(res.stdout)["family"] == "linear"
+    assert json.loads((work / "model.json").read_text())["family"] == "linear"
+    res = run("fit", a, "--work", work, "--family", "best", "--json")
+    assert res.exit_code == 0 and json.loads(res.stdout)["family"] == "stack"
+    res = run("fit", a, "--work", work, "--family", "gray")
+    assert res.exit_code == 2 and "--family 'gray': expected one of stack, constant, area, linear, best" in res.output
+
+
+def test_fit_refuses_a_log_in_kilowatts(tmp_path, examples_dir):
+    """A log whose power is in kW drives the stack model's absorptivity to its bound: refused with
+    the likely cause, and no model.json written (issue 18, row 7)."""
+    work = tmp_path / "w"
+    assert run("slice", examples_dir / "inverted_pyramid.stl", "--work", work).exit_code == 0
+    kw = _stack_log(tmp_path, power_scale=1e-3)
+    res = run("fit", kw, "--work", work)
+    assert res.exit_code == 2, res.output
+    assert "ended at the edge of its physical range" in res.output and "not kW" in res.output
+    assert not (work / "model.json").exists()

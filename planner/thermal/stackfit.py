@@ -155,6 +155,17 @@ class StackFit:
     stats: list[LogStats]
     predictions: list[np.ndarray]  # per part run: forward ILT per layer [K]
 
+    @property
+    def at_bound(self) -> list[str]:
+        """The fitted parameters that ended at an end of their physical range (stack.PARAM_RANGES)."""
+        out = []
+        for name in self.model.fitted:
+            v = getattr(self.model.params, name)
+            lo, hi = st.PARAM_RANGES[name]
+            if v <= max(lo, 1e-6) * (1 + 1e-6) or v >= hi * (1 - 1e-6):
+                out.append(name)
+        return out
+
     def to_json_dict(self) -> dict:
         out = self.model.to_json_dict()
         out.update(

@@ -67,6 +67,15 @@ def run_fit(log_path: Path | list[Path], workspace: Workspace, cfg: Config, conf
     runs = [r for log, (_, table) in zip(logs, tables)
             for r in part_runs(log, table, mat, parts, cfg.machine.controller_pause_s)]
     stack_fit = fit_stack(runs, mat, st.StackModel.from_config(cfg), layers=None, report_layers=(layers[0] + 1, layers[1]))
+    if stack_fit.at_bound:
+        name = stack_fit.at_bound[0]
+        lo, hi = st.PARAM_RANGES[name]
+        raise PlannerError(
+            f"{log_paths[0]}: the stack model's {name} = {getattr(stack_fit.model.params, name):.4g} "
+            f"{st.PARAM_UNITS[name]} ended at the edge of its physical range [{lo:g}, {hi:g}]: no physical part "
+            "behaves like this log. Check its units (power_w in W, not kW; temperatures in K; idt_s and exposure_s "
+            "in s) and that the layer table is the build's; no model.json written"
+        )
     stack_body = stack_fit.to_json_dict()
     chosen = _choose_family(family, body, stack_body)
     out = {
