@@ -474,9 +474,12 @@ def run_cmd(
 class _progress:
     """A live line on stderr: layer, ILT, power, dwell, simulated time left."""
 
+    MAX_WARNINGS = 20  # the journal keeps every one; the terminal the first ones
+
     def __init__(self, console, quiet: bool):
         self.console, self.quiet = console, quiet
         self._p = None
+        self._warned = 0
 
     def __enter__(self):
         if not self.quiet:
@@ -489,6 +492,13 @@ class _progress:
         return self
 
     def __call__(self, info: dict) -> None:
+        if not self.quiet:
+            for msg in info.get("warnings", ()):
+                self._warned += 1
+                if self._warned <= self.MAX_WARNINGS:
+                    self.console.print(f"[yellow]layer {info['layer']}: warning: {msg}[/yellow]")
+                elif self._warned == self.MAX_WARNINGS + 1:
+                    self.console.print("[yellow]more warnings: see the journal (planner report)[/yellow]")
         if self._p is None:
             return
         k, n = info["layer"], info["layers"]

@@ -213,3 +213,22 @@ def test_cooling_curves_with_camera_noise_and_bad_readings():
     assert est.update_curve([0.0, 0.8], [950.0, 949.0], 1e-9) == 0
     assert est.update_curve([0.0, 0.8, 0.8], [950.0, 949.0, 948.0], 1e-4) == 1  # no time between: left out
     assert est.model == AREA_START or est.curve_updates == 1
+
+
+def test_an_estimate_held_on_its_bound_is_warned_once():
+    """Pairs no conductance can explain (the next ILT 200 K above the last with no power) drive the
+    linear model's parameters onto their lower bounds; after more than 10 such layers the
+    estimator warns once, and its count survives a state round trip (resume)."""
+    from planner.runtime.estimator import ConductanceEstimator
+
+    est = ConductanceEstimator(ConductanceModel.linear(1e-3, 20.0), MAT)
+    notes = []
+    for k in range(15):
+        est.update(800.0, 1000.0, 100e-6, 0.0, 1.0, 0.0, 0.0)
+        notes.append(est.bound_warning())
+    said = [(k, n) for k, n in enumerate(notes) if n]
+    assert len(said) == 1 and said[0][0] == 10, said
+    assert "has sat on its lower bound for 11 layers" in said[0][1]
+    other = ConductanceEstimator(ConductanceModel.linear(1e-3, 20.0), MAT)
+    other.restore(est.state())
+    assert other.on_bound == est.on_bound

@@ -112,6 +112,7 @@ class ConductanceEstimator:
         self.curve_updates = 0  # residuals of cooling curves used (update_curve)
         self.skipped = 0
         self.area_seen = [math.inf, 0.0]  # smallest and largest area used [m^2]
+        self.on_bound: dict[str, int] = {}  # parameter -> used layers in a row it ended on its box
         self._project()
 
     # -- parameters ------------------------------------------------------------------------
@@ -219,7 +220,39 @@ class ConductanceEstimator:
         self._rls(h, y, r, self.p.forgetting)
         self._settle(area_m2)
         self.updates += 1
+        self._count_bounds()
         return True
+
+    def _boxes(self) -> dict[str, tuple[float, float, float, str]]:
+        """Each parameter's value, box and unit, in the model's SI units."""
+        if self.kind == "constant":
+            out = {"gamma": (self.theta[0], *self.p.gamma_box, "W/K")}
+        elif self.kind == "linear":
+            out = {"beta": (self.theta[0], *self.p.beta_box, "W/K"),
+                   "kappa": (self.theta[1] / A_REF_M2, *self.p.kappa_box, "W/(m^2 K)")}
+        else:
+            out = {"alpha": (self.theta[0] * A_REF_M2, *self.p.alpha_box, "W m^2/K"),
+                   "beta": (self.theta[1], *self.p.beta_box, "W/K")}
+        if self.estimates_eta:
+            out["absorptivity"] = (self.theta[-1], *self.p.eta_box, "1")
+        return out
+
+    def _count_bounds(self) -> None:
+        for name, (v, lo, hi, _) in self._boxes().items():
+            tol = 1e-9 * max(abs(lo), abs(hi), 1e-12)
+            at = abs(v - lo) <= tol or abs(v - hi) <= tol
+            self.on_bound[name] = self.on_bound.get(name, 0) + 1 if at else 0
+
+    def bound_warning(self, layers: int = 10) -> str | None:
+        """A warning when a parameter has just sat on its box for more than ``layers`` used layers in
+        a row (once per stay: at layers + 1); None otherwise."""
+        for name, n in self.on_bound.items():
+            if n == layers + 1:
+                v, lo, hi, unit = self._boxes()[name]
+                end = "lower" if abs(v - lo) <= abs(v - hi) else "upper"
+                return (f"online model: {name} = {v:.4g} {unit} has sat on its {end} bound for {n} layers: the "
+                        "estimate is held by its box, not by the data (the model cannot follow this part)")
+        return None
 
     def _rls(self, h: np.ndarray, y: float, r: float, lam: float = 1.0) -> None:
         """One recursive-least-squares step: measurement y = h . theta with noise variance r,
@@ -299,7 +332,7 @@ class ConductanceEstimator:
     def state(self) -> dict:
         return {"kind": self.kind, "absorptivity": self.estimates_eta, "theta": self.theta.tolist(), "cov": self.cov.tolist(), "updates": self.updates,
                 "curve_updates": self.curve_updates, "skipped": self.skipped, "area_seen": [None if not math.isfinite(v) else v for v in self.area_seen],
-                "params": self.params()}
+                "params": self.params(), "on_bound": dict(self.on_bound)}
 
     def restore(self, state: dict) -> None:
         if state.get("kind") != self.kind:
@@ -310,5 +343,6 @@ class ConductanceEstimator:
         self.cov = np.asarray(state["cov"], dtype=float)
         self.updates, self.skipped = int(state["updates"]), int(state["skipped"])
         self.curve_updates = int(state.get("curve_updates", 0))
+        self.on_bound = {str(k): int(v) for k, v in (state.get("on_bound") or {}).items()}
         self.area_seen = [math.inf if state["area_seen"][0] is None else float(state["area_seen"][0]),
                           float(state["area_seen"][1])]

@@ -451,6 +451,9 @@ class MpcController(SwitchedController):
             decision.notes.append(f"MPC fell back to the feedback law ({self._record['mpc']['status']})")
         if self.estimator is not None:
             self._record["model"] = self.estimator.params()
+            held = self.estimator.bound_warning()
+            if held:
+                decision.notes.append(held)
         if self.mp.bias_gain > 0:
             self._record["bias_k"] = dict(self.bias)
         decision.record = {**(decision.record or {}), **self._record}  # (the feed-forward's, with a plan)

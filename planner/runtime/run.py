@@ -259,7 +259,7 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
         ilt = {p: last.get(p) for p in ctx.parts}
         journal.commit_layer(rec, machine.state(), {"policy": policy.state(), "pending_ilt": ilt})
         progress({"layer": k, "layers": n_plate, "parts": rec.parts, "idt_s": rec.idt_s, "time_s": rec.t_end_s,
-                  "mode": rec.mode})
+                  "mode": rec.mode, "warnings": [m for _, lvl, m in rec.events if lvl == "warning"]})
         if cut:
             raise StopRequested()
     return ilt
