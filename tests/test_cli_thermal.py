@@ -32,9 +32,12 @@ def test_fit_recovers_the_model_of_a_simulated_log(work, tmp_path):
     log = simulated_log(table, truth, ThermalConstants.from_config(Config()), power_w=150.0, idt_s=15.0)
     path = tmp_path / "log.csv"
     path.write_text(log.to_csv_text())
-    res = run("fit", path, "--layers", "100:300", "--work", work, "--json")
+    # A log of the lumped element itself: the stack model cannot follow it (its absorptivity ends
+    # on its bound), so "best" plans with the lumped fit; "stack" would be refused.
+    res = run("fit", path, "--layers", "100:300", "--work", work, "--json", "--family", "best")
     assert res.exit_code == 0, res.output
     s = json.loads(res.stdout)
+    assert s["family"] == "area" and s["stack"]["at_bound"]
     assert s["area"]["alpha"] == pytest.approx(2.0e-7, rel=0.01)
     assert s["area"]["beta"] == pytest.approx(1.5e-3, rel=0.01)
     assert s["area"]["mape_pct"] < 0.01

@@ -67,17 +67,19 @@ def run_fit(log_path: Path | list[Path], workspace: Workspace, cfg: Config, conf
     runs = [r for log, (_, table) in zip(logs, tables)
             for r in part_runs(log, table, mat, parts, cfg.machine.controller_pause_s)]
     stack_fit = fit_stack(runs, mat, st.StackModel.from_config(cfg), layers=None, report_layers=(layers[0] + 1, layers[1]))
-    if stack_fit.at_bound:
+    stack_body = stack_fit.to_json_dict()
+    stack_body["at_bound"] = stack_fit.at_bound
+    chosen = _choose_family(family, body, stack_body)
+    if chosen == "stack" and stack_fit.at_bound:
         name = stack_fit.at_bound[0]
         lo, hi = st.PARAM_RANGES[name]
         raise PlannerError(
             f"{log_paths[0]}: the stack model's {name} = {getattr(stack_fit.model.params, name):.4g} "
             f"{st.PARAM_UNITS[name]} ended at the edge of its physical range [{lo:g}, {hi:g}]: no physical part "
             "behaves like this log. Check its units (power_w in W, not kW; temperatures in K; idt_s and exposure_s "
-            "in s) and that the layer table is the build's; no model.json written"
+            "in s) and that the layer table is the build's; no model.json written (--family constant|area|linear "
+            "plans with the lumped element instead)"
         )
-    stack_body = stack_fit.to_json_dict()
-    chosen = _choose_family(family, body, stack_body)
     out = {
         "artefact": "thermal model",
         **sidecar("thermal model", {"gamma": "W/K", "alpha": "W m^2/K", "beta": "W/K", "kappa": "W/(m^2 K)", "area": "m^2",
@@ -114,7 +116,7 @@ def _choose_family(family: str, lumped: dict, stack: dict) -> str:
         return family
     scores = {k: lumped[k].get("mape_pct") for k in ("constant", "area", "linear") if lumped[k].get("converged")}
     first = stack["logs"][0] if stack.get("logs") else None
-    if stack.get("converged") and first is not None:
+    if stack.get("converged") and not stack.get("at_bound") and first is not None:
         scores["stack"] = first.get("mape_after_pct")
     scores = {k: v for k, v in scores.items() if v is not None and math.isfinite(v)}
     if not scores:
