@@ -198,7 +198,9 @@ def _metrics(plate: Plate, data: PlateData, cfg: Config, power: np.ndarray, idt:
     }
 
 
-def _warm_start(workspace: Workspace, plate: Plate, data: PlateData, cfg: Config) -> np.ndarray | None:
+def _previous_plan(workspace: Workspace, plate: Plate, cfg: Config):
+    """The power (P, N) [W], dwell (N,) [s] and predicted ILT (P, N) [K] of the workspace's
+    plan.csv, if it is a plan of this plate's parts and layers; else None."""
     path = workspace.path(PLAN_CSV)
     if not path.exists():
         return None
@@ -206,19 +208,27 @@ def _warm_start(workspace: Workspace, plate: Plate, data: PlateData, cfg: Config
         old = Plan.from_csv(path)
     except PlannerError:
         return None
-    from planner.ocp.problem import IDT_SCALE_S, T_SCALE_K
-
     n_p, n_l = plate.shape
     power = np.full((n_p, n_l), cfg.process.power_nominal_w)
     ilt = np.full((n_p, n_l), np.nan)
     idt = np.zeros(n_l)
     for i, name in enumerate(plate.parts):
-        mine = old.of_part(name)
-        if len(mine) != plate.n_layers[i]:
+        mine = old.of_part(name) if name in set(old.part) else None
+        if mine is None or len(mine) != plate.n_layers[i]:
             return None
         power[i, mine.layer - 1] = mine.power_w
         ilt[i, mine.layer - 1] = mine.ilt_pred_k
         idt[mine.layer - 1] = mine.idt_s
+    return power, idt, ilt
+
+
+def _warm_start(workspace: Workspace, plate: Plate, data: PlateData, cfg: Config) -> np.ndarray | None:
+    from planner.ocp.problem import IDT_SCALE_S, T_SCALE_K
+
+    previous = _previous_plan(workspace, plate, cfg)
+    if previous is None:
+        return None
+    power, idt, ilt = previous
     if np.isnan(ilt[plate.active]).any():
         return None
     span = cfg.process.power_max_w - cfg.process.power_min_w
@@ -353,7 +363,7 @@ def _solve_stack(workspace: Workspace, table: LayerTable, plate: Plate, data: Pl
 
     sp = stack_plate(table, plate, data, model, cfg)
     bounds = bounds_of(cfg, opts)
-    start = _previous_schedule(workspace, plate, cfg) if opts.warm_start else None
+    start = _previous_plan(workspace, plate, cfg) if opts.warm_start and workspace is not None else None
     res = plan_stack(sp, bounds, opts.weights, opts.time_limit_s, start_power_w=None if start is None else start[0],
                      start_idt_s=None if start is None else start[1], max_iter=opts.max_iter)
     if not res["success"] and res["status"] != "Solved_To_Acceptable_Level":
@@ -377,27 +387,6 @@ def _solve_stack(workspace: Workspace, table: LayerTable, plate: Plate, data: Pl
     rule_idt = rule.idt_s.copy()
     rule_ilt = np.where(plate.active, rule.ilt_k.T, data.ilt0_k[0])
     return sol, ilt, pre, rule_ilt, power, rule_idt, start
-
-
-def _previous_schedule(workspace: Workspace, plate: Plate, cfg: Config):
-    """The power (P, N) and dwell (N,) of the workspace's plan.csv if it has this plate's layers."""
-    path = workspace.path(PLAN_CSV)
-    if not path.exists():
-        return None
-    try:
-        old = Plan.from_csv(path)
-    except PlannerError:
-        return None
-    n_p, n_l = plate.shape
-    power = np.full((n_p, n_l), cfg.process.power_nominal_w)
-    idt = np.zeros(n_l)
-    for i, name in enumerate(plate.parts):
-        mine = old.of_part(name) if name in set(old.part) else None
-        if mine is None or len(mine) != plate.n_layers[i]:
-            return None
-        power[i, mine.layer - 1] = mine.power_w
-        idt[mine.layer - 1] = mine.idt_s
-    return power, idt
 
 
 def _plan_rows(plate: Plate, data: PlateData, sol: Solution, ilt, pre, m, cfg) -> Plan:
