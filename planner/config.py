@@ -58,7 +58,7 @@ class Material:
     initial_temperature_k: float = _key(473.15, "ILT before the first layer T0", BUILD_T_MIN_K, BUILD_T_MAX_K,
                                         why=_BUILD_T_WHY)
     # The layer-stack model (planner.thermal.stack) takes these two from the datasheet: a static
-    # calibration build cannot tell them apart from the losses it fits (docs/model-transfer.md).
+    # calibration build cannot tell them apart from the losses it fits (docs/planning-model.md).
     conductivity_w_per_m_k: float = _key(22.0, "thermal conductivity of the solid part (stack model; 316L at 500..700 C)",
                                          1.0, 500.0, why="metals built by LPBF conduct 6 (Ti-6Al-4V) .. 400 (Cu) W/(m K)")
     emissivity: float = _key(0.3, "effective emissivity of the powder-covered top face toward the chamber (stack model)",

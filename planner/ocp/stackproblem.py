@@ -298,9 +298,11 @@ class StackProblem:
         return self._solvers[key]
 
     def solve(self, plate: StackPlate, coef: np.ndarray, bounds: Bounds, weights: Weights, x0_states: np.ndarray,
-              w0: np.ndarray, lam_g0=None, lam_x0=None, time_limit_s: float | None = None) -> dict:
+              w0: np.ndarray, lam_g0=None, lam_x0=None, time_limit_s: float | None = None, hold=None) -> dict:
         """Solve for coefficients ``coef`` (:func:`cell_coefficients`) from the start states
-        x0_states (P, nn) [K] and the initial guess w0 ([u, d, X] scaled)."""
+        x0_states (P, nn) [K] and the initial guess w0 ([u, d, X] scaled). ``hold`` (N,) bool:
+        layers whose power should stay the layer before's (their power step weighs HOLD_WEIGHT
+        times more: the coefficients assume no pause there)."""
         n_p, n_l = self.shape
         m = n_l - 1
         span = bounds.power_max_w - bounds.power_min_w
@@ -316,6 +318,8 @@ class StackProblem:
         buffer_w = np.where(in_buffer, weights.track, 0.0)
         # power steps into layer k+1 where both layers exist
         dpower_w = np.where(on & act[state_part, state_layer - 1], weights.dpower * (span / DPOWER_UNIT_W) ** 2, 0.0)
+        if hold is not None:
+            dpower_w = np.where(np.asarray(hold, bool)[state_layer], dpower_w * HOLD_WEIGHT + HOLD_WEIGHT * 1e-4, dpower_w)
         energy_w = (weights.energy * np.where(act, plate.exposure_s, 0.0) * span / ENERGY_UNIT_J).ravel()
         const0 = float(weights.energy * np.sum(np.where(act, plate.exposure_s, 0.0)) * bounds.power_min_w / ENERGY_UNIT_J)
         const = np.array([const0, weights.idt * IDT_SCALE_S])
@@ -348,14 +352,35 @@ class StackProblem:
         d = np.where(d * IDT_SCALE_S < 1e-6, 0.0, d)
         X = w[self.n_u + self.n_d:].reshape(n_p * m, self.nn)
         return {
-            # as plan.csv states them (4 decimals): the machine pauses on any change of power
-            "power_w": np.round(bounds.power_min_w + span * u, 4), "idt_s": d * IDT_SCALE_S,
+            "power_w": _snapped(bounds.power_min_w + span * u, bounds), "idt_s": d * IDT_SCALE_S,
             "ilt_k": np.concatenate([np.asarray(x0_states, float)[:, :1], X[:, 0].reshape(n_p, m) * T_SCALE_K], axis=1),
             "status": stats.get("return_status", "unknown"), "success": bool(stats.get("success", False)),
             "iterations": int(stats.get("iter_count", 0)), "solve_s": time.perf_counter() - t0,
             "objective": float(res["f"]), "w": w, "lam_g": np.asarray(res["lam_g"]).ravel(),
             "lam_x": np.asarray(res["lam_x"]).ravel(),
         }
+
+
+# A power step smaller than this [W] is IPOPT's rounding, not a decision: the plan keeps the power
+# (the machine would pause for any change, and a pause that comes and goes with the last digit
+# keeps the outer solves from settling).
+POWER_STEP_MIN_W = 0.5
+# The weight of a power step where the outer solves have fixed that the machine does not pause
+# (the step's usual weight times this): a penalty, not a constraint, so the problem's shape and
+# its solver stay the same.
+HOLD_WEIGHT = 1e8
+
+
+def _snapped(power_w: np.ndarray, bounds: Bounds) -> np.ndarray:
+    """Powers (P, N) [W] within POWER_STEP_MIN_W of a window bound on it, steps below it
+    removed (each layer keeps the layer before's power), rounded as plan.csv states them."""
+    p = np.array(power_w, dtype=float)
+    for lim in (bounds.power_min_w, bounds.power_max_w):
+        p[np.abs(p - lim) < POWER_STEP_MIN_W] = lim
+    for k in range(1, p.shape[1]):
+        keep = np.abs(p[:, k] - p[:, k - 1]) < POWER_STEP_MIN_W
+        p[keep, k] = p[keep, k - 1]
+    return np.round(p, 4)
 
 
 @lru_cache(maxsize=4)
@@ -417,14 +442,20 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
     total_solve = 0.0
     history = []
     act = plate.active.T
+    # The machine's pauses are discrete: left free, the solves move the plan's power changes back
+    # and forth. From the second solve on, the layers without a pause in the last plan keep their
+    # power (hold), so the set of pauses can only shrink and the solves settle.
+    hold = None
     for outer in range(1, max_outer + 1):
         pauses = plate.pauses(power)
         coef = cell_coefficients(plate, ref, bounds.power_min_w, span, pauses)
-        sol = problem.solve(plate, coef, bounds, weights, x0, w0, lam_g, lam_x, time_limit_s)
+        sol = problem.solve(plate, coef, bounds, weights, x0, w0, lam_g, lam_x, time_limit_s, hold)
         total_solve += sol["solve_s"]
         new = nlp_trajectory(plate, sol, x0)
         moved = float(np.nanmax(np.abs(np.where(act, new.ilt_k - ref.ilt_k, 0.0))))
         same_pauses = np.array_equal(plate.pauses(sol["power_w"]), pauses)
+        if outer >= 1 and plate.controller_pause_s > 0:
+            hold = plate.pauses(sol["power_w"]) == 0
         history.append((sol["iterations"], round(moved, 3), round(sol["solve_s"], 3)))
         if not sol["success"] or (moved <= tol_k and same_pauses):
             break

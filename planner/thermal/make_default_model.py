@@ -121,7 +121,7 @@ def document(raw: dict) -> dict:
     how += (
         f" The layer-stack model (planner/thermal/stack.py), which plans, is fitted on every layer of the same log "
         f"(simulated from layer 1): MAPE {pct(stack['mape_pct'])}, conductivity and emissivity from the config "
-        f"(docs/model-transfer.md)."
+        f"(docs/planning-model.md)."
     )
     return {
         "provisional": False,

@@ -1,40 +1,40 @@
-"""The layer-stack model: a part as three lumped thermal nodes that follow its top.
+"""The layer-stack model: a part as a few lumped thermal nodes that follow its top.
 
 The lumped top element (:mod:`planner.thermal.model`) forgets everything below the layer being
 built. In LPBF the heat of an exposure diffuses millimetres down within one layer time, so the
 interlayer temperature (ILT) carries the history of the sections below. This model keeps that
-memory with a fixed-size state per part, three nodes over the part's own layer stack:
-
-* **top**: the last ``top_depth_m`` of fused layers (the laser heats it, its face loses heat to
-  the chamber, its sides to the powder); the camera's ILT is its temperature;
-* **sub**: the next ``sub_depth_m`` below it;
-* **bulk**: every layer below that, connected to the build plate.
+memory with a fixed-size state per part: nodes over the part's own layer stack, the top one
+``depths_m[0]`` deep, each further one thicker (:class:`StackLayout`; five by default), the last
+(the bulk) everything below, standing on the build plate. The laser heats the top node, its face
+loses heat to the chamber, every node's sides to the powder; the camera's ILT is the top node's
+temperature.
 
 Each node's heat capacity, its conduction resistance and its side face are exact sums over its
-layers from the layer table (area, contour, layer thickness). Heat flows top -> sub -> bulk ->
-plate through the part's conductivity, out of every node's side face into the powder (held at
-the plate temperature), out of the top face to the chamber, and into the plate through a
-constriction (spreading) conductance ``4 k_plate sqrt(A_1 / pi)`` at the first layer's area
-A_1. When a layer is fused it joins the top node (at the powder's temperature, the plate's)
-and the deepest layer of the top and of the sub node moves one node down, carrying its enthalpy.
-A node that holds no layer yet (the first layers of a part) takes no part.
+layers from the layer table (area, contour, layer thickness). Heat flows from node to node
+through the part's conductivity, out of every node's side face into the powder (which warms as
+it takes the heat: each layer's loss falls as e / sqrt(pi age)), out of the top face to the
+chamber by convection and radiation, and into the plate through a constriction (spreading)
+conductance ``4 k_plate sqrt(A_1 / pi)`` at the first layer's area A_1. When a layer is fused it
+joins the top node (at the powder's temperature, the plate's) and the deepest layer of every
+node above the bulk moves one node down, carrying its enthalpy. A node that holds no layer yet
+(the first layers of a part) takes no part. docs/planning-model.md says why and how well.
 
-Physical parameters (:class:`StackParams`, SI), fitted from build logs
-(:mod:`planner.thermal.stackfit`): effective absorptivity, conductivity through the part, powder
-loss per side area near the top and around the bulk, top-face loss per area, and the plate's
-spreading conductivity. Nothing here knows of a virtual machine.
+Physical parameters (:class:`StackParams`, SI): effective absorptivity, the powder's
+effusivity, top-face convection per area and the plate's spreading conductivity, fitted from
+build logs (:mod:`planner.thermal.stackfit`); the part's conductivity and the top's emissivity
+from the datasheet (the config). Nothing here knows of a virtual machine.
 
-Within one phase of a layer (exposure, laser off, dwell) the geometry is fixed and the nodes
+Within one phase of a layer (exposure, laser off, dwell, the machine's power-change pause) the geometry is fixed and the nodes
 obey a linear ODE ``C dx/dt = -K x + q``, solved exactly through the eigen-decomposition of the
 symmetric ``C^-1/2 K C^-1/2``::
 
     x(t) = x_inf + V exp(-lambda t) W (x(0) - x_inf),   x_inf = K^-1 q,   W = V^-1
 
 so a layer is an affine map of the state, and a dwell tau enters only through
-``exp(-lambda tau)`` (three exponentials): the NLP and the MPC take it symbolically.
+``exp(-lambda tau)`` (one exponential per node): the NLP takes it symbolically.
 
 The time line of layer k of a part (as :mod:`planner.thermal.model`): ILT_k is read before its
-exposure; the layer joins the stack (remap), is exposed for tau_e at power P, then the laser
+exposure; the machine pauses if the power changed; the layer joins the stack (remap), is exposed for tau_e at power P, then the laser
 spends the other laser time elsewhere and the recoater spreads the next layer (tau_o + tau_c),
 the camera reads the pre-dwell temperature, and the dwell tau_idt leads to ILT_{k+1}.
 """
