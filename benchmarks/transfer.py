@@ -245,7 +245,8 @@ def plan_chain(work: Path, key: str, open_loop: bool, p_high_w: float) -> dict:
         "layers_within_1pct": part["layers_within_1pct"], "layers_tracked": part["layers_tracked"],
         "layers_outside_cold_at_p_high": part.get("layers_outside_cold_at_p_high"),
         "layers_outside_other": part.get("layers_outside_other"),
-        "model_kind": opt.get("model", {}).get("kind"), "model_source": opt.get("model", {}).get("source")}}
+        "model_kind": opt.get("model", {}).get("family") or opt.get("model", {}).get("kind"),
+        "model_source": opt.get("model", {}).get("source")}}
     if open_loop:
         ol = planner(work, "run", "--open-loop", "--t-ref", t_ref_arg(key), "--id", "ol")
         log = planner(work, "export", "ol")
