@@ -454,9 +454,11 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
         new = nlp_trajectory(plate, sol, x0)
         moved = float(np.nanmax(np.abs(np.where(act, new.ilt_k - ref.ilt_k, 0.0))))
         same_pauses = np.array_equal(plate.pauses(sol["power_w"]), pauses)
-        if outer >= 1 and plate.controller_pause_s > 0:
+        if plate.controller_pause_s > 0:
             hold = plate.pauses(sol["power_w"]) == 0
         history.append((sol["iterations"], round(moved, 3), round(sol["solve_s"], 3)))
+        # Settled when the trajectory stops moving and the plan pauses where the solve assumed
+        # (a pause assumed and dropped is off by its cooling: a two-part plate by 15 K).
         if not sol["success"] or (moved <= tol_k and same_pauses):
             break
         ref, power = new, sol["power_w"]
