@@ -65,7 +65,7 @@ def test_same_seed_same_journal_other_seed_differs(pyramid_ws):
     dump = lambda rid: Journal(pyramid_ws.root / "runs" / rid / "journal.sqlite").dump()
     assert dump("s3a") == dump("s3b")
     assert dump("s3a") != dump("s4")
-    assert a["total_idt_min"] == pytest.approx(333 * 5 / 60)
+    assert a["total_idt_min"] == pytest.approx(332 * 5 / 60)  # no dwell after the last layer (issue 17, item 10)
 
 
 def test_stop_and_resume_equals_uninterrupted(pyramid_ws):
@@ -112,7 +112,7 @@ def test_export_feeds_fit(pyramid_ws):
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout)
     log = BuildLog.from_csv(out["build_log"])
-    assert len(log) == 333 and np.all(log.idt_s == 15.0)
+    assert len(log) == 333 and np.all(log.idt_s[:-1] == 15.0) and log.idt_s[-1] == 0.0  # none after the last layer
     res = run("fit", out["build_log"], "--layers", "100:300", "--work", pyramid_ws.root, "--json")
     assert res.exit_code == 0, res.output
 

@@ -191,7 +191,9 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
         needed = {p: 1 for p in active if pre.get(p) is not None and pre[p] <= ctx.t_ref_k[p]}
         dwell_start = machine.now_s()
         cut = False  # the dwell was interrupted by a stop request
-        if decision.wait_for_t_ref:
+        # Nothing follows the last layer: a dwell there would only add to the build's time.
+        final = k == n_plate
+        if decision.wait_for_t_ref and not final:
             # Cooling mode (Algorithm 1): a snapshot every cycle until every cooling part is at
             # or below T_ref; N_l counts the snapshots taken.
             cooling = [p for p in active if decision.mode.get(p) == "cooling"]
@@ -222,7 +224,7 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
                 for p in active:
                     if p not in needed and last.get(p) is not None and last[p] <= ctx.t_ref_k[p]:
                         needed[p] = snapshots
-        elif decision.idt_s > 0:
+        elif decision.idt_s > 0 and not final:
             # A fixed dwell: hold it, then the frame at its end is the next layer's ILT.
             if machine.hold(decision.idt_s, interrupt):
                 got, seq = _snap_and_read(machine, reader, k, rec, seq, cycle)
