@@ -420,8 +420,9 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
     radiation, the powder's ages and the pauses the NLP assumed are its plan's own, i.e. the
     exact model's. The plan is then simulated exactly (:meth:`StackPlate.simulate`) once.
 
-    Starts from the given schedule, else the cooling mode at nominal power. Returns the last
-    solve's result with ``traj`` (the exact simulation of the plan), ``start`` (the start's
+    Starts from the given schedule, else the cooling mode at nominal power. ``time_limit_s``
+    bounds all solves together; a solve that fails after one that succeeded leaves the plan of
+    the one that succeeded. Returns the last (successful) solve's result with ``traj`` (the exact simulation of the plan), ``start`` (the start's
     exact trajectory), ``outer`` (solves made) and ``drift_k`` (the largest difference between
     the NLP's ILT and the exact model's).
     """
@@ -446,11 +447,18 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
     # and forth. From the second solve on, the layers without a pause in the last plan keep their
     # power (hold), so the set of pauses can only shrink and the solves settle.
     hold = None
+    best = None  # the last solve that succeeded: a later one that fails (its time ran out) falls back to it
+    t_start = time.perf_counter()
     for outer in range(1, max_outer + 1):
         pauses = plate.pauses(power)
         coef = cell_coefficients(plate, ref, bounds.power_min_w, span, pauses)
-        sol = problem.solve(plate, coef, bounds, weights, x0, w0, lam_g, lam_x, time_limit_s, hold)
+        left = None if time_limit_s is None else max(time_limit_s - (time.perf_counter() - t_start), 1e-3)
+        sol = problem.solve(plate, coef, bounds, weights, x0, w0, lam_g, lam_x, left, hold)
         total_solve += sol["solve_s"]
+        if not sol["success"] and best is not None:
+            history.append((sol["iterations"], None, round(sol["solve_s"], 3)))
+            sol, outer = best, outer - 1
+            break
         new = nlp_trajectory(plate, sol, x0)
         moved = float(np.nanmax(np.abs(np.where(act, new.ilt_k - ref.ilt_k, 0.0))))
         same_pauses = np.array_equal(plate.pauses(sol["power_w"]), pauses)
@@ -459,6 +467,8 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
         history.append((sol["iterations"], round(moved, 3), round(sol["solve_s"], 3)))
         # Settled when the trajectory stops moving and the plan pauses where the solve assumed
         # (a pause assumed and dropped is off by its cooling: a two-part plate by 15 K).
+        if sol["success"]:
+            best = sol
         if not sol["success"] or (moved <= tol_k and same_pauses):
             break
         ref, power = new, sol["power_w"]
