@@ -27,6 +27,22 @@ app = typer.Typer(
 config_app = typer.Typer(help="Show or write the configuration.", no_args_is_help=True)
 app.add_typer(config_app, name="config")
 
+
+def _version(value: bool) -> None:
+    if value:
+        import planner
+
+        print(f"planner {planner.__version__}")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _root(
+    version: Annotated[bool, typer.Option("--version", help="Print the planner version and exit.", callback=_version,
+                                          is_eager=True)] = False,
+) -> None:
+    """Interlayer-temperature planning and control for laser powder bed fusion."""
+
 WorkOpt = Annotated[
     Path, typer.Option("--work", help="Workspace folder that chains the commands.", show_default=True)
 ]

@@ -379,3 +379,19 @@ def test_malformed_file_names_the_line(tmp_path, case):
 def test_missing_file_is_a_planner_error(tmp_path):
     with pytest.raises(PlannerError, match=re.escape(f"{tmp_path / 'nope.cli'}: cannot read")):
         read_cli(tmp_path / "nope.cli")
+
+
+def test_version_and_python_m():
+    """`planner --version` and `python -m planner --version` print the package's version."""
+    import subprocess
+    import sys
+
+    import planner
+    from typer.testing import CliRunner
+
+    from planner.cli import app
+
+    res = CliRunner().invoke(app, ["--version"])
+    assert res.exit_code == 0 and res.output.strip() == f"planner {planner.__version__}"
+    out = subprocess.run([sys.executable, "-m", "planner", "--version"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == f"planner {planner.__version__}"
