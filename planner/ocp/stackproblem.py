@@ -111,9 +111,8 @@ def cell_coefficients(plate: StackPlate, ref: st.PlateTrajectory, power_min_w: f
         idle = np.concatenate([eye.ravel(order="F"), np.zeros(2 * nn), eye.ravel(order="F"), eye.ravel(order="F"),
                                np.zeros(2 * nn)])
         full = np.tile(idle, (n_l - 1, 1))
-        act = plate.active[j, : n_l - 1].copy()
-        act[k:] = False
-        full[act] = col[act[:k]] if k else full[act]
+        on = plate.active[j, :k]
+        full[:k][on] = col[on]
         out[:, j, :] = full.T
     return out.reshape(_n_coef(nn), -1)
 

@@ -346,10 +346,8 @@ def plan_verdict(plate: Plate, data: PlateData, ilt: np.ndarray, shown: int = 20
 def stack_plate(table: LayerTable, plate: Plate, data: PlateData, model: ModelFile, cfg: Config):
     """The plate for the stack NLP (planner.ocp.stackproblem), parts in plate order."""
     from planner.ocp.stackproblem import StackPlate
-    from planner.thermal.stack import PartStack, stack_system
 
-    systems = [stack_system(PartStack.from_table(table, name), model.stack.params, model.constants, model.stack.layout)
-               for name in plate.parts]
+    systems = model.stack.systems(table, model.constants, plate.parts)
     return StackPlate(systems, plate.exposure_s, data.other_laser_s, plate.active, data.t_ref_k, data.buffer_layers,
                       model.constants.recoat_s, cfg.machine.controller_pause_s)
 

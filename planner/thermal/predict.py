@@ -141,6 +141,27 @@ def _grid(table):
     return grid, k0, parts
 
 
+class _Cells:
+    """Between the table's rows and the (n_layers, n_parts) grids of :func:`_grid`: ``present``
+    marks the cells where a part has a layer."""
+
+    def __init__(self, grid: np.ndarray):
+        self.present = grid >= 0
+        self._idx = np.where(self.present, grid, 0)
+        self._order = grid[self.present]  # table row of each present cell, row-major
+        self._n_rows = int(self.present.sum())
+
+    def gridded(self, per_row, fill) -> np.ndarray:
+        """A per-row array on the grid, ``fill`` where a part has no layer."""
+        return np.where(self.present, np.asarray(per_row)[self._idx], fill)
+
+    def rows_of(self, values) -> np.ndarray:
+        """A grid (or a value broadcast to it) back as one value per table row."""
+        out = np.empty(self._n_rows)
+        out[self._order] = np.broadcast_to(values, self.present.shape)[self.present]
+        return out
+
+
 def _per_row(name, value, n_rows, plate_layer_of_row=None, n_layers=None):
     v = np.asarray(value, dtype=float)
     if v.ndim == 0:
@@ -203,24 +224,12 @@ def predict(
     for i in np.nonzero(floored)[0]:
         note[i] = f"model G {g_raw[i]:.3g} W/K <= 0 at {table.area_mm2[i]:.3g} mm^2; used G = 0"
 
-    # Grids (n_layers, n_parts); cells where a part has no layer are inactive.
-    present = grid >= 0
-    idx = np.where(present, grid, 0)
-
-    def gridded(v, fill):
-        return np.where(present, np.asarray(v)[idx], fill)
-
+    cells = _Cells(grid)
+    present, gridded, rows_of = cells.present, cells.gridded, cells.rows_of
     a_g, p_g, te_g = gridded(area, 1.0), gridded(power, 0.0), gridded(exposure, 0.0)
     oth_g, g_g = gridded(other, 0.0), gridded(g, 0.0)
     t0 = mat.initial_temperature_k
     traj = simulate(t0, a_g, p_g, te_g, idt_plate[:, None], g_g, mat, other_laser_s=oth_g, active=present)
-    order = grid[present]  # table row of each present cell, row-major
-
-    def rows_of(values):
-        out = np.empty(n_rows)
-        out[order] = np.broadcast_to(values, present.shape)[present]
-        return out
-
     ilt_rows, pre_rows = rows_of(traj.ilt_k), rows_of(traj.pre_dwell_k)
     t_ref = math.nan if t_ref_k is None else float(t_ref_k)
     need_rows = np.full(n_rows, np.nan)
@@ -262,26 +271,15 @@ def _predict_stack(table, model: StackModel, mat: ThermalConstants, grid, power,
                    t_ref_k, max_idt_s, pause_s) -> Prediction:
     """:func:`predict` with the layer-stack model (:func:`planner.thermal.stack.simulate_plate`)."""
     n_rows = len(table)
-    present = grid >= 0
-    idx = np.where(present, grid, 0)
-
-    def gridded(v, fill):
-        return np.where(present, np.asarray(v)[idx], fill)
-
+    cells = _Cells(grid)
+    present, gridded, rows_of = cells.present, cells.gridded, cells.rows_of
     systems = model.systems(table, mat)
     p_g, te_g, oth_g = gridded(power, 0.0), gridded(exposure, 0.0), gridded(other, 0.0)
     pauses = power_change_pauses(p_g, pause_s, present)
     traj = simulate_plate(systems, p_g, te_g, oth_g, mat.recoat_s, present, idt_s=idt_plate, pause_s=pauses)
-    order = grid[present]
-
-    def rows_of(values):
-        out = np.empty(n_rows)
-        out[order] = np.broadcast_to(values, present.shape)[present]
-        return out
-
     note = np.full(n_rows, "", dtype=object)
     t_ref = math.nan if t_ref_k is None else float(t_ref_k)
-    need_rows = cooled_rows = plate_need_rows = np.full(n_rows, np.nan)
+    need_rows, cooled_rows, plate_need_rows = (np.full(n_rows, np.nan) for _ in range(3))
     if t_ref_k is not None:
         if not (t_ref > 0 and math.isfinite(t_ref)):
             raise PlannerError(f"t_ref = {t_ref_k!r}: expected a temperature in kelvin")

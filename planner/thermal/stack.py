@@ -177,9 +177,11 @@ class StackModel:
             raise PlannerError(f"{source}: stack.fitted = {fitted!r}: expected names of stack parameters")
         return cls(params, layout, tuple(fitted))
 
-    def systems(self, table, mat: ThermalConstants) -> list["StackSystem"]:
-        """One :class:`StackSystem` per part of a ``LayerTable``, in ``table.parts`` order."""
-        return [stack_system(PartStack.from_table(table, p), self.params, mat, self.layout) for p in table.parts]
+    def systems(self, table, mat: ThermalConstants, parts=None) -> list["StackSystem"]:
+        """One :class:`StackSystem` per part of a ``LayerTable``, in ``parts`` order (default
+        ``table.parts``)."""
+        return [stack_system(PartStack.from_table(table, p), self.params, mat, self.layout)
+                for p in (table.parts if parts is None else parts)]
 
 
 @dataclass(frozen=True)
@@ -220,10 +222,10 @@ def layer_thickness_m(z_m: np.ndarray) -> np.ndarray:
 class StackMaps:
     """Per-layer linear algebra of one part, arrays with a leading layer axis (n_layers).
 
-    remap (n, 3, 3), remap_offset_k (n, 3): the state when layer k joins the stack, from the
-    state before it. modes_v (n, 3, 3), modes_w (n, 3, 3), rates_per_s (n, 3): the phase
-    propagator V exp(-lambda t) W. x_inf_k (n, 3): the laser-off asymptote; gain_k_per_w
-    (n, 3): the laser-on asymptote's shift per W of laser power.
+    remap (n, nn, nn), remap_offset_k (n, nn): the state when layer k joins the stack, from the
+    state before it. modes_v, modes_w (n, nn, nn), rates_per_s (n, nn): the phase propagator
+    V exp(-lambda t) W. x_inf_k (n, nn): the laser-off asymptote; gain_k_per_w (n, nn): the
+    laser-on asymptote's shift per W of laser power.
     """
 
     remap: np.ndarray
@@ -238,7 +240,7 @@ class StackMaps:
         return len(self.rates_per_s)
 
     def propagator(self, t_s) -> np.ndarray:
-        """V exp(-lambda t) W per layer, (n, 3, 3), for durations t_s [s] of shape (n,) or scalar."""
+        """V exp(-lambda t) W per layer, (n, nn, nn), for durations t_s [s] of shape (n,) or scalar."""
         t = np.broadcast_to(np.asarray(t_s, dtype=float), (len(self),))
         decay = np.exp(-self.rates_per_s * t[:, None])
         return np.einsum("nij,nj,njk->nik", self.modes_v, decay, self.modes_w)
@@ -327,30 +329,41 @@ def side_loss_w_per_k(system: StackSystem, fused_at_s) -> np.ndarray:
     return _side_sum(system.side_area_m2, system.node_start, fused_at_s, system.params)
 
 
-def _side_sum(s, node_start, fused_at_s, params: StackParams) -> np.ndarray:
+def _side_sum(s, node_start, fused_at_s, params: StackParams, rows=None) -> np.ndarray:
+    """Each node's sum of side face times :func:`powder_contact` at the layers' ages, (len(rows),
+    nn), at the layers ``rows`` (default: every layer; layer i counts layers 0..i, fused at
+    fused_at_s [s])."""
     start = np.asarray(fused_at_s, dtype=float)
-    n, nn = len(s), len(node_start)
-    out = np.zeros((n, nn))
-    chunk = max(1, 1_000_000 // max(n, 1))
-    j = np.arange(n)
-    for i0 in range(0, n, chunk):
-        i = np.arange(i0, min(n, i0 + chunk))
+    rows = np.arange(len(s)) if rows is None else np.asarray(rows)
+    nn = len(node_start)
+    out = np.zeros((len(rows), nn))
+    if rows.size == 0:
+        return out
+    cols = int(rows.max()) + 1  # no row counts a layer fused after it
+    j = np.arange(cols)
+    chunk = max(1, 1_000_000 // cols)
+    for r0 in range(0, len(rows), chunk):
+        i = rows[r0:r0 + chunk]
         depth = i[:, None] - j[None, :]  # 0 for layer i itself, < 0 for layers not yet fused
-        age = np.maximum(start[i][:, None] - start[None, :], 0.0)
-        contrib = np.where(depth >= 0, s[None, :] * powder_contact(age, params), 0.0)
+        age = np.maximum(start[i][:, None] - start[None, :cols], 0.0)
+        contrib = np.where(depth >= 0, s[None, :cols] * powder_contact(age, params), 0.0)
         node = np.searchsorted(node_start, depth, side="right") - 1
         for k in range(nn):
-            out[i, k] = np.where(node == k, contrib, 0.0).sum(axis=1)
+            out[r0:r0 + chunk, k] = np.where(node == k, contrib, 0.0).sum(axis=1)
     return out
 
 
-def _layer_side_loss(system: StackSystem, i: int, fused_at_s: np.ndarray) -> np.ndarray:
-    """:func:`side_loss_w_per_k` of layer i alone (nn,), fused_at_s holding layers 0..i."""
-    age = fused_at_s[i] - fused_at_s[: i + 1]
-    contrib = system.side_area_m2[: i + 1] * powder_contact(age, system.params)
-    depth = i - np.arange(i + 1)
-    node = np.searchsorted(system.node_start, depth, side="right") - 1
-    return np.bincount(node, weights=contrib, minlength=system.n_nodes)
+def _with_losses(system: StackSystem, K, q, g_side, g_rad):
+    """Copies of K and q (one layer's, or every layer's on a leading axis) with the powder's loss
+    g_side (..., nn) [W/K] toward the plate's temperature and the top's radiation g_rad (...)
+    [W/K] toward the chamber's added: the one place both losses enter the system."""
+    K, q = np.array(K, dtype=float), np.array(q, dtype=float)
+    nn = system.n_nodes
+    K[..., np.arange(nn), np.arange(nn)] += g_side
+    q += g_side * system.plate_k
+    K[..., 0, 0] += g_rad
+    q[..., 0] += g_rad * system.ambient_k
+    return K, q
 
 
 def stack_system(stack: PartStack, params: StackParams, mat: ThermalConstants, layout: StackLayout = StackLayout()) -> StackSystem:
@@ -444,15 +457,9 @@ def loaded_system(system: StackSystem, top_k, fused_at_s, exposure_m2_s05=None) 
     if exposure_m2_s05 is None:
         exposure_m2_s05 = side_exposure(system, fused_at_s)
     g_side = system.params.powder_effusivity_w_s05_per_m2_k * exposure_m2_s05
-    g_rad = radiation_w_per_m2_k(system.params.emissivity, np.broadcast_to(np.asarray(top_k, float), (n,)), system.ambient_k) * system.top_area_m2
-    K = system.conductance.copy()
-    q = system.source.copy()
-    nn = system.n_nodes
-    K[:, np.arange(nn), np.arange(nn)] += g_side
-    q += g_side * system.plate_k
-    K[:, 0, 0] += g_rad
-    q[:, 0] += g_rad * system.ambient_k
-    return K, q
+    g_rad = radiation_w_per_m2_k(system.params.emissivity, np.broadcast_to(np.asarray(top_k, float), (n,)),
+                                 system.ambient_k) * system.top_area_m2
+    return _with_losses(system, system.conductance, system.source, g_side, g_rad)
 
 
 def stack_maps(system: StackSystem, top_k, fused_at_s, exposure_m2_s05=None) -> StackMaps:
@@ -652,14 +659,9 @@ def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_
                 continue
             x = states[j]
             ilt[i, j] = x[0]
-            K = sys_.conductance[i].copy()
-            q = sys_.source[i].copy()
-            g_side = _layer_side_loss(sys_, i, fused)
-            K[np.arange(sys_.n_nodes), np.arange(sys_.n_nodes)] += g_side
-            q += g_side * sys_.plate_k
+            g_side = _side_sum(sys_.side_area_m2, sys_.node_start, fused, sys_.params, [i])[0]
             g_rad = float(radiation_w_per_m2_k(sys_.params.emissivity, x[0], sys_.ambient_k)) * sys_.top_area_m2[i]
-            K[0, 0] += g_rad
-            q[0] += g_rad * sys_.ambient_k
+            K, q = _with_losses(sys_, sys_.conductance[i], sys_.source[i], g_side, g_rad)
             V, W, rates, x_inf, gain = _modes(K, q, sys_.capacity[i], sys_.absorbed)
             if pauses[i] > 0.0:
                 x = _phase(V, W, rates, x_inf, x, pauses[i])
