@@ -420,6 +420,7 @@ def run_cmd(
     mpc_model_gain: Annotated[bool, typer.Option("--mpc-model-gain", help="With --online-model: plan with the planning model's own power gain (no correction to the heating model's).")] = False,
     mpc_solver: Annotated[str, typer.Option("--mpc-solver", help="With --mpc: 'newton' (an active-set Newton method from the last layer's solution, IPOPT when it does not converge) or 'ipopt' (IPOPT every layer).")] = "newton",
     mpc_max_offset: Annotated[float, typer.Option("--mpc-max-offset", help="With --mpc: while the model's one-step error is above this [K], heating uses the feedback law instead of the window; inf: never.")] = 50.0,
+    mpc_model: Annotated[str, typer.Option("--mpc-model", help="With --mpc: the window's model: 'stack' (the layer-stack planning model), 'lumped' (the conductance model G(A)) or 'auto' (model.json's planning family).")] = "auto",
 ):
     """Build on the virtual (or an external) machine, layer by layer; journal in WORK/runs/<id>/."""
     from planner.runtime.stage import RunOptions, resume_run, start_run
@@ -438,7 +439,8 @@ def run_cmd(
                       "--machine": machine, "--id": run_id, "--mpc": mpc, "--mpc-horizon": mpc_horizon or None,
                       "--mpc-budget": mpc_budget, "--mpc-replan-dwell": mpc_replan_dwell,
                       "--online-model": online_model, "--mpc-model-gain": mpc_model_gain, "--mpc-solver": mpc_solver,
-                      "--mpc-max-offset": None if math.isinf(mpc_max_offset) else mpc_max_offset}
+                      "--mpc-max-offset": None if math.isinf(mpc_max_offset) else mpc_max_offset,
+                      "--mpc-model": mpc_model}
             given = {opt: value for opt, value in values.items()
                      if ctx.get_parameter_source(opt[2:].replace("-", "_") if opt != "--id" else "run_id").name
                      in ("COMMANDLINE", "ENVIRONMENT")}
@@ -464,6 +466,8 @@ def run_cmd(
                 raise PlannerError("--online-model and --mpc-replan-dwell act through the MPC: give --mpc with them")
             if mpc_model_gain and not online_model:
                 raise PlannerError("--mpc-model-gain turns off the online model's gain correction: give --online-model with it")
+            if mpc_model not in ("auto", "stack", "lumped"):
+                raise PlannerError(f"--mpc-model {mpc_model!r}: expected 'stack', 'lumped' or 'auto'")
             if mpc_solver not in ("newton", "ipopt"):
                 raise PlannerError(f"--mpc-solver {mpc_solver!r}: expected 'newton' or 'ipopt'")
             if not mpc_budget > 0:
@@ -478,7 +482,8 @@ def run_cmd(
                               online_model=online_model, mpc_budget_s=mpc_budget,
                               mpc_replan_dwell=mpc_replan_dwell, mpc_model_gain=mpc_model_gain,
                               mpc_solver=mpc_solver,
-                              mpc_max_offset_k=None if math.isinf(mpc_max_offset) else mpc_max_offset)
+                              mpc_max_offset_k=None if math.isinf(mpc_max_offset) else mpc_max_offset,
+                              mpc_model=mpc_model)
             summary = start_run(ws, cfg, source, opts, progress, notify)
     if not as_json:
         _print_run(console, summary)

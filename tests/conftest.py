@@ -2,6 +2,7 @@ import os
 import sys
 from pathlib import Path
 
+import planner  # noqa: F401  (first: it sets the BLAS threads before numpy loads, as the CLI does)
 import pytest
 from hypothesis import settings
 

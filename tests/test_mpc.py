@@ -1,4 +1,5 @@
-"""planner run --closed-loop --mpc on the virtual machine: end to end, fallback, resume.
+"""planner run --closed-loop --mpc --mpc-model lumped (the conductance model's window) on the
+virtual machine: end to end, fallback, resume. The stack model's window: tests/test_stack_mpc.py.
 
 The virtual machine is being recalibrated, so nothing here depends on its exact ILTs: the MPC
 is compared with the switched controller on the same part, seed and machine.
@@ -50,7 +51,7 @@ def test_mpc_end_to_end_tracks_like_the_switched_controller(pyramid):
 
     # --mpc-max-offset inf: the window heats every layer, however far off the model is (this
     # small pyramid's offset grows past the default 50 K)
-    res = run("run", "--closed-loop", "--mpc", "--mpc-horizon", "120", "--t-ref", T_REF, "--work", pyramid,
+    res = run("run", "--closed-loop", "--mpc", "--mpc-model", "lumped", "--mpc-horizon", "120", "--t-ref", T_REF, "--work", pyramid,
               "--id", "mpc", "--seed", "3", "--json", "--mpc-max-offset", "inf")
     assert res.exit_code == 0, res.output
     s = json.loads(res.stdout)
@@ -85,7 +86,7 @@ def test_the_feedback_law_heats_while_the_offset_is_large(pyramid):
     their records say so; the others by the window. On this small pyramid the offset is above
     50 K from the first heating layer on (the buffer's layers set it), so the build is the
     switched controller's."""
-    res = run("run", "--closed-loop", "--mpc", "--mpc-horizon", "120", "--t-ref", T_REF, "--work", pyramid,
+    res = run("run", "--closed-loop", "--mpc", "--mpc-model", "lumped", "--mpc-horizon", "120", "--t-ref", T_REF, "--work", pyramid,
               "--id", "mpc-gate", "--seed", "3")
     assert res.exit_code == 0, res.output
     with _journal(pyramid, "mpc-gate") as j:
@@ -105,7 +106,7 @@ def test_the_feedback_law_heats_while_the_offset_is_large(pyramid):
 def test_a_late_solve_falls_back_to_the_feedback_law_and_is_journaled(pyramid):
     # A budget no solve can meet: every heating layer is late and takes the switched law, so the
     # build must be the switched controller's, layer for layer.
-    res = run("run", "--closed-loop", "--mpc", "--mpc-budget", "1e-6", "--t-ref", T_REF, "--work", pyramid,
+    res = run("run", "--closed-loop", "--mpc", "--mpc-model", "lumped", "--mpc-budget", "1e-6", "--t-ref", T_REF, "--work", pyramid,
               "--id", "late", "--seed", "3", "--json")
     assert res.exit_code == 0, res.output
     with _journal(pyramid, "late") as j, _journal(pyramid, "switched") as ref:
@@ -128,7 +129,7 @@ def test_a_failing_solver_falls_back(pyramid, monkeypatch):
 
     monkeypatch.setattr(PlateProblem, "solve", broken)
     s = start_run(Workspace(pyramid), Config(), "defaults",
-                  RunOptions("closed-loop", seed=3, t_ref_k={"": 893.15}, run_id="broken", mpc=True))
+                  RunOptions("closed-loop", seed=3, t_ref_k={"": 893.15}, run_id="broken", mpc=True, mpc_model="lumped"))
     assert s["finished"]
     with _journal(pyramid, "broken") as j:
         pl, records = j.part_layers(), j.policy_layers()
@@ -140,7 +141,7 @@ def test_a_failing_solver_falls_back(pyramid, monkeypatch):
 
 def test_stop_and_resume_with_the_online_model_equals_uninterrupted(pyramid):
     ws, cfg = Workspace(pyramid), Config()
-    opts = dict(seed=5, t_ref_k={"": 893.15}, mpc=True, mpc_horizon=60, online_model=True, mpc_replan_dwell=True)
+    opts = dict(seed=5, t_ref_k={"": 893.15}, mpc=True, mpc_model="lumped", mpc_horizon=60, online_model=True, mpc_replan_dwell=True)
     start_run(ws, cfg, "defaults", RunOptions("closed-loop", run_id="on-full", **opts))
     part = start_run(ws, cfg, "defaults", RunOptions("closed-loop", run_id="on-cut", max_layers=140, **opts))
     assert part["last_layer"] == 140 and not part["finished"]
@@ -172,7 +173,7 @@ def test_stop_and_resume_with_the_online_model_equals_uninterrupted(pyramid):
 
 
 def test_sigkill_then_resume_gives_the_uninterrupted_journal(pyramid):
-    args = ["run", "--closed-loop", "--mpc", "--online-model", "--mpc-horizon", "60", "--t-ref", T_REF,
+    args = ["run", "--closed-loop", "--mpc", "--mpc-model", "lumped", "--online-model", "--mpc-horizon", "60", "--t-ref", T_REF,
             "--work", str(pyramid), "--seed", "9"]
     assert run(*args, "--id", "k-ref", "--json").exit_code == 0
     journal = pyramid / "runs" / "k-cut" / "journal.sqlite"
@@ -200,6 +201,7 @@ def test_sigkill_then_resume_gives_the_uninterrupted_journal(pyramid):
     (["--closed-loop", "--mpc", "--mpc-max-offset", "0"], "--mpc-max-offset 0.0"),
     (["--closed-loop", "--mpc", "--mpc-max-offset", "nan"], "--mpc-max-offset nan"),
     (["--closed-loop", "--mpc", "--mpc-model-gain"], "give --online-model with it"),
+    (["--closed-loop", "--mpc", "--mpc-model", "grey"], "--mpc-model 'grey'"),
 ])
 def test_bad_mpc_options_are_one_line_errors(pyramid, args, message):
     res = run("run", *args, "--work", pyramid)
@@ -227,7 +229,7 @@ def test_the_window_is_the_plate_sliced(pyramid):
     ws, cfg = Workspace(pyramid), Config()
     table = LayerTable.from_csv(ws.path("layers.csv"))
     ctx = st._context(table, cfg, {p: 893.15 for p in table.parts}, st._loops(ws, cfg))
-    ctl = st._policy(RunOptions("closed-loop", mpc=True, mpc_horizon=50), cfg, ws, table, ctx)
+    ctl = st._policy(RunOptions("closed-loop", mpc=True, mpc_model="lumped", mpc_horizon=50), cfg, ws, table, ctx)
     ctl.bias = {p: -23.0 for p in ctl.parts}
     for layer in (101, 300, 333):
         data, coef = ctl._window(layer, np.array([900.0]))
@@ -244,7 +246,7 @@ def test_replan_dwell_puts_the_windows_dwells_into_the_plan(pyramid):
     ws, cfg = Workspace(pyramid), Config()
     table = LayerTable.from_csv(ws.path("layers.csv"))
     ctx = st._context(table, cfg, {p: 893.15 for p in table.parts}, st._loops(ws, cfg))
-    ctl = st._policy(RunOptions("closed-loop", mpc=True, mpc_horizon=40, mpc_replan_dwell=True), cfg, ws, table, ctx)
+    ctl = st._policy(RunOptions("closed-loop", mpc=True, mpc_model="lumped", mpc_horizon=40, mpc_replan_dwell=True), cfg, ws, table, ctx)
     part = ctl.parts[0]
     assert not ctl.plan_idt.any()  # no plan.csv: nothing expected yet
     ctl.s[part].history = [893.15 + 40.0]  # hot: the window plans dwell after its first layer
@@ -263,7 +265,7 @@ def _online_controller(pyramid, horizon=50, model_gain=False):
     ws, cfg = Workspace(pyramid), Config()
     table = LayerTable.from_csv(ws.path("layers.csv"))
     ctx = st._context(table, cfg, {p: 893.15 for p in table.parts}, st._loops(ws, cfg))
-    return st._policy(RunOptions("closed-loop", mpc=True, online_model=True, mpc_horizon=horizon,
+    return st._policy(RunOptions("closed-loop", mpc=True, mpc_model="lumped", online_model=True, mpc_horizon=horizon,
                                  mpc_model_gain=model_gain), cfg, ws, table, ctx)
 
 
@@ -402,12 +404,12 @@ def test_mpc_model_gain_turns_the_correction_off(pyramid):
 
 
 def test_mpc_solver_ipopt_solves_every_layer_with_ipopt(pyramid):
-    res = run("run", "--closed-loop", "--mpc", "--mpc-solver", "ipopt", "--mpc-horizon", "120", "--t-ref", T_REF,
+    res = run("run", "--closed-loop", "--mpc", "--mpc-model", "lumped", "--mpc-solver", "ipopt", "--mpc-horizon", "120", "--t-ref", T_REF,
               "--work", pyramid, "--id", "mpc-ipopt", "--seed", "3", "--json")
     assert res.exit_code == 0, res.output
     with _journal(pyramid, "mpc-ipopt") as j:
         assert j.meta()["mpc"]["mpc_solver"] == "ipopt"
         solved = [r["mpc"] for r in j.policy_layers().values() if "mpc" in r]
     assert solved and all(m["solver"] == "ipopt" for m in solved)
-    bad = run("run", "--closed-loop", "--mpc", "--mpc-solver", "sqp", "--work", pyramid)
+    bad = run("run", "--closed-loop", "--mpc", "--mpc-model", "lumped", "--mpc-solver", "sqp", "--work", pyramid)
     assert bad.exit_code != 0 and "--mpc-solver 'sqp'" in bad.output and "Traceback" not in bad.output

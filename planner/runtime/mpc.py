@@ -136,6 +136,7 @@ class MpcController(SwitchedController):
     """Algorithm 1 with the heating law replaced by a receding-horizon solve (see the module)."""
 
     name = "closed-loop-mpc"
+    window = "lumped"  # the model the window predicts with
 
     def __init__(self, *args, plate: PlateGrid, mat: ThermalConstants, model: ConductanceModel,
                  mpc: MpcParams = MpcParams(), power_nominal_w: float = 150.0, max_idt_s: float = 600.0,
@@ -506,15 +507,29 @@ class MpcController(SwitchedController):
 def mpc_policy(opts, cfg, ctx, plan, workspace, table, base: SwitchedController) -> MpcController:
     """The controller for `planner run --closed-loop --mpc [--mpc-horizon N] [--online-model [--mpc-model-gain]]`,
     with the switched controller's own parameters (``base``)."""
+    from planner.errors import PlannerError
     from planner.ocp.stage import arrange, other_laser_s
     from planner.runtime.estimator import ConductanceEstimator
     from planner.thermal.modelfile import load_model
 
     plate = arrange(table, tuple(ctx.parts))
-    grid = PlateGrid(plate.area_m2, plate.exposure_s, other_laser_s(plate), plate.active)
     mf = load_model(workspace.root)
     o = cfg.optimize
     weights = Weights(o.weight_track, o.weight_idt_per_s, o.weight_energy_per_kj, o.weight_dpower)
+    window = opts.mpc_model if opts.mpc_model != "auto" else ("stack" if mf.planning is mf.stack else "lumped")
+    if window == "stack":
+        from planner.runtime.stackmpc import stack_mpc_policy
+
+        if mf.stack is None:
+            raise PlannerError("--mpc-model stack: model.json has no stack model (fit one: planner fit LOG.csv "
+                               "--family stack), or give --mpc-model lumped")
+        if opts.mpc_replan_dwell:
+            raise PlannerError("--mpc-replan-dwell: the stack model's window holds the plan's dwells; give "
+                               "--mpc-model lumped with it")
+        params = MpcParams(horizon=opts.mpc_horizon or None, weights=weights, budget_s=opts.mpc_budget_s,
+                           max_offset_k=opts.mpc_max_offset_k)
+        return stack_mpc_policy(cfg, params, mf, table, plate, other_laser_s(plate), bool(opts.online_model), base)
+    grid = PlateGrid(plate.area_m2, plate.exposure_s, other_laser_s(plate), plate.active)
     # The online model comes with the gain correction to the heating model's DC gain unless
     # --mpc-model-gain (docs/control-study.md, "Gain correction"); Algorithm 1's switching stays.
     corrected = bool(opts.online_model) and not opts.mpc_model_gain

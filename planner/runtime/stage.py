@@ -44,6 +44,7 @@ class RunOptions:
     mpc_model_gain: bool = False  # --mpc-model-gain: no gain correction / keep-heating with the online model
     mpc_solver: str = "newton"  # --mpc-solver: "newton" (active-set Newton from warm starts, IPOPT if it fails) or "ipopt"
     mpc_max_offset_k: float | None = 50.0  # --mpc-max-offset: above this model offset [K] the law heats; None: never
+    mpc_model: str = "auto"  # --mpc-model: the window's model, "stack", "lumped" or "auto" (model.json's family)
 
 
 def _loops(workspace: Workspace, cfg: Config) -> dict[str, list[list[np.ndarray]]]:
@@ -207,7 +208,8 @@ def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOp
                 mpc={"mpc": opts.mpc, "mpc_horizon": opts.mpc_horizon, "online_model": opts.online_model,
                      "mpc_budget_s": opts.mpc_budget_s, "mpc_replan_dwell": opts.mpc_replan_dwell,
                      "mpc_model_gain": opts.mpc_model_gain, "mpc_solver": opts.mpc_solver,
-                     "mpc_max_offset_k": opts.mpc_max_offset_k},
+                     "mpc_max_offset_k": opts.mpc_max_offset_k,
+                     "mpc_model": getattr(policy, "window", opts.mpc_model)},
                 inputs=_inputs(workspace, opts),
                 created=dt.datetime.now().isoformat(timespec="seconds"), finished=False,
             )
@@ -321,7 +323,8 @@ def _conflicts(meta: dict, cfg: Config, given: dict) -> list[tuple[str, str]]:
                "--mpc": mpc.get("mpc", False), "--mpc-horizon": mpc.get("mpc_horizon", 200),
                "--mpc-budget": mpc.get("mpc_budget_s", 0.5), "--mpc-replan-dwell": mpc.get("mpc_replan_dwell", False),
                "--online-model": mpc.get("online_model", False), "--mpc-model-gain": mpc.get("mpc_model_gain", False),
-               "--mpc-solver": mpc.get("mpc_solver", "newton"), "--mpc-max-offset": mpc.get("mpc_max_offset_k", 50.0)}
+               "--mpc-solver": mpc.get("mpc_solver", "newton"), "--mpc-max-offset": mpc.get("mpc_max_offset_k", 50.0),
+               "--mpc-model": mpc.get("mpc_model", "lumped")}
     shown = {"--mpc-horizon": lambda v: "0" if v is None else str(v), "--mpc-max-offset": lambda v: "inf" if v is None else f"{v:g}"}
     out = []
     for opt, value in given.items():
@@ -458,7 +461,7 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
             opts = RunOptions(mode=meta["mode"], seed=int(meta["seed"]), static_idt_s=float(meta["static_idt_s"]),
                               t_ref_k=meta["t_ref_k"], buffer_layers=meta.get("buffer_layers"), machine=meta["machine"],
                               run_id=meta["run"], faults=meta.get("faults"), max_layers=max_layers,
-                              **(meta.get("mpc") or {}))
+                              **{"mpc_model": "lumped", **(meta.get("mpc") or {})})
             ctx = _context(table, cfg, {p: float(v) for p, v in meta["t_ref_k"].items()}, loops)
             policy = _policy(opts, cfg, workspace, table, ctx)
         machine = make_machine(opts, cfg, table, loops)

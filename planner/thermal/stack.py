@@ -622,11 +622,96 @@ class PlateTrajectory:
     states_k: list
 
 
+class PlateStepper:
+    """The plate's thermal state carried one layer at a time: what :func:`simulate_plate` loops
+    over, and what a running build uses to follow its parts with the applied schedule.
+
+    Each layer is :meth:`expose` (pause, the new layer, exposure, the rest of the scan and the
+    recoat: the radiation at the top's temperature when the layer starts, the powder at the
+    layers' true ages) then :meth:`dwell`. states: per part (nn,) [K]; fused_at_s (n_layers,):
+    when each plate layer started [s]; layer: the next plate layer (0-based).
+    """
+
+    def __init__(self, systems: list[StackSystem], recoat_s: float, n_layers: int, x0=None):
+        self.systems = systems
+        self.recoat_s = float(recoat_s)
+        self.states = [np.asarray(x0[j], float).copy() if x0 is not None else np.full(s.n_nodes, s.initial_k)
+                       for j, s in enumerate(systems)]
+        self.fused_at_s = np.zeros(n_layers)
+        self.clock_s = 0.0
+        self.layer = 0
+        self._modes: dict = {}  # part -> (V, W, rates, x_inf) of the layer in progress (its dwell's)
+        self._laser_s = 0.0
+
+    def expose(self, power_w, exposure_s, other_laser_s, active, pause_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Plate layer ``layer`` up to its dwell, from the parts' states at its start. power_w,
+        exposure_s, other_laser_s, active: (n_parts,) [W, s, s, bool]; pause_s [s] before the
+        exposure. Returns (ILT before, temperature after the recoat) [K], (n_parts,), NaN where
+        a part has no layer."""
+        i = self.layer
+        n_parts = len(self.systems)
+        act = np.asarray(active, dtype=bool)
+        ilt, pre = np.full(n_parts, np.nan), np.full(n_parts, np.nan)
+        self.fused_at_s[i] = self.clock_s
+        self._modes = {}
+        te, oth = np.asarray(exposure_s, float), np.asarray(other_laser_s, float)
+        for j, sys_ in enumerate(self.systems):
+            if not act[j]:
+                continue
+            x = self.states[j]
+            ilt[j] = x[0]
+            g_side = _side_sum(sys_.side_area_m2, sys_.node_start, self.fused_at_s, sys_.params, [i])[0]
+            g_rad = float(radiation_w_per_m2_k(sys_.params.emissivity, x[0], sys_.ambient_k)) * sys_.top_area_m2[i]
+            K, q = _with_losses(sys_, sys_.conductance[i], sys_.source[i], g_side, g_rad)
+            V, W, rates, x_inf, gain = _modes(K, q, sys_.capacity[i], sys_.absorbed)
+            if pause_s > 0.0:
+                x = _phase(V, W, rates, x_inf, x, pause_s)
+            x = sys_.remap[i] @ x + sys_.remap_offset_k[i]
+            x = _phase(V, W, rates, x_inf + float(power_w[j]) * gain, x, te[j])
+            x = _phase(V, W, rates, x_inf, x, oth[j] + self.recoat_s)
+            pre[j] = x[0]
+            self.states[j] = x
+            self._modes[j] = (V, W, rates, x_inf)
+        self._laser_s = float(pause_s) + float(np.where(act, te + oth, 0.0).max(initial=0.0)) + self.recoat_s
+        return ilt, pre
+
+    def dwell_needed_s(self, t_ref_k) -> np.ndarray:
+        """Each exposed part's dwell [s] to fall to its T_ref (t_ref_k (n_parts,) [K]) from the
+        end of the recoat: 0 if it is there, inf if it never gets there; NaN without a layer."""
+        need = np.full(len(self.systems), np.nan)
+        for j, (V, W, rates, x_inf) in self._modes.items():
+            need[j] = dwell_to_reach(V[0], W @ (self.states[j] - x_inf), rates, x_inf[0], float(t_ref_k[j]))
+        return need
+
+    def dwell(self, idt_s: float) -> None:
+        """The layer's dwell [s] with the laser off; the next layer starts after it."""
+        d = float(idt_s)
+        if d > 0.0:
+            for j, (V, W, rates, x_inf) in self._modes.items():
+                self.states[j] = _phase(V, W, rates, x_inf, self.states[j], d)
+        self.clock_s += self._laser_s + d
+        self._modes, self._laser_s = {}, 0.0
+        self.layer += 1
+
+    def to_json_dict(self) -> dict:
+        """The state between layers (after a :meth:`dwell`), plain JSON."""
+        return {"states_k": [s.tolist() for s in self.states], "fused_at_s": self.fused_at_s[: self.layer].tolist(),
+                "clock_s": self.clock_s, "layer": self.layer}
+
+    def restore(self, data: dict) -> None:
+        self.states = [np.asarray(s, float) for s in data["states_k"]]
+        self.layer = int(data["layer"])
+        self.fused_at_s[:] = 0.0
+        self.fused_at_s[: self.layer] = data["fused_at_s"]
+        self.clock_s = float(data["clock_s"])
+        self._modes, self._laser_s = {}, 0.0
+
+
 def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_s, recoat_s: float, active,
                    idt_s=None, t_ref_k=None, max_idt_s: float = math.inf, x0=None, pause_s=None) -> PlateTrajectory:
-    """Forward simulation of every part of a plate layer by layer (numpy), with each layer's
-    radiation at its top temperature when the layer starts and the powder loss at the layers'
-    true ages.
+    """Forward simulation of every part of a plate layer by layer (:class:`PlateStepper`), with
+    each layer's radiation at its top temperature when the layer starts and the powder loss at
+    the layers' true ages.
 
     power_w, exposure_s, other_laser_s, active: (n_layers, n_parts) [W, s, s, bool]; a part's
     layer i is plate layer i. The dwell is plate-wide: ``idt_s`` (n_layers,) [s] given, or,
@@ -638,50 +723,25 @@ def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_
     p, te, oth = (np.asarray(v, dtype=float) for v in (power_w, exposure_s, other_laser_s))
     act = np.asarray(active, dtype=bool)
     n_layers, n_parts = act.shape
-    states = [np.asarray(x0[j], float).copy() if x0 is not None else np.full(s.n_nodes, s.initial_k)
-              for j, s in enumerate(systems)]
+    stepper = PlateStepper(systems, recoat_s, n_layers, x0)
     ilt = np.full((n_layers, n_parts), np.nan)
     pre = np.full((n_layers, n_parts), np.nan)
     need = np.full((n_layers, n_parts), np.nan)
     dwell = np.zeros(n_layers)
-    fused = np.zeros(n_layers)
-    plate_laser = np.where(act, te + oth, 0.0).max(axis=1)
     pauses = np.zeros(n_layers) if pause_s is None else np.broadcast_to(np.asarray(pause_s, dtype=float), (n_layers,))
     history = [np.empty((n_layers + 1, s.n_nodes)) for s in systems]
-    clock = 0.0
     for i in range(n_layers):
-        fused[i] = clock
         for j in range(n_parts):
-            history[j][i] = states[j]
-        modes = {}
-        for j, sys_ in enumerate(systems):
-            if not act[i, j]:
-                continue
-            x = states[j]
-            ilt[i, j] = x[0]
-            g_side = _side_sum(sys_.side_area_m2, sys_.node_start, fused, sys_.params, [i])[0]
-            g_rad = float(radiation_w_per_m2_k(sys_.params.emissivity, x[0], sys_.ambient_k)) * sys_.top_area_m2[i]
-            K, q = _with_losses(sys_, sys_.conductance[i], sys_.source[i], g_side, g_rad)
-            V, W, rates, x_inf, gain = _modes(K, q, sys_.capacity[i], sys_.absorbed)
-            if pauses[i] > 0.0:
-                x = _phase(V, W, rates, x_inf, x, pauses[i])
-            x = sys_.remap[i] @ x + sys_.remap_offset_k[i]
-            x = _phase(V, W, rates, x_inf + p[i, j] * gain, x, te[i, j])
-            x = _phase(V, W, rates, x_inf, x, oth[i, j] + recoat_s)
-            pre[i, j] = x[0]
-            states[j] = x
-            modes[j] = (V, W, rates, x_inf)
-            if t_ref_k is not None:
-                need[i, j] = dwell_to_reach(V[0], W @ (x - x_inf), rates, x_inf[0], float(t_ref_k[j]))
+            history[j][i] = stepper.states[j]
+        ilt[i], pre[i] = stepper.expose(p[i], te[i], oth[i], act[i], float(pauses[i]))
+        if t_ref_k is not None:
+            need[i] = stepper.dwell_needed_s(t_ref_k)
         if idt_s is not None:
             d = float(np.asarray(idt_s, float)[i])
         else:
             d = min(max((v for v in need[i] if np.isfinite(v) or v == math.inf), default=0.0), max_idt_s)
         dwell[i] = d
-        if d > 0.0:
-            for j, (V, W, rates, x_inf) in modes.items():
-                states[j] = _phase(V, W, rates, x_inf, states[j], d)
-        clock += pauses[i] + plate_laser[i] + recoat_s + d
+        stepper.dwell(d)
     for j in range(n_parts):
-        history[j][n_layers] = states[j]
-    return PlateTrajectory(ilt, pre, need, dwell, fused, history)
+        history[j][n_layers] = stepper.states[j]
+    return PlateTrajectory(ilt, pre, need, dwell, stepper.fused_at_s, history)

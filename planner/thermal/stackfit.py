@@ -189,11 +189,15 @@ def _bounds(names):
     return lo, hi
 
 
-def fit_stack(runs: list[PartRun], mat: ThermalConstants, start: st.StackModel, layers=None, report_layers=None) -> StackFit:
+def fit_stack(runs: list[PartRun], mat: ThermalConstants, start: st.StackModel, layers=None, report_layers=None,
+              prior: tuple[float, float] | None = None) -> StackFit:
     """Least-squares fit of ``start``'s fitted parameters to the part runs (see the module doc).
 
     layers: (first, last) the layers whose readings count, both included; None: every layer.
     report_layers: the range the MAPE "in" and "out" refer to (default: ``layers``).
+    prior: (sd_log, noise_k): ``start``'s parameters as a prior, each log-normal with standard
+    deviation sd_log [1], weighed against readings of noise noise_k [K] (a refit during a build,
+    whose data may leave a parameter undetermined); None: no prior.
     """
     report_layers = layers if report_layers is None else report_layers
     if not runs:
@@ -220,6 +224,8 @@ def fit_stack(runs: list[PartRun], mat: ThermalConstants, start: st.StackModel, 
             tr = fit_maps_trajectory(run, model, mat)
             out.append(tr.ilt_k[m_ilt] - run.ilt_k[m_ilt])
             out.append(tr.pre_idt_k[m_pre] - run.pre_idt_k[m_pre])
+        if prior is not None:
+            out.append(prior[1] * (u - u_prior) / prior[0])
         r = np.concatenate(out)
         return np.where(np.isfinite(r), r, 1e4)
 
@@ -227,6 +233,7 @@ def fit_stack(runs: list[PartRun], mat: ThermalConstants, start: st.StackModel, 
 
     lo, hi = _bounds(names)
     u0 = np.clip(np.log([max(base[n], 1e-6) for n in names]), lo + 1e-9, hi - 1e-9)
+    u_prior = u0.copy()
     t0 = time.perf_counter()
     sol = least_squares(residuals, u0, bounds=(lo, hi), method="trf", x_scale=1.0, diff_step=1e-4)
     fit_s = time.perf_counter() - t0

@@ -1,0 +1,180 @@
+"""The receding-horizon window on the layer-stack model: next layers' powers as a bounded QP.
+
+In Algorithm 1's heating mode the dwell is not a decision (the part is not waiting), so over a
+window of H layers with the dwells held (none now, the plan's later) the stack model
+(:mod:`planner.thermal.stack`) is affine in the powers: each layer is ``x' = A x + c + P g``
+(:func:`planner.thermal.stack.layer_maps`) and the ILT is the top node. Stacking the layers gives
+every ILT of the window as ``M P + m`` from the part's present state, and the plan's objective
+(:mod:`planner.ocp.stackproblem`, the same weights and units) becomes a least-squares problem
+with box bounds on P, solved by ``scipy.optimize.lsq_linear``: exact, no iterations to tune, no
+warm start to go stale.
+
+What the window holds fixed, and why:
+
+* the radiation's secant and the powder's ages are taken along the plan's own trajectory (the
+  part is held near T_ref, where the plan puts it);
+* the machine pauses before a layer whose power changes: the window assumes one before every
+  heating layer (the MPC moves the power every layer) and none where the plan dwells (it holds
+  P_low there);
+* parts do not interact once the dwells are fixed, so a plate is one QP per part.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner.ocp.problem import DPOWER_UNIT_W, ENERGY_UNIT_J, TRACK_UNIT, Weights
+from planner.thermal import stack as st
+
+# The power steps' weight is never quite zero: it keeps the least squares well posed (each
+# layer's power appears in a step row) when the user's weight is 0.
+_MIN_DPOWER_WEIGHT = 1e-9
+
+
+@dataclass(frozen=True)
+class WindowMaps:
+    """One part's whole-layer maps ``x_next = a x + c + P g`` for every layer, (n, nn, nn) and
+    (n, nn): ``now`` as a heating layer (no dwell, after a power-change pause), ``ahead`` as the
+    window expects the later layers (the plan's dwell, a pause unless it dwells)."""
+
+    a_now: np.ndarray
+    c_now: np.ndarray
+    g_now: np.ndarray
+    a_ahead: np.ndarray
+    c_ahead: np.ndarray
+    g_ahead: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.c_now)
+
+
+def window_maps(system: st.StackSystem, ref: st.PlateTrajectory, part_index: int, exposure_s, off_s, idt_s,
+                pause_s: float) -> WindowMaps:
+    """The maps of one part's layers along a reference trajectory ``ref`` (the plan's exact
+    simulation: radiation at its top temperatures, powder at its ages). exposure_s, off_s
+    (other laser time + recoat), idt_s: (n,) [s] of the part's layers; pause_s [s]: the machine's
+    pause when the power changes."""
+    n = len(system)
+    maps = st.stack_maps(system, ref.states_k[part_index][:n, 0], ref.fused_at_s[:n])
+    te, off, idt = (np.asarray(v, float)[:n] for v in (exposure_s, off_s, idt_s))
+    now = st.layer_maps(maps, te, off, 0.0, pause_s)
+    ahead = st.layer_maps(maps, te, off, idt, np.where(idt > 0.0, 0.0, pause_s))
+    return WindowMaps(now.full, now.full_offset_k, now.full_gain_k_per_w,
+                      ahead.full, ahead.full_offset_k, ahead.full_gain_k_per_w)
+
+
+@dataclass(frozen=True)
+class WindowSolution:
+    """power_w (h,) [W] for the window's layers; ilt_k (h,) [K]: the ILT each power leads to
+    (the next layer's, with the bias); status; solve_s [s]; iterations of the active set."""
+
+    power_w: np.ndarray
+    ilt_k: np.ndarray
+    status: str
+    success: bool
+    solve_s: float
+    iterations: int = 0
+
+
+def window_response(maps: WindowMaps, first: int, h: int, x0) -> tuple[np.ndarray, np.ndarray]:
+    """The ILTs after each of the h layers from layer index ``first`` as ``M P + m``: M (h, h)
+    [K/W] (lower triangular), m (h,) [K], from the state x0 (nn,) [K] at the start of layer
+    ``first``."""
+    nn = len(x0)
+    sens = np.zeros((nn, h))  # d x / d P of the layers so far
+    x = np.asarray(x0, float).copy()
+    big_m = np.zeros((h, h))
+    m = np.zeros(h)
+    for k in range(h):
+        j = first + k
+        a, c, g = (maps.a_now[j], maps.c_now[j], maps.g_now[j]) if k == 0 else \
+            (maps.a_ahead[j], maps.c_ahead[j], maps.g_ahead[j])
+        sens = a @ sens
+        sens[:, k] += g
+        x = a @ x + c
+        big_m[k] = sens[0]
+        m[k] = x[0]
+    return big_m, m
+
+
+def solve_window(maps: WindowMaps, first: int, h: int, x0, t_ref_k: float, bias_k: float, last_power_w: float,
+                 exposure_s, power_min_w: float, power_max_w: float, weights: Weights,
+                 tracked=None, warm_power_w=None) -> WindowSolution:
+    """The powers [W] of the h layers from index ``first`` (h <= the part's layers left) that
+    minimise the plan's objective on their ILTs (the model's plus ``bias_k`` [K]) within
+    [power_min_w, power_max_w], from the state x0 (nn,) [K]. exposure_s (h,) [s]: the layers' own
+    exposure (the energy term); last_power_w [W]: the power before the window (the first step's
+    reference); tracked (h,) bool: which resulting ILTs count (default all); warm_power_w (h,):
+    a start for the active set (e.g. the last layer's window, shifted)."""
+    import time
+
+    t0 = time.perf_counter()
+    big_m, m = window_response(maps, first, h, x0)
+    m = m + bias_k
+    tracked = np.ones(h, bool) if tracked is None else np.asarray(tracked, bool)
+    s_track = np.where(tracked, np.sqrt(weights.track) / (t_ref_k * TRACK_UNIT), 0.0)
+    s_step = np.sqrt(max(weights.dpower, _MIN_DPOWER_WEIGHT)) / DPOWER_UNIT_W
+    # 0.5 P'HP + g'P, the objective's sum of squares expanded: tracking (M P + m - T_ref), the
+    # power steps (P_k - P_k-1, the first from last_power_w) and the energy, linear in P.
+    wm = s_track[:, None] * big_m
+    hess = wm.T @ wm
+    idx = np.arange(h)
+    hess[idx, idx] += 2 * s_step**2
+    hess[idx[1:], idx[:-1]] -= s_step**2
+    hess[idx[:-1], idx[1:]] -= s_step**2
+    hess[h - 1, h - 1] -= s_step**2  # the last power has one step, into it
+    grad = wm.T @ (s_track * (m - t_ref_k))
+    grad[0] -= s_step**2 * last_power_w
+    grad += 0.5 * weights.energy * np.asarray(exposure_s, float)[:h] / ENERGY_UNIT_J
+    p, iters, ok = box_qp(2 * hess, 2 * grad, power_min_w, power_max_w,
+                          x0=np.full(h, last_power_w) if warm_power_w is None else warm_power_w)
+    status = "Solve_Succeeded" if ok else "box_qp: iteration limit"
+    return WindowSolution(p, big_m @ p + m, status, ok, time.perf_counter() - t0, iters)
+
+
+def box_qp(hess, grad0, lo, hi, x0=None, max_iter: int = 100, tol: float = 1e-9) -> tuple[np.ndarray, int, bool]:
+    """min 0.5 x'Hx + g'x subject to lo <= x <= hi, H (n, n) symmetric positive definite, by
+    Bertsekas' projected Newton method: the variables at a bound whose gradient pushes them
+    out are held, a Newton step is taken in the others, and the step is projected on the box
+    with an Armijo backtracking. The held set can change by many variables per iteration, so a
+    window whose powers sit on P_low or P_high over long stretches settles in a few. Returns (x,
+    iterations, converged: the projected gradient below ``tol`` relative to the gradient's
+    scale, or a full step that moves no variable by more than ``tol`` [units of x])."""
+    from scipy.linalg import cho_factor, cho_solve
+
+    lo = np.broadcast_to(np.asarray(lo, float), grad0.shape)
+    hi = np.broadcast_to(np.asarray(hi, float), grad0.shape)
+    x = np.clip(lo if x0 is None else np.asarray(x0, float), lo, hi)
+    width = float(np.min(hi - lo)) if x.size else 1.0
+
+    def objective(v):
+        return 0.5 * v @ (hess @ v) + grad0 @ v
+
+    f = objective(x)
+    g_scale = max(1.0, float(np.max(np.abs(grad0), initial=0.0)), float(np.max(np.abs(hess), initial=0.0)) * max(
+        float(np.max(np.abs(hi), initial=0.0)), 1.0))
+    for it in range(1, max_iter + 1):
+        g = hess @ x + grad0
+        pg = x - np.clip(x - g, lo, hi)
+        if np.max(np.abs(pg), initial=0.0) <= tol * g_scale:
+            return x, it, True
+        eps = min(1e-3 * width, float(np.linalg.norm(pg)))
+        held = ((x <= lo + eps) & (g > 0)) | ((x >= hi - eps) & (g < 0))
+        free = np.nonzero(~held)[0]
+        step = np.where(held, -g, 0.0)
+        if free.size:
+            step[free] = -cho_solve(cho_factor(hess[np.ix_(free, free)]), g[free])
+        alpha = 1.0
+        for _ in range(40):
+            xn = np.clip(x + alpha * step, lo, hi)
+            fn = objective(xn)
+            if fn <= f + 1e-4 * (g @ (xn - x)):
+                break
+            alpha *= 0.5
+        moved = float(np.max(np.abs(xn - x), initial=0.0))
+        x, f = xn, fn
+        if alpha == 1.0 and moved <= tol:
+            return x, it, True
+    return x, max_iter, False
