@@ -1,9 +1,20 @@
-"""Time the MPC's per-layer step (`planner run --closed-loop --mpc`) on the totem, against do-mpc.
+"""Time the MPC's per-layer step (`planner run --closed-loop --mpc`) on the totem, against its peers.
 
-    .venv/bin/python benchmarks/mpc.py                 # ~3 min on a 2-core machine
-    .venv/bin/python benchmarks/mpc.py --horizons 200 --layers 300 --online-model
-    .venv/bin/python benchmarks/mpc.py --solver ipopt --no-peer   # IPOPT every layer, as before Newton
+    .venv/bin/python benchmarks/mpc.py                 # the stack model's window (the default model's)
+    .venv/bin/python benchmarks/mpc.py --model lumped  # the conductance model's window, against do-mpc (~3 min)
+    .venv/bin/python benchmarks/mpc.py --model lumped --horizons 200 --layers 300 --online-model
+    .venv/bin/python benchmarks/mpc.py --model lumped --solver ipopt --no-peer   # IPOPT every layer
 
+``--model stack`` (:class:`planner.runtime.stackmpc.StackMpcController`): every layer after the
+buffer is one step; the "machine" is the stack model itself (a second
+:class:`planner.thermal.stack.PlateStepper`, cooling to T_ref after each recoat, 1.5 K of camera
+noise). step = the state's advance and the offset (``_innovate``) plus the window's
+build and solve (``_solve``). The peers solve the same window QP (the Hessian and gradient
+:func:`planner.ocp.stackwindow.solve_window` forms) with qpOASES through CasADi's ``conic``
+(an active-set QP solver, cold) and scipy's BVLS (``lsq_linear``); the ratios of the medians of
+the solver alone are printed.
+
+``--model lumped``:
 In one process (imports, slicing and the problem's build not timed). The totem
 (``examples/stl/totem.stl``, 1000 layers) is sliced into a temporary workspace by planner's own
 ``run_slice``; the controller is :class:`planner.runtime.mpc.MpcController` as
@@ -48,14 +59,14 @@ T_REF_K = 923.15
 NOISE_K = 1.5
 
 
-def _controller(ws, cfg, horizon: int, online: bool, solver: str = "newton"):
+def _controller(ws, cfg, horizon: int, online: bool, solver: str = "newton", model: str = "lumped"):
     from planner.runtime import stage as st
     from planner.slicing.table import LayerTable
 
     table = LayerTable.from_csv(ws.path("layers.csv"))
     ctx = st._context(table, cfg, {p: T_REF_K for p in table.parts}, st._loops(ws, cfg))
     opts = st.RunOptions("closed-loop", t_ref_k={"": T_REF_K}, mpc=True, mpc_horizon=horizon, online_model=online,
-                         mpc_solver=solver)
+                         mpc_solver=solver, mpc_model=model)
     return st._policy(opts, cfg, ws, table, ctx)
 
 
@@ -214,6 +225,104 @@ def dompc_peer(ctl, first: int, last: int, seed: int = 0) -> dict | None:
     return rows
 
 
+def bench_stack(ctl, first: int, last: int, peers: bool, seed: int = 0) -> dict:
+    """The stack window's steps on the stack model as the machine (see the module)."""
+    from planner.thermal import stack as st
+
+    rng = np.random.default_rng(seed)
+    part = ctl.parts[0]
+    sp = ctl.sp
+    machine = st.PlateStepper(sp.systems, sp.recoat_s, sp.shape[1])
+    rows = {"step_ms": [], "solver_ms": [], "iterations": [], "status": [], "qpoases_ms": [], "bvls_ms": []}
+    power = float(ctl.feedforward_w(part, 1))
+    last_power = power
+    for layer in range(1, last + 1):
+        i = layer - 1
+        ilt = float(machine.states[0][0]) + float(rng.normal(0.0, NOISE_K))
+        if layer >= first:
+            t0 = time.perf_counter()
+            ctl._record = {}
+            ctl._innovate(layer, {part: ilt})
+            ctl.s[part].power_w = last_power
+            ctl._solve(layer)
+            rows["step_ms"].append(1e3 * (time.perf_counter() - t0))
+            t = ctl.last_timing
+            rows["solver_ms"].append(1e3 * t["solve_s"])
+            rows["iterations"].append(t["iterations"])
+            rows["status"].append(t["status"])
+            power = ctl._power.get(part, ctl.hi) if not ctl._fell_back else 150.0
+            if peers:
+                q, b = _peer_times(ctl, i, last_power)
+                rows["qpoases_ms"].append(q)
+                rows["bvls_ms"].append(b)
+        else:
+            ctl._innovate(layer, {part: ilt})
+            power = float(ctl.feedforward_w(part, layer))
+        pause = sp.controller_pause_s if i > 0 and abs(power - last_power) > 1e-9 else 0.0
+        machine.expose(np.array([power]), sp.exposure_s[:, i], sp.other_laser_s[:, i], sp.active[:, i], pause)
+        idt = float(np.clip(np.nan_to_num(machine.dwell_needed_s(sp.t_ref_k)[0], posinf=600.0), 0.0, 600.0))
+        machine.dwell(idt)
+        ctl._prev, ctl._idt = (layer, {part: ilt}, {part: power}), idt
+        last_power = power
+    return rows
+
+
+def _peer_times(ctl, i: int, last_power: float) -> tuple[float, float]:
+    """qpOASES (CasADi conic, cold) and scipy BVLS on this layer's window QP [ms], solver only."""
+    import casadi
+    from scipy.optimize import lsq_linear
+
+    from planner.ocp.problem import DPOWER_UNIT_W, TRACK_UNIT
+    from planner.ocp.stackwindow import window_response
+
+    part = ctl.parts[0]
+    n_own = len(ctl.sp.systems[0])
+    h = min(ctl.h, n_own - i)
+    big_m, m = window_response(ctl._maps[0], i, h, ctl.stepper.states[0])
+    w = ctl.mp.weights
+    t_ref = float(ctl.t_ref[part])
+    s_t = np.sqrt(w.track) / (t_ref * TRACK_UNIT)
+    s_s = np.sqrt(max(w.dpower, 1e-9)) / DPOWER_UNIT_W
+    rows = np.vstack([s_t * big_m, s_s * (np.eye(h) - np.eye(h, k=-1))])
+    rhs = np.concatenate([s_t * (t_ref - m - ctl.bias[part]), s_s * np.eye(h)[:, 0] * last_power])
+    hess, grad = rows.T @ rows, -rows.T @ rhs
+    key = ("qp", h)
+    if key not in _PEERS:
+        _PEERS[key] = casadi.conic("window", "qpoases", {"h": casadi.Sparsity.dense(h, h), "a": casadi.Sparsity(0, h)},
+                                   {"printLevel": "none"})
+    t0 = time.perf_counter()
+    _PEERS[key](h=hess, g=grad, lbx=ctl.lo, ubx=ctl.hi)
+    t1 = time.perf_counter()
+    lsq_linear(rows, rhs, bounds=(ctl.lo, ctl.hi), method="bvls")
+    t2 = time.perf_counter()
+    return 1e3 * (t1 - t0), 1e3 * (t2 - t1)
+
+
+_PEERS: dict = {}
+
+
+def main_stack(args, ws, cfg) -> None:
+    for h in (int(x) for x in args.horizons.split(",")):
+        t0 = time.perf_counter()
+        ctl = _controller(ws, cfg, h, args.online_model, model="stack")
+        build = time.perf_counter() - t0
+        first = ctl.p.buffer_layers + 1
+        last = min(first + args.layers - 1, ctl.sp.shape[1] - 1)
+        rows = bench_stack(ctl, first, last, args.peer)
+        name = f"stack window {ctl.h} layers" + (" (full)" if h == 0 else "")
+        for key in ("step_ms", "solver_ms"):
+            print(f"{name:28s} {key[:-3]:9s} {_stats(rows[key][1:])}")
+        ok = sum(s == "Solve_Succeeded" for s in rows["status"])
+        it = np.asarray(rows["iterations"])
+        print(f"{'':28s} {len(it)} steps ({ok} solved; the first, {rows['step_ms'][0]:.2f} ms, apart), projected "
+              f"Newton iterations median {statistics.median(it):g}, max {it.max()}; controller built in {build:.2f} s")
+        if args.peer:
+            for peer in ("qpoases", "bvls"):
+                v = rows[f"{peer}_ms"][1:]
+                ratio = np.median(v) / np.median(rows["solver_ms"][1:])
+                print(f"{name:28s} {peer:9s} {_stats(v)}   peer median / planner solver median = x{ratio:.1f}")
+
+
 def _stats(v) -> str:
     v = np.asarray(v, float)
     return f"{np.median(v):7.2f} {np.percentile(v, 95):7.2f} {np.max(v):7.2f}"
@@ -221,6 +330,7 @@ def _stats(v) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", choices=("stack", "lumped"), default="stack", help="the window's model (--mpc-model)")
     ap.add_argument("--horizons", default="200,0", help="window lengths [layers], 0 = the full remaining horizon")
     ap.add_argument("--layers", type=int, default=900, help="MPC steps per case (after the 100 buffer layers)")
     ap.add_argument("--online-model", action="store_true", help="also update the RLS estimate every step")
@@ -242,6 +352,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         ws = Workspace(Path(tmp))
         run_slice([PartSpec(ROOT / "examples" / "stl" / "totem.stl")], ws, cfg, "defaults")
+        if args.model == "stack":
+            print(f"{'case':28s} {'':9s} {'median':>7s} {'p95':>7s} {'max':>7s}  [ms]")
+            main_stack(args, ws, cfg)
+            return
         print(f"{'case':28s} {'':9s} {'median':>7s} {'p95':>7s} {'max':>7s}  [ms]")
         for h in (int(x) for x in args.horizons.split(",")):
             t0 = time.perf_counter()

@@ -227,7 +227,8 @@ def test_two_parts_share_the_dwell_and_cool_during_each_other():
     # Fitting a two-part log uses the other part's laser time too: the round trip still holds.
     log = simulated_log(both, model, MAT, idt_s=15.0)
     geo = log_geometry(log, both)
-    np.testing.assert_allclose(geo.other_laser_s[log.part == "small"], t1.exposure_s[:200])
+    # (the scan order: after the small part, the big part of the next layer is scanned)
+    np.testing.assert_allclose(geo.other_laser_s[log.part == "small"], t1.exposure_s[1:201])
     fit = fit_log(log, both, MAT, (50, 150))
     assert fit.constant.params["gamma"] == pytest.approx(2.1e-3, rel=1e-9)
 

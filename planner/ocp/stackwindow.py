@@ -82,20 +82,21 @@ def window_response(maps: WindowMaps, first: int, h: int, x0) -> tuple[np.ndarra
     """The ILTs after each of the h layers from layer index ``first`` as ``M P + m``: M (h, h)
     [K/W] (lower triangular), m (h,) [K], from the state x0 (nn,) [K] at the start of layer
     ``first``."""
-    nn = len(x0)
-    sens = np.zeros((nn, h))  # d x / d P of the layers so far
-    x = np.asarray(x0, float).copy()
+    # One matrix holds the free response (column 0) and the response to each power so far
+    # (columns 1..k+1): one product per layer.
+    z = np.zeros((len(x0), h + 1))
+    z[:, 0] = x0
     big_m = np.zeros((h, h))
     m = np.zeros(h)
     for k in range(h):
         j = first + k
         a, c, g = (maps.a_now[j], maps.c_now[j], maps.g_now[j]) if k == 0 else \
             (maps.a_ahead[j], maps.c_ahead[j], maps.g_ahead[j])
-        sens = a @ sens
-        sens[:, k] += g
-        x = a @ x + c
-        big_m[k] = sens[0]
-        m[k] = x[0]
+        z[:, : k + 2] = a @ z[:, : k + 2]
+        z[:, 0] += c
+        z[:, k + 1] += g
+        big_m[k, : k + 1] = z[0, 1: k + 2]
+        m[k] = z[0, 0]
     return big_m, m
 
 

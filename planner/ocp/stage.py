@@ -12,6 +12,7 @@ from planner.ocp.plan import COLUMNS, Plan
 from planner.ocp.problem import Bounds, PlateData, Solution, Weights, cached_problem
 from planner.ocp.rule import switched_rule
 from planner.slicing.table import LayerTable
+from planner.thermal import scan_order
 from planner.thermal.affine import next_ilt
 from planner.thermal.model import ThermalConstants, effective_g
 from planner.thermal.modelfile import ModelFile
@@ -79,21 +80,9 @@ def arrange(table: LayerTable, order: tuple[str, ...] | None = None) -> Plate:
 
 
 def other_laser_s(plate: Plate) -> np.ndarray:
-    """Laser time between a part's exposure and its next one, less recoat and dwell [s].
-
-    Layer k is scanned part by part in plate order, each part followed by its supports. After
-    part p's scan come its supports and the later parts of layer k, then (after recoat and
-    dwell) the earlier parts of layer k+1.
-    """
-    scan = np.where(plate.active, plate.exposure_s, 0.0) + plate.support_exposure_s  # (P, N)
-    n_p, n_l = plate.shape
-    out = np.zeros((n_p, n_l))
-    for p in range(n_p):
-        after = plate.support_exposure_s[p] + scan[p + 1:].sum(axis=0)
-        before_next = np.zeros(n_l)
-        before_next[:-1] = scan[:p, 1:].sum(axis=0)
-        out[p] = after + before_next
-    return out
+    """Laser time between a part's exposure and its next one, less recoat and dwell [s], (P, N):
+    :func:`planner.thermal.scan_order.other_laser_s` of the plate's grids."""
+    return scan_order.other_laser_s(plate.exposure_s, plate.support_exposure_s, plate.active)
 
 
 def plate_data(plate: Plate, model: ModelFile, cfg: Config, opts: OptimizeOptions) -> PlateData:

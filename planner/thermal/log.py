@@ -321,8 +321,9 @@ class LogGeometry:
     """Per-row inputs of a log that come from the layer table, arrays of shape (n_rows,).
 
     area_m2: the part's exposed area; exposure_s: the log's exposure_s if it has the column,
-    else the table's; other_laser_s: laser time on this layer spent elsewhere (the part's
-    supports and the other parts of the table), during which this part cools.
+    else the table's; other_laser_s: the laser's time elsewhere between this layer's exposure
+    and the part's next (its supports, the later parts of this layer and the earlier parts of the
+    next, in the table's order: :mod:`planner.thermal.scan_order`), during which the part cools.
     """
 
     area_m2: np.ndarray
@@ -332,6 +333,8 @@ class LogGeometry:
 
 def log_geometry(log: BuildLog, table) -> LogGeometry:
     """Look up each log row's part and layer in the layer table (a ``LayerTable``)."""
+    from planner.thermal.scan_order import table_other_laser_s
+
     index = {(str(p), int(k)): i for i, (p, k) in enumerate(zip(table.part, table.layer))}
     rows = np.empty(len(log), dtype=np.int64)
     for j, (p, k) in enumerate(zip(log.part, log.layer)):
@@ -347,10 +350,8 @@ def log_geometry(log: BuildLog, table) -> LogGeometry:
                 f"{log.source}: part {p}, layer {k} is not in the layer table (it has layers {lay.min()}..{lay.max()})"
             )
         rows[j] = i
-    layers = np.asarray(table.layer, dtype=np.int64)
-    plate = np.bincount(layers, weights=table.total_exposure_s, minlength=layers.max() + 1)
+    other = table_other_laser_s(table)[rows]
     own = np.asarray(table.exposure_s, dtype=float)[rows]
-    other = plate[log.layer] - own
     exposure = log.exposure_s if log.exposure_s is not None else own
     area = np.asarray(table.area_mm2, dtype=float)[rows] * 1e-6
     bad = np.nonzero(~(area > 0))[0]

@@ -33,6 +33,7 @@ from planner.thermal.model import (
     simulate,
     simulate_cooled,
 )
+from planner.thermal.scan_order import table_other_laser_s
 from planner.thermal.stack import StackModel, power_change_pauses, simulate_plate
 
 
@@ -207,8 +208,7 @@ def predict(
         i = int(np.nonzero(~(area > 0))[0][0])
         raise PlannerError(f"layer table: part {table.part[i]}, layer {table.layer[i]} has area {table.area_mm2[i]:g} mm^2; cannot predict an empty layer")
     exposure = np.asarray(table.exposure_s, dtype=float)
-    plate_laser = np.bincount(plate_row, weights=table.total_exposure_s, minlength=n_layers)
-    other = np.maximum(plate_laser[plate_row] - exposure, 0.0)
+    other = table_other_laser_s(table)
     # Dwell per plate layer: with several parts, per-row dwells must agree.
     idt_plate = np.zeros(n_layers)
     idt_plate[plate_row] = idt
