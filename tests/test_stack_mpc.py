@@ -63,7 +63,7 @@ def test_the_window_is_the_models_own_simulation_along_its_reference():
     ref = st.simulate_plate(plate.systems, power.T, plate.exposure_s.T, plate.other_laser_s.T, plate.recoat_s,
                             plate.active.T, idt_s=idt_run, pause_s=pause)
     maps = window_maps(plate.systems[0], ref, 0, plate.exposure_s[0], plate.other_laser_s[0] + plate.recoat_s, idt,
-                       PAUSE_S)
+                       PAUSE_S, h)
     big_m, m = window_response(maps, first, h, ref.states_k[0][first])
     pred = big_m @ power[0, first:first + h] + m
     np.testing.assert_allclose(pred, ref.ilt_k[first + 1:first + h + 1, 0], rtol=0, atol=1e-8)
@@ -98,7 +98,7 @@ def test_the_window_minimises_the_plans_objective():
     ref = plate.simulate(ff, idt_s=np.zeros(n))
     idt = np.zeros(n)
     maps = window_maps(plate.systems[0], ref, 0, plate.exposure_s[0], plate.other_laser_s[0] + plate.recoat_s, idt,
-                       PAUSE_S)
+                       PAUSE_S, 30)
     w = Weights(track=1.0, energy=1e-3, dpower=1e-4)
     first, h, t_ref, bias, last = 20, 30, 880.0, -4.0, 160.0
     x0 = ref.states_k[0][first]

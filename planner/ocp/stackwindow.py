@@ -37,7 +37,12 @@ _MIN_DPOWER_WEIGHT = 1e-9
 class WindowMaps:
     """One part's whole-layer maps ``x_next = a x + c + P g`` for every layer, (n, nn, nn) and
     (n, nn): ``now`` as a heating layer (no dwell, after a power-change pause), ``ahead`` as the
-    window expects the later layers (the plan's dwell, a pause unless it dwells)."""
+    window expects the later layers (the plan's dwell, a pause unless it dwells).
+
+    The ahead maps' products, once for every window: rows (n, H + 1, nn), the top node's row of
+    A_k A_k-1 ... A_k-d+1 (d = 0: the identity's); gain_k_per_w (n, H + 1): that row times
+    g_(k-d); offset_cum_k (n, H + 1): the sum over d' < d of the row (d') times c_(k-d'). The
+    ILT after layer k then answers to the power of layer k - d by gain_k_per_w[k, d]."""
 
     a_now: np.ndarray
     c_now: np.ndarray
@@ -45,24 +50,45 @@ class WindowMaps:
     a_ahead: np.ndarray
     c_ahead: np.ndarray
     g_ahead: np.ndarray
+    rows: np.ndarray
+    gain_k_per_w: np.ndarray
+    offset_cum_k: np.ndarray
 
     def __len__(self) -> int:
         return len(self.c_now)
 
+    @property
+    def horizon(self) -> int:
+        return self.rows.shape[1] - 1
+
 
 def window_maps(system: st.StackSystem, ref: st.PlateTrajectory, part_index: int, exposure_s, off_s, idt_s,
-                pause_s: float) -> WindowMaps:
+                pause_s: float, horizon: int) -> WindowMaps:
     """The maps of one part's layers along a reference trajectory ``ref`` (the plan's exact
-    simulation: radiation at its top temperatures, powder at its ages). exposure_s, off_s
-    (other laser time + recoat), idt_s: (n,) [s] of the part's layers; pause_s [s]: the machine's
-    pause when the power changes."""
+    simulation: radiation at its top temperatures, powder at its ages), for windows of up to
+    ``horizon`` layers. exposure_s, off_s (other laser time + recoat), idt_s: (n,) [s] of the
+    part's layers; pause_s [s]: the machine's pause when the power changes."""
     n = len(system)
     maps = st.stack_maps(system, ref.states_k[part_index][:n, 0], ref.fused_at_s[:n])
     te, off, idt = (np.asarray(v, float)[:n] for v in (exposure_s, off_s, idt_s))
     now = st.layer_maps(maps, te, off, 0.0, pause_s)
     ahead = st.layer_maps(maps, te, off, idt, np.where(idt > 0.0, 0.0, pause_s))
-    return WindowMaps(now.full, now.full_offset_k, now.full_gain_k_per_w,
-                      ahead.full, ahead.full_offset_k, ahead.full_gain_k_per_w)
+    a, c, g = ahead.full, ahead.full_offset_k, ahead.full_gain_k_per_w
+    nn = a.shape[1]
+    band = max(int(horizon), 1)
+    rows = np.zeros((n, band + 1, nn))
+    rows[:, 0, 0] = 1.0
+    gain = np.zeros((n, band + 1))
+    cum = np.zeros((n, band + 1))
+    k = np.arange(n)
+    for d in range(band + 1):
+        j = k - d  # the layer whose map the row (d) meets next
+        ok = j >= 0
+        gain[ok, d] = np.einsum("ki,ki->k", rows[ok, d], g[j[ok]])
+        if d < band:
+            cum[ok, d + 1] = cum[ok, d] + np.einsum("ki,ki->k", rows[ok, d], c[j[ok]])
+            rows[ok, d + 1] = np.einsum("ki,kij->kj", rows[ok, d], a[j[ok]])
+    return WindowMaps(now.full, now.full_offset_k, now.full_gain_k_per_w, a, c, g, rows, gain, cum)
 
 
 @dataclass(frozen=True)
@@ -81,22 +107,22 @@ class WindowSolution:
 def window_response(maps: WindowMaps, first: int, h: int, x0) -> tuple[np.ndarray, np.ndarray]:
     """The ILTs after each of the h layers from layer index ``first`` as ``M P + m``: M (h, h)
     [K/W] (lower triangular), m (h,) [K], from the state x0 (nn,) [K] at the start of layer
-    ``first``."""
-    # One matrix holds the free response (column 0) and the response to each power so far
-    # (columns 1..k+1): one product per layer.
-    z = np.zeros((len(x0), h + 1))
-    z[:, 0] = x0
-    big_m = np.zeros((h, h))
-    m = np.zeros(h)
-    for k in range(h):
-        j = first + k
-        a, c, g = (maps.a_now[j], maps.c_now[j], maps.g_now[j]) if k == 0 else \
-            (maps.a_ahead[j], maps.c_ahead[j], maps.g_ahead[j])
-        z[:, : k + 2] = a @ z[:, : k + 2]
-        z[:, 0] += c
-        z[:, k + 1] += g
-        big_m[k, : k + 1] = z[0, 1: k + 2]
-        m[k] = z[0, 0]
+    ``first`` (h <= the maps' horizon + 1). The first layer is a heating layer (the now map);
+    the ILT after layer first + k answers to layer first + j's power through the ahead maps'
+    products (:class:`WindowMaps`)."""
+    if h > maps.horizon + 1:
+        raise ValueError(f"window of {h} layers: the maps were built for at most {maps.horizon + 1}")
+    k = np.arange(h)
+    kk = first + k  # the layer each ILT comes after
+    d = k[:, None] - k[None, :]  # layers between a power's and an ILT's
+    low = d >= 0
+    big_m = np.where(low, maps.gain_k_per_w[kk[:, None], np.where(low, d, 0)], 0.0)
+    # The first layer's power and free response go through its own (now) map, then the ahead
+    # maps of the layers after it: the row d = k of the ILT after layer first + k.
+    x1 = maps.a_now[first] @ np.asarray(x0, float) + maps.c_now[first]
+    to_first = maps.rows[kk, k]  # (h, nn)
+    big_m[:, 0] = to_first @ maps.g_now[first]
+    m = to_first @ x1 + maps.offset_cum_k[kk, k]
     return big_m, m
 
 

@@ -660,22 +660,28 @@ def model_figure(run: str, records: dict[int, dict], path: Path) -> FigureInfo |
     if not (has_model or has_bias or solved):
         return None
     params = list(dict.fromkeys(p for r in recs for p in r.get("model", {})))
-    units = {"alpha": "W m²/K", "beta": "W/K", "gamma": "W/K", "kappa": "W/(m² K)", "absorptivity": "1"}
+    stack = any("ilt_model_k" in r for r in recs)  # the stack model's window (planner.runtime.stackmpc)
+    units = {"alpha": "W m²/K", "beta": "W/K", "gamma": "W/K", "kappa": "W/(m² K)", "absorptivity": "1",
+             "powder_effusivity_w_s05_per_m2_k": "W s^0.5/(m² K)", "top_loss_w_per_m2_k": "W/(m² K)",
+             "plate_conductivity_w_per_m_k": "W/(m K)"}
+    names = {"powder_effusivity_w_s05_per_m2_k": "powder effusivity", "top_loss_w_per_m2_k": "top loss",
+             "plate_conductivity_w_per_m_k": "plate conductivity"}
     rows = [f"model:{p}" for p in params] + (["bias"] if has_bias else []) + (["solve"] if solved else [])
     fig, axs = _figure(rows)
     ax = {k: axs[i, 0] for i, k in enumerate(rows)}
     for p in params:
         v = np.array([r.get("model", {}).get(p, np.nan) for r in recs], float)
         a = ax[f"model:{p}"]
-        a.plot(layers, v, color="#1b7837", linewidth=1.0, label=f"online estimate of {p}\n"
+        a.plot(layers, v, color="#1b7837", linewidth=1.0, label=f"online estimate of {names.get(p, p)}\n"
                f"start {v[np.isfinite(v)][0]:.3g}, end {v[np.isfinite(v)][-1]:.3g} {units.get(p, '')}")
-        _ylabel(a, f"{p} [{units.get(p, '')}]")
+        _ylabel(a, f"{names.get(p, p)} [{units.get(p, '')}]")
     if has_bias:
         a = ax["bias"]
         parts = sorted({p for r in recs for p in r.get("bias_k", {})})
         for part, color in zip(parts, SPARE_COLORS):
             v = np.array([r.get("bias_k", {}).get(part, np.nan) for r in recs], float)
-            a.plot(layers, v, color=color, linewidth=0.9, label=f"one-step model error, filtered: {part}")
+            what = "measured ILT - model state" if stack else "one-step model error"
+            a.plot(layers, v, color=color, linewidth=0.9, label=f"{what}, filtered:\n{part}")
         a.axhline(0.0, color="0.4", linewidth=0.7)
         _ylabel(a, "model bias [K]")
     if solved:
@@ -684,8 +690,10 @@ def model_figure(run: str, records: dict[int, dict], path: Path) -> FigureInfo |
         ms = np.array([s[1]["total_ms"] for s in solved], float)
         fb = np.array([bool(s[1]["fallback"]) for s in solved])
         # Which solver solved the layer (journals before the Newton method have no "solver": IPOPT)
-        newton = np.array([s[1].get("solver", "ipopt") == "newton" for s in solved])
-        for sel, color, what in ((newton, "#2166ac", "Newton"), (~newton, "#e08214", "IPOPT")):
+        used = np.array([s[1].get("solver", "ipopt") for s in solved])
+        kinds = (("newton", "#2166ac", "Newton"), ("ipopt", "#e08214", "IPOPT"),
+                 ("projected-newton", "#2166ac", "projected Newton (QP)"))
+        for sel, color, what in ((used == key, color, what) for key, color, what in kinds):
             if sel.any():
                 a.plot(k[sel], ms[sel], ".", color=color, markersize=2.5,
                        label=f"{what}: {sel.sum()} layers, median\n{np.median(ms[sel]):.1f} ms, "
@@ -702,10 +710,16 @@ def model_figure(run: str, records: dict[int, dict], path: Path) -> FigureInfo |
     _xlim(axs, layers[0], layers[-1])
     title = f"Run {run}: the MPC's model during the build"
     _title(fig, title, "from the journal's policy_layers")
-    caption = ("Per layer: the online model's conductance parameters (RLS with forgetting on every measured ILT "
-               "pair), the filtered one-step error the MPC adds to its model, and the wall-clock time of each "
-               "heating layer's solve and overhead, by the solver that solved it (crosses: fallback to the "
-               "feedback law).")
+    if stack:
+        caption = ("Per layer: the layer-stack model's parameters (refitted on the build's own readings every few "
+                   "dozen layers, when the online model is on), the filtered difference between the measured ILT "
+                   "and the model's state that the MPC adds to its window, and the wall-clock time of each heating "
+                   "layer's step (crosses: fallback to the feedback law).")
+    else:
+        caption = ("Per layer: the online model's conductance parameters (RLS with forgetting on every measured "
+                   "ILT pair), the filtered one-step error the MPC adds to its model, and the wall-clock time of "
+                   "each heating layer's solve and overhead, by the solver that solved it (crosses: fallback to "
+                   "the feedback law).")
     return _save(fig, path, path.stem, title, caption)
 
 

@@ -101,7 +101,8 @@ class StackMpcController(MpcController):
             ref = sp.simulate(ff, t_ref=True, max_idt_s=self.max_idt_s)
         self._ahead_idt = np.asarray(ref.idt_s, float)
         off = sp.other_laser_s + sp.recoat_s
-        self._maps = [window_maps(sys_, ref, j, sp.exposure_s[j], off[j], self._ahead_idt, sp.controller_pause_s)
+        self._maps = [window_maps(sys_, ref, j, sp.exposure_s[j], off[j], self._ahead_idt, sp.controller_pause_s,
+                                  self.h)
                       for j, sys_ in enumerate(sp.systems)]
 
     def _set_model(self, model: st.StackModel) -> None:
