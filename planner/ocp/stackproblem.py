@@ -159,6 +159,34 @@ def _cell_functions(nn: int):
     }
 
 
+# Cells per SX block function: CasADi's map over single cells spent more on each call than on
+# its ~500 operations; blocks of cells are one SX function each (planner.ocp.problem does the same).
+_CELL_BLOCK = 32
+
+
+@lru_cache(maxsize=16)
+def _cell_block(fn):
+    """``fn`` (one cell's, columns per argument) over _CELL_BLOCK cells as one SX function."""
+    import casadi as ca
+
+    ins = [ca.SX.sym(fn.name_in(k), fn.size1_in(k), _CELL_BLOCK * fn.size2_in(k)) for k in range(fn.n_in())]
+    outs = fn.map(_CELL_BLOCK)(*ins)
+    return ca.Function(f"{fn.name()}_block", ins, list(outs) if isinstance(outs, (list, tuple)) else [outs])
+
+
+def _over_cells(fn, args, n_cells: int) -> list:
+    """``fn`` mapped over n_cells cells (arguments and results one column per cell, MX), in
+    blocks of _CELL_BLOCK cells (the last padded with zeros, which every cell function takes)."""
+    import casadi as ca
+
+    n_blocks = -(-n_cells // _CELL_BLOCK)
+    pad = n_blocks * _CELL_BLOCK - n_cells
+    padded = [ca.horzcat(a, ca.DM.zeros(a.size1(), pad)) if pad else a for a in args]
+    outs = _cell_block(fn).map(n_blocks)(*padded)
+    outs = list(outs) if isinstance(outs, (list, tuple)) else [outs]
+    return [o[:, :n_cells] if pad else o for o in outs]
+
+
 class StackProblem:
     """The NLP for a plate of a given shape, built once; :meth:`solve` takes the data.
 
@@ -204,12 +232,12 @@ class StackProblem:
         u_next = ca.vertcat(*[u[q * n_l + 1: q * n_l + n_l] for q in range(n_p)])
         d_cell = ca.repmat(d[:m], n_p, 1)
         fns = _cell_functions(nn)
-        args = (x_cell, u_cell.T, d_cell.T, coef)
-        nxt = fns["nxt"].map(n_s)(*args)
-        nxt_j, dx, du, dd = fns["jac"].map(n_s)(*args)
         lam_g = ca.MX.sym("lam_g", n_s * nn)
         sigma = ca.MX.sym("sigma")
-        h_dd, h_dx, h_du = fns["hess"].map(n_s)(*args, ca.reshape(lam_g, nn, n_s))
+        args = (x_cell, u_cell.T, d_cell.T, coef)
+        nxt, = _over_cells(fns["nxt"], args, n_s)
+        nxt_j, dx, du, dd = _over_cells(fns["jac"], args, n_s)
+        h_dd, h_dx, h_du = _over_cells(fns["hess"], (*args, ca.reshape(lam_g, nn, n_s)), n_s)
 
         top = X[0, :].T
         err = track_a * top - 1.0 / TRACK_UNIT

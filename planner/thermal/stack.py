@@ -330,26 +330,34 @@ def side_loss_w_per_k(system: StackSystem, fused_at_s) -> np.ndarray:
 
 
 def _side_sum(s, node_start, fused_at_s, params: StackParams, rows=None) -> np.ndarray:
-    """Each node's sum of side face times :func:`powder_contact` at the layers' ages, (len(rows),
-    nn), at the layers ``rows`` (default: every layer; layer i counts layers 0..i, fused at
-    fused_at_s [s])."""
+    """Each node's sum of side face times :func:`powder_contact` at the layers' ages, (...,
+    len(rows), nn), at the layers ``rows`` (default: every layer; layer i counts layers 0..i,
+    fused at fused_at_s (n,) [s]); s: side faces [m^2], (n,) or (..., n) for several parts on
+    one plate's clock."""
     start = np.asarray(fused_at_s, dtype=float)
-    rows = np.arange(len(s)) if rows is None else np.asarray(rows)
+    s = np.asarray(s, dtype=float)
+    rows = np.arange(s.shape[-1]) if rows is None else np.asarray(rows)
     nn = len(node_start)
-    out = np.zeros((len(rows), nn))
+    out = np.zeros(s.shape[:-1] + (len(rows), nn))
     if rows.size == 0:
         return out
     cols = int(rows.max()) + 1  # no row counts a layer fused after it
     j = np.arange(cols)
+    ns = np.asarray(node_start)
     chunk = max(1, 1_000_000 // cols)
     for r0 in range(0, len(rows), chunk):
         i = rows[r0:r0 + chunk]
-        depth = i[:, None] - j[None, :]  # 0 for layer i itself, < 0 for layers not yet fused
         age = np.maximum(start[i][:, None] - start[None, :cols], 0.0)
-        contrib = np.where(depth >= 0, s[None, :cols] * powder_contact(age, params), 0.0)
-        node = np.searchsorted(node_start, depth, side="right") - 1
-        for k in range(nn):
-            out[r0:r0 + chunk, k] = np.where(node == k, contrib, 0.0).sum(axis=1)
+        contrib = np.where(j[None, :] <= i[:, None], s[..., None, :cols] * powder_contact(age, params), 0.0)
+        # Summed from the newest layer down (tail[j]: layers j.. of the row), so each node's
+        # layers are one run and the top nodes' sums are not differences of the bulk's.
+        tail = np.zeros(contrib.shape[:-1] + (cols + 1,))
+        tail[..., :cols] = np.cumsum(contrib[..., ::-1], axis=-1)[..., ::-1]
+        # Node k of row i holds the layers i - depth, depth in [ns[k], ns[k + 1]) (the bulk: all below).
+        lo = np.clip(i[:, None] + 1 - np.append(ns[1:], cols + i.max() + 1)[None, :], 0, cols)
+        hi = np.clip(i[:, None] + 1 - ns[None, :], 0, cols)
+        r = np.arange(len(i))[:, None]
+        out[..., r0:r0 + len(i), :] = tail[..., r, lo] - tail[..., r, hi]
     return out
 
 
@@ -557,8 +565,10 @@ def simulate_maps(maps: StackMaps, power_w, exposure_s, off_s, idt_s, x0, pause_
 
 
 def _phase(V, W, rates, x_inf, x, t):
-    """The state after t [s] of one phase from x, toward x_inf, with modes V, W, rates."""
-    return x_inf + V @ (np.exp(-rates * t) * (W @ (x - x_inf)))
+    """The state after t [s] of one phase from x, toward x_inf, with modes V, W, rates; arrays
+    with a leading axis of parts ((..., nn, nn), (..., nn)), t scalar or (...)."""
+    decay = np.exp(-rates * np.asarray(t, dtype=float)[..., None])
+    return x_inf + (V @ (decay * (W @ (x - x_inf)[..., None])[..., 0])[..., None])[..., 0]
 
 
 # Dwells are searched on this grid [s] (then refined); beyond its end a layer counts as
@@ -638,8 +648,9 @@ def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_
     p, te, oth = (np.asarray(v, dtype=float) for v in (power_w, exposure_s, other_laser_s))
     act = np.asarray(active, dtype=bool)
     n_layers, n_parts = act.shape
-    states = [np.asarray(x0[j], float).copy() if x0 is not None else np.full(s.n_nodes, s.initial_k)
-              for j, s in enumerate(systems)]
+    nn = systems[0].n_nodes
+    x_all = np.array([np.asarray(x0[j], float) if x0 is not None else np.full(nn, s.initial_k)
+                      for j, s in enumerate(systems)]).reshape(n_parts, nn)
     ilt = np.full((n_layers, n_parts), np.nan)
     pre = np.full((n_layers, n_parts), np.nan)
     need = np.full((n_layers, n_parts), np.nan)
@@ -647,41 +658,63 @@ def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_
     fused = np.zeros(n_layers)
     plate_laser = np.where(act, te + oth, 0.0).max(axis=1)
     pauses = np.zeros(n_layers) if pause_s is None else np.broadcast_to(np.asarray(pause_s, dtype=float), (n_layers,))
-    history = [np.empty((n_layers + 1, s.n_nodes)) for s in systems]
+    history = np.empty((n_parts, n_layers + 1, nn))
+    t_ref = None if t_ref_k is None else np.asarray(t_ref_k, dtype=float)
+    given = None if idt_s is None else np.asarray(idt_s, dtype=float)
+
+    def stacked(name, shape):  # a per-layer array of every part, (n_parts, n_layers, *shape)
+        out = np.ones((n_parts, n_layers) + shape)
+        for j, s in enumerate(systems):
+            v = getattr(s, name)[:n_layers]
+            out[j, :len(v)] = v
+        return out
+
+    K0, q0, cap, M, m = (stacked(k, sh) for k, sh in (("conductance", (nn, nn)), ("source", (nn,)),
+                                                        ("capacity", (nn,)), ("remap", (nn, nn)), ("remap_offset_k", (nn,))))
+    top_a, side_a = stacked("top_area_m2", ()), stacked("side_area_m2", ())
+    # Parts with the same parameters and node depths (every part of one model's plate) step
+    # together: one eigen-decomposition per layer for all of them.
+    groups = {}
+    for j, s in enumerate(systems):
+        groups.setdefault((s.params, tuple(s.node_start), s.plate_k, s.ambient_k, tuple(s.absorbed)), []).append(j)
+    groups = [(systems[js[0]], np.array(js), slice(js[0], js[-1] + 1) if js == list(range(js[0], js[-1] + 1)) else np.array(js))
+              for js in groups.values()]
     clock = 0.0
     for i in range(n_layers):
         fused[i] = clock
-        for j in range(n_parts):
-            history[j][i] = states[j]
-        modes = {}
-        for j, sys_ in enumerate(systems):
-            if not act[i, j]:
+        history[:, i] = x_all
+        steps = []
+        for sys_, members, whole in groups:
+            on = act[i, members]
+            J = whole if on.all() else members[on]  # a slice (a view, no copies) when it can
+            if on.sum() == 0:
                 continue
-            x = states[j]
-            ilt[i, j] = x[0]
-            g_side = _side_sum(sys_.side_area_m2, sys_.node_start, fused, sys_.params, [i])[0]
-            g_rad = float(radiation_w_per_m2_k(sys_.params.emissivity, x[0], sys_.ambient_k)) * sys_.top_area_m2[i]
-            K, q = _with_losses(sys_, sys_.conductance[i], sys_.source[i], g_side, g_rad)
-            V, W, rates, x_inf, gain = _modes(K, q, sys_.capacity[i], sys_.absorbed)
+            x = x_all[J]
+            ilt[i, J] = x[:, 0]
+            g_side = _side_sum(side_a[J], sys_.node_start, fused, sys_.params, [i])[:, 0]
+            g_rad = radiation_w_per_m2_k(sys_.params.emissivity, x[:, 0], sys_.ambient_k) * top_a[J, i]
+            K, q = _with_losses(sys_, K0[J, i], q0[J, i], g_side, g_rad)
+            V, W, rates, x_inf, gain = _modes(K, q, cap[J, i], sys_.absorbed)
             if pauses[i] > 0.0:
                 x = _phase(V, W, rates, x_inf, x, pauses[i])
-            x = sys_.remap[i] @ x + sys_.remap_offset_k[i]
-            x = _phase(V, W, rates, x_inf + p[i, j] * gain, x, te[i, j])
-            x = _phase(V, W, rates, x_inf, x, oth[i, j] + recoat_s)
-            pre[i, j] = x[0]
-            states[j] = x
-            modes[j] = (V, W, rates, x_inf)
-            if t_ref_k is not None:
-                need[i, j] = dwell_to_reach(V[0], W @ (x - x_inf), rates, x_inf[0], float(t_ref_k[j]))
+            x = (M[J, i] @ x[..., None])[..., 0] + m[J, i]
+            x = _phase(V, W, rates, x_inf + p[i, J, None] * gain, x, te[i, J])
+            x = _phase(V, W, rates, x_inf, x, oth[i, J] + recoat_s)
+            pre[i, J] = x[:, 0]
+            x_all[J] = x
+            steps.append((J, V, W, rates, x_inf))
+            if t_ref is not None:
+                coef = (W @ (x - x_inf)[..., None])[..., 0]
+                for a, j in enumerate(members[on]):
+                    need[i, j] = dwell_to_reach(V[a, 0], coef[a], rates[a], x_inf[a, 0], float(t_ref[j]))
         if idt_s is not None:
-            d = float(np.asarray(idt_s, float)[i])
+            d = float(given[i])
         else:
             d = min(max((v for v in need[i] if np.isfinite(v) or v == math.inf), default=0.0), max_idt_s)
         dwell[i] = d
         if d > 0.0:
-            for j, (V, W, rates, x_inf) in modes.items():
-                states[j] = _phase(V, W, rates, x_inf, states[j], d)
+            for J, V, W, rates, x_inf in steps:
+                x_all[J] = _phase(V, W, rates, x_inf, x_all[J], d)
         clock += pauses[i] + plate_laser[i] + recoat_s + d
-    for j in range(n_parts):
-        history[j][n_layers] = states[j]
-    return PlateTrajectory(ilt, pre, need, dwell, fused, history)
+    history[:, n_layers] = x_all
+    return PlateTrajectory(ilt, pre, need, dwell, fused, list(history))
