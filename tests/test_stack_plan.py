@@ -114,3 +114,77 @@ def test_power_change_pauses():
     assert st.power_change_pauses(p, 2.0, act).tolist() == [0.0, 0.0, 0.0, 2.0]
     with pytest.raises(Exception):
         st.power_change_pauses(np.zeros((2, 2)), 2.0, np.zeros((3, 2), bool))
+
+
+def test_optimum_is_a_plain_casadi_formulations():
+    """StackProblem (hand-assembled derivatives, blocked cell functions, the plan's IPOPT options)
+    ends where IPOPT ends on the same NLP written plainly in CasADi from the module's objective
+    and the same layer-map coefficients, with CasADi's own derivatives and default options: a
+    two-part plate whose second part stops early (idle cells), with a buffer."""
+    import casadi as ca
+
+    from planner.ocp.problem import DPOWER_UNIT_W, ENERGY_UNIT_J, IDT_SCALE_S, T_SCALE_K, TRACK_UNIT
+
+    pl = plate((30, 24), (600.0, 590.0), buffer=8)
+    n_p, n_l = pl.shape
+    nn = LAYOUT.n_nodes
+    weights = Weights()
+    power = np.full(pl.shape, 150.0)
+    ref = pl.simulate(power, t_ref=True, max_idt_s=600.0)
+    coef = sp.cell_coefficients(pl, ref, 140.0, 60.0, pl.pauses(power))
+    x0 = np.array([ref.states_k[j][0] for j in range(n_p)])
+    w0 = sp.initial_guess(pl, ref, power, BOUNDS)
+    mine = sp.StackProblem(n_p, n_l, nn).solve(pl, coef, BOUNDS, weights, x0, w0)
+    assert mine["success"]
+
+    # The plain NLP in physical powers [W], dwells [s] and node temperatures [K], of decisions
+    # scaled to O(1) as IPOPT needs them.
+    su, sd = ca.SX.sym("u", n_p, n_l), ca.SX.sym("d", n_l)
+    sx = [ca.SX.sym(f"x{q}", nn, n_l - 1) for q in range(n_p)]
+    P, tau, X = 140.0 + 60.0 * su, IDT_SCALE_S * sd, [T_SCALE_K * v for v in sx]
+    f, g = 0, []
+    c = coef.reshape(-1, n_p, n_l - 1)
+    for q in range(n_p):
+        x = ca.DM(x0[q])
+        for k in range(n_l - 1):
+            cc = c[:, q, k]
+            A = ca.reshape(ca.DM(cc[: nn * nn]), nn, nn)
+            c0, cu = cc[nn * nn: nn * nn + nn] * T_SCALE_K, cc[nn * nn + nn: nn * nn + 2 * nn] * T_SCALE_K
+            o = nn * nn + 2 * nn
+            V, W = (ca.reshape(ca.DM(cc[o + i * nn * nn: o + (i + 1) * nn * nn]), nn, nn) for i in range(2))
+            rate = cc[o + 2 * nn * nn: o + 2 * nn * nn + nn] / IDT_SCALE_S
+            x_inf = cc[o + 2 * nn * nn + nn:] * T_SCALE_K
+            pre = ca.mtimes(A, x) + c0 + cu * (P[q, k] - 140.0) / 60.0
+            g.append(x_inf + ca.mtimes(V, ca.exp(-rate * tau[k]) * ca.mtimes(W, pre - x_inf)) - X[q][:, k])
+            x = X[q][:, k]
+            if pl.active[q, k + 1]:
+                err = (x[0] - pl.t_ref_k[q]) / pl.t_ref_k[q] / TRACK_UNIT
+                f += weights.track * (err**2 if k + 1 >= pl.buffer_layers else ca.fmax(err, 0) ** 2)
+                if pl.active[q, k]:
+                    f += weights.dpower * ((P[q, k + 1] - P[q, k]) / DPOWER_UNIT_W) ** 2
+        f += weights.energy * sum(P[q, k] * pl.exposure_s[q, k] for k in np.nonzero(pl.active[q])[0]) / ENERGY_UNIT_J
+    f += weights.idt * ca.sum1(tau)
+    z = ca.vertcat(ca.vec(su.T), sd, *[ca.vec(v) for v in sx])
+    solver = ca.nlpsol("plain", "ipopt", {"x": z, "f": f, "g": ca.vertcat(*g)},
+                       {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-10, "ipopt.sb": "yes"})
+    n_u = n_p * n_l
+    lb = np.concatenate([np.zeros(n_u), np.zeros(n_l), np.full(n_p * nn * (n_l - 1), 0.1)])
+    ub = np.concatenate([np.ones(n_u), np.full(n_l, 600.0 / IDT_SCALE_S), np.full(n_p * nn * (n_l - 1), 3.0)])
+    ub[n_u + n_l - 1] = 0.0
+    idle = ~pl.active.ravel()
+    lb[:n_u][idle] = ub[:n_u][idle] = (150.0 - 140.0) / 60.0
+    res = solver(x0=np.clip(w0, lb, ub), lbx=lb, ubx=ub, lbg=0.0, ubg=0.0)
+    assert solver.stats()["success"]
+    plain = np.asarray(res["x"]).ravel()
+    assert float(res["f"]) == pytest.approx(mine["objective"], rel=1e-9)
+    w = mine["w"]
+    # The same objective and dynamics: the plain NLP at StackProblem's solution.
+    at_mine = ca.Function("at", [z], [f, ca.vertcat(*g)])(w)
+    assert float(at_mine[0]) == pytest.approx(mine["objective"], rel=1e-10)
+    assert np.max(np.abs(np.asarray(at_mine[1]))) < 1e-5  # K
+    # The same optimum. This small hot plate is flat in its powers (solutions 0.5..1 W apart
+    # differ by 1e-10 of the objective), so powers and states are held to that, the dwell tightly.
+    on = pl.active.ravel()
+    assert np.max(np.abs(60.0 * (w[:n_u] - plain[:n_u]))[on]) < 1.5  # W
+    assert np.max(np.abs(IDT_SCALE_S * (w[n_u:n_u + n_l] - plain[n_u:n_u + n_l]))) < 1e-6  # s
+    assert np.max(np.abs(T_SCALE_K * (w[n_u + n_l:] - plain[n_u + n_l:]))) < 0.2  # K

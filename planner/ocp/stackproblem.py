@@ -299,6 +299,9 @@ class StackProblem:
         self._opts = {
             "ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False, "ipopt.max_iter": max_iter,
             "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-6, "ipopt.mu_strategy": "adaptive", "calc_lam_p": False,
+            # MUMPS' AMD ordering of the banded KKT system and no forced refinement step: the same
+            # iterates, 5..20 % less CPU per solve (totem, pyramid, 4 totems; docs/benchmarks.md).
+            "ipopt.mumps_pivot_order": 0, "ipopt.min_refinement_steps": 0,
             "no_nlp_grad": True,
             "grad_f": ca.Function("stack_grad_f", [w, p], [objective, grad]),
             "jac_g": ca.Function("stack_jac_g", [w, p], [ca.reshape(nxt_j - X, -1, 1), jac]),
@@ -383,6 +386,7 @@ class StackProblem:
             "ilt_k": np.concatenate([np.asarray(x0_states, float)[:, :1], X[:, 0].reshape(n_p, m) * T_SCALE_K], axis=1),
             "status": stats.get("return_status", "unknown"), "success": bool(stats.get("success", False)),
             "iterations": int(stats.get("iter_count", 0)), "solve_s": time.perf_counter() - t0,
+            "function_s": float(sum(v for k, v in stats.items() if k.startswith("t_wall_nlp"))),
             "objective": float(res["f"]), "w": w, "lam_g": np.asarray(res["lam_g"]).ravel(),
             "lam_x": np.asarray(res["lam_x"]).ravel(),
         }

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -410,15 +410,21 @@ def _sequential(table: LayerTable, plate: Plate, model: ModelFile, cfg: Config, 
                 summary: dict) -> dict:
     """Each part planned alone (the plate built one part after another), for comparison."""
     total_h, idt_min = 0.0, []
+    planned = {}  # parts with the same layers and T_ref have the same plan alone: planned once
     for name in plate.parts:
-        alone = arrange(table.of_part(name))
-        data = plate_data(alone, model, cfg, opts)
-        if model.family == "stack":
-            sol, ilt, *_ = _solve_stack(None, table.of_part(name), alone, data, model, cfg, replace(opts, order=None, warm_start=False))
-        else:
-            sol = _solve(alone, data, model, cfg, replace(opts, order=None))
-            ilt, _ = resimulate(data, model.constants, sol.power_w, sol.idt_s)
-        m = _metrics(alone, data, cfg, sol.power_w, sol.idt_s, ilt)
+        own = table.of_part(name)
+        key = (opts.t_ref_k.get(name, opts.t_ref_k.get("")),
+               *(getattr(own, f.name).tobytes() for f in fields(own) if f.name != "part"))
+        if key not in planned:
+            alone = arrange(own)
+            data = plate_data(alone, model, cfg, opts)
+            if model.family == "stack":
+                sol, ilt, *_ = _solve_stack(None, own, alone, data, model, cfg, replace(opts, order=None, warm_start=False))
+            else:
+                sol = _solve(alone, data, model, cfg, replace(opts, order=None))
+                ilt, _ = resimulate(data, model.constants, sol.power_w, sol.idt_s)
+            planned[key] = _metrics(alone, data, cfg, sol.power_w, sol.idt_s, ilt)
+        m = planned[key]
         total_h += m["build_time_h"]
         idt_min.append(m["total_idt_min"])
     return {

@@ -341,9 +341,15 @@ def _side_sum(s, node_start, fused_at_s, params: StackParams, rows=None) -> np.n
     out = np.zeros(s.shape[:-1] + (len(rows), nn))
     if rows.size == 0:
         return out
+    ns = np.asarray(node_start)
+    if rows.size == 1:  # one row, as the sequential simulation asks: by depth, one run per node
+        i = int(rows[0])
+        by_depth = s[..., i::-1] * powder_contact(start[i] - start[i::-1], params)
+        held = int(np.searchsorted(ns, i, side="right"))  # nodes with a layer at this row
+        out[..., 0, :held] = np.add.reduceat(by_depth, ns[:held], axis=-1)
+        return out
     cols = int(rows.max()) + 1  # no row counts a layer fused after it
     j = np.arange(cols)
-    ns = np.asarray(node_start)
     chunk = max(1, 1_000_000 // cols)
     for r0 in range(0, len(rows), chunk):
         i = rows[r0:r0 + chunk]
@@ -445,14 +451,17 @@ def stack_system(stack: PartStack, params: StackParams, mat: ThermalConstants, l
 def _modes(K, q, capacity, absorbed):
     """Eigen-decomposition of C^-1 K (stacked (..., nn, nn)) and the asymptotes: (V, W, rates,
     x_inf, gain) with C^-1 K = V diag(rates) W, x_inf = K^-1 q, gain = K^-1 absorbed."""
-    d = 1.0 / np.sqrt(capacity)  # C^-1/2
+    root = np.sqrt(capacity)
+    d = 1.0 / root  # C^-1/2
     sym = d[..., :, None] * K * d[..., None, :]
     rates, Q = np.linalg.eigh(sym)
     V = d[..., :, None] * Q
     Qt = np.swapaxes(Q, -1, -2)
-    W = Qt * np.sqrt(capacity)[..., None, :]
+    W = Qt * root[..., None, :]
     # K^-1 = C^-1/2 Q diag(1 / rates) Q^T C^-1/2 = V diag(1 / rates) Q^T C^-1/2: no second factorisation.
-    rhs = np.stack([q, np.broadcast_to(absorbed, q.shape)], axis=-1) * d[..., :, None]
+    rhs = np.empty(q.shape + (2,))
+    rhs[..., 0] = q * d
+    rhs[..., 1] = absorbed * d
     both = V @ ((Qt @ rhs) / rates[..., :, None])
     return V, W, rates, both[..., 0], both[..., 1]
 
@@ -686,9 +695,10 @@ def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_
         steps = []
         for sys_, members, whole in groups:
             on = act[i, members]
-            J = whole if on.all() else members[on]  # a slice (a view, no copies) when it can
-            if on.sum() == 0:
+            n_on = int(np.count_nonzero(on))
+            if n_on == 0:
                 continue
+            J = whole if n_on == len(members) else members[on]  # a slice (a view, no copies) when it can
             x = x_all[J]
             ilt[i, J] = x[:, 0]
             g_side = _side_sum(side_a[J], sys_.node_start, fused, sys_.params, [i])[:, 0]
