@@ -148,14 +148,14 @@ def test_optimum_is_a_plain_casadi_formulations():
         x = ca.DM(x0[q])
         for k in range(n_l - 1):
             cc = c[:, q, k]
-            A = ca.reshape(ca.DM(cc[: nn * nn]), nn, nn)
-            c0, cu = cc[nn * nn: nn * nn + nn] * T_SCALE_K, cc[nn * nn + nn: nn * nn + 2 * nn] * T_SCALE_K
+            B = ca.reshape(ca.DM(cc[: nn * nn]), nn, nn)
+            b0, bu = cc[nn * nn: nn * nn + nn] * T_SCALE_K, cc[nn * nn + nn: nn * nn + 2 * nn] * T_SCALE_K
             o = nn * nn + 2 * nn
-            V, W = (ca.reshape(ca.DM(cc[o + i * nn * nn: o + (i + 1) * nn * nn]), nn, nn) for i in range(2))
-            rate = cc[o + 2 * nn * nn: o + 2 * nn * nn + nn] / IDT_SCALE_S
-            x_inf = cc[o + 2 * nn * nn + nn:] * T_SCALE_K
-            pre = ca.mtimes(A, x) + c0 + cu * (P[q, k] - 140.0) / 60.0
-            g.append(x_inf + ca.mtimes(V, ca.exp(-rate * tau[k]) * ca.mtimes(W, pre - x_inf)) - X[q][:, k])
+            V = ca.reshape(ca.DM(cc[o: o + nn * nn]), nn, nn)
+            rate = cc[o + nn * nn: o + nn * nn + nn] / IDT_SCALE_S
+            x_inf = cc[o + nn * nn + nn:] * T_SCALE_K
+            modal = ca.mtimes(B, x) + b0 + bu * (P[q, k] - 140.0) / 60.0  # W (pre-dwell state - x_inf)
+            g.append(x_inf + ca.mtimes(V, ca.exp(-rate * tau[k]) * modal) - X[q][:, k])
             x = X[q][:, k]
             if pl.active[q, k + 1]:
                 err = (x[0] - pl.t_ref_k[q]) / pl.t_ref_k[q] / TRACK_UNIT

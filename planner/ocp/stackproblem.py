@@ -74,7 +74,7 @@ class StackPlate:
 
 
 def _n_coef(nn: int) -> int:
-    return 3 * nn * nn + 4 * nn
+    return 2 * nn * nn + 4 * nn
 
 
 def cell_coefficients(plate: StackPlate, ref: st.PlateTrajectory, power_min_w: float, span_w: float,
@@ -83,9 +83,11 @@ def cell_coefficients(plate: StackPlate, ref: st.PlateTrajectory, power_min_w: f
     reference trajectory ``ref`` (radiation at its top temperatures, powder at its ages), with
     the machine's pause pause_s (N,) [s] before each layer's exposure (the reference plan's).
 
-    Per cell: A (nn x nn, column-major), c0, cu (pre-dwell state = A x + c0 + cu u, scaled),
-    V, W (column-major), lambda * IDT_SCALE_S, x_inf (scaled). A cell without a layer keeps its
-    state (A = V = W = I, the rest 0).
+    Per cell, in the modes of its dwell (pre-dwell state = A x + c0 + cu u, scaled, and the dwell
+    x_inf + V exp(-lambda d) W (pre - x_inf)): B = W A (nn x nn, column-major), b0 = W (c0 -
+    x_inf), bu = W cu, V (column-major), lambda * IDT_SCALE_S, x_inf (scaled); the cell's next
+    state is x_inf + V exp(-lambda d) (B x + b0 + bu u). A cell without a layer keeps its state
+    (B = V = I, the rest 0).
     """
     n_p, n_l = plate.shape
     nn = plate.n_nodes
@@ -98,18 +100,18 @@ def cell_coefficients(plate: StackPlate, ref: st.PlateTrajectory, power_min_w: f
         pause = 0.0 if pause_s is None else np.asarray(pause_s, float)[:n_own]
         lm = st.layer_maps(maps, plate.exposure_s[j, :n_own], plate.other_laser_s[j, :n_own] + plate.recoat_s, 0.0, pause)
         k = min(n_own, n_l - 1)
+        W, x_inf = maps.modes_w[:k], maps.x_inf_k[:k] / T_SCALE_K
+        c0 = (lm.pre_offset_k[:k] + power_min_w * lm.pre_gain_k_per_w[:k]) / T_SCALE_K
         blocks = [
-            lm.pre[:k].transpose(0, 2, 1).reshape(k, -1),  # column-major
-            (lm.pre_offset_k[:k] + power_min_w * lm.pre_gain_k_per_w[:k]) / T_SCALE_K,
-            lm.pre_gain_k_per_w[:k] * span_w / T_SCALE_K,
+            (W @ lm.pre[:k]).transpose(0, 2, 1).reshape(k, -1),  # column-major
+            (W @ (c0 - x_inf)[..., None])[..., 0],
+            (W @ (lm.pre_gain_k_per_w[:k] * span_w / T_SCALE_K)[..., None])[..., 0],
             maps.modes_v[:k].transpose(0, 2, 1).reshape(k, -1),
-            maps.modes_w[:k].transpose(0, 2, 1).reshape(k, -1),
             maps.rates_per_s[:k] * IDT_SCALE_S,
-            maps.x_inf_k[:k] / T_SCALE_K,
+            x_inf,
         ]
         col = np.concatenate(blocks, axis=1)  # (k, n_coef)
-        idle = np.concatenate([eye.ravel(order="F"), np.zeros(2 * nn), eye.ravel(order="F"), eye.ravel(order="F"),
-                               np.zeros(2 * nn)])
+        idle = np.concatenate([eye.ravel(order="F"), np.zeros(2 * nn), eye.ravel(order="F"), np.zeros(2 * nn)])
         full = np.tile(idle, (n_l - 1, 1))
         on = plate.active[j, :k]
         full[:k][on] = col[on]
@@ -123,7 +125,8 @@ def _cell_functions(nn: int):
     (:func:`cell_coefficients`), its derivatives, and lam^T times its second derivatives.
 
     The cell is affine in x and u; only the dwell enters through exp(-lambda d), so the only
-    second derivatives are d-d, d-x and d-u (checked here, once, on CasADi's AD).
+    second derivatives are d-d, d-x and d-u (checked here, once, on CasADi's AD). In the modes
+    of the dwell (B = W A) a cell takes ~300 operations with its Jacobian, not ~560.
     """
     import casadi as ca
 
@@ -139,12 +142,11 @@ def _cell_functions(nn: int):
         i += m
         return v
 
-    A = ca.reshape(take(nn * nn), nn, nn)
-    c0, cu = take(nn), take(nn)
-    V, W = ca.reshape(take(nn * nn), nn, nn), ca.reshape(take(nn * nn), nn, nn)
+    B = ca.reshape(take(nn * nn), nn, nn)
+    b0, bu = take(nn), take(nn)
+    V = ca.reshape(take(nn * nn), nn, nn)
     rate, x_inf = take(nn), take(nn)
-    pre = ca.mtimes(A, x) + c0 + cu * u
-    nxt = x_inf + ca.mtimes(V, ca.exp(-rate * d) * ca.mtimes(W, pre - x_inf))
+    nxt = x_inf + ca.mtimes(V, ca.exp(-rate * d) * (ca.mtimes(B, x) + b0 + bu * u))
     z = ca.vertcat(x, u, d)
     jac = ca.jacobian(nxt, z)
     hess = ca.hessian(ca.dot(lam, nxt), z)[0]
