@@ -7,7 +7,7 @@ objective_numpy), so a "solution" that is not feasible or not optimal cannot pas
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from planner.ocp.newton import ActiveSetNewton
@@ -90,6 +90,10 @@ def _check_same_optimum(prob, data, res, ref):
 
 @settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(dt_ref=st.floats(-2.0, 2.0), dt0=st.floats(-5.0, 5.0), dg=st.floats(-1.0, 1.0))
+# Two parts: the first layer's power, at P_high with a multiplier just above C, was guessed held
+# at P_low, and there (pushed up hard) at P_high again, every other iteration until max_iter;
+# a bound is now guessed only for a variable on its side of the box (planner.ocp.newton).
+@example(dt_ref=-2.0, dt0=2.0, dg=-1.0)
 def test_from_a_neighbouring_solution_it_reaches_ipopts_optimum(solved, dt_ref, dt0, dg):
     """What the MPC sees from one layer to the next: the measured ILT, T_ref or the online
     model's G (here up to 2 %) moved a little. Newton converges, in a few iterations, to

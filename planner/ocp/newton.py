@@ -8,9 +8,12 @@ KKT system that is only a band. This solver does what an active-set method does 
 solution:
 
 * **Semismooth Newton on the KKT conditions** (the primal-dual active-set method). With
-  r = grad f + J^T lambda, a power or dwell is taken as held at its lower bound when
-  z_i - lb_i < r_i / C, at its upper bound when ub_i - z_i < -r_i / C, else free (the states
-  are always free: their bounds only keep them positive). One Newton step solves the
+  r = grad f + J^T lambda, a power or dwell in the lower half of its box is taken as held at
+  its lower bound when z_i - lb_i < r_i / C, one in the upper half at its upper bound when
+  ub_i - z_i < -r_i / C, else free (the states are always free: their bounds only keep them
+  positive). A guess never jumps a variable across its box: a power at P_high pushed down
+  hard enough was guessed at P_low, and from there, pushed up, at P_high again, round and
+  round (tests/test_newton.py's pinned example); free, it moves by the Newton step instead. One Newton step solves the
   linearised conditions of that guess: free rows H dz + J^T lambda' = -grad f, held rows
   dz_i = bound_i - z_i, dynamics rows J dz = -g. With the solution's active set this is
   Newton's method on a smooth system; from a shifted solution the guess is right after a
@@ -105,8 +108,10 @@ class ActiveSetNewton:
         # constraint) are ever held: the states' bounds only keep them positive and are never
         # active at a solution; a state outside them fails the solve (below).
         control = ca.DM(np.r_[np.ones(n_x - n_g), np.zeros(n_g)])
-        lo = ca.logic_or(lbx >= ubx, ca.logic_and(control, z - lbx < r / _C))
-        hi = ca.logic_and(ca.logic_and(ca.logic_not(lo), control), ubx - z < -r / _C)
+        nearer_lo = z - lbx <= ubx - z  # a guess holds a variable only at the bound on its side
+        lo = ca.logic_or(lbx >= ubx, ca.logic_and(ca.logic_and(control, nearer_lo), z - lbx < r / _C))
+        hi = ca.logic_and(ca.logic_and(ca.logic_not(lo), ca.logic_and(control, ca.logic_not(nearer_lo))),
+                          ubx - z < -r / _C)
         free = 1 - lo - hi
         h_nz = ca.sparsity_cast(hess, ca.Sparsity.dense(s_hess.nnz(), 1))
         j_nz = ca.sparsity_cast(jac, ca.Sparsity.dense(s_jac.nnz(), 1))
