@@ -80,7 +80,7 @@ class StageClock:
             t0 = time.perf_counter()
             res = solve(problem, *a, **k)
             clock.spent["ipopt"] += time.perf_counter() - t0
-            clock.ipopt_fn += res["function_s"]
+            clock.ipopt_fn += res.get("function_s", 0.0)
             clock.iterations.append(res["iterations"])
             return res
         sp.StackProblem.solve = timed_solve

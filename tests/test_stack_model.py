@@ -209,3 +209,35 @@ def test_fit_recovers_the_parameters_of_its_own_log():
                 assert abs(got - want) <= 4 * fit.se[name] + 1e-9, (name, got, want, fit.se[name])
         if noise == 0.0:
             assert fit.stats[0].mape_pct < 1e-4
+
+
+def test_a_plates_parts_step_together_as_each_would_alone():
+    """simulate_plate steps the parts of one model together (one batched eigen-decomposition per
+    layer) and a part of other parameters on its own: on a common clock (every layer's laser
+    time the same, the dwell given) each part's trajectory is the one it has simulated alone,
+    with a part that ends early and one of another model on the plate."""
+    n = 60
+    stacks = [part(n), part(n, side0_mm=3.0, slope=0.02), part(45, side0_mm=2.5)]
+    other = st.StackParams(**{**PARAMS.to_json_dict(), "emissivity": 0.5, "absorptivity": 0.35})
+    systems = [st.stack_system(stacks[0], PARAMS, MAT, LAYOUT), st.stack_system(stacks[1], other, MAT, LAYOUT),
+               st.stack_system(stacks[2], PARAMS, MAT, LAYOUT)]
+    rng = np.random.default_rng(3)
+    power = rng.uniform(140.0, 200.0, (n, 3))
+    te = np.zeros((n, 3))
+    act = np.zeros((n, 3), bool)
+    for j, s in enumerate(stacks):
+        te[: len(s), j] = s.area_m2 / (1e-4 * 0.8)
+        act[: len(s), j] = True
+    laser = te.max() * 1.5
+    oth = np.where(act, laser - te, 0.0)
+    idt = rng.uniform(0.0, 20.0, n)
+    pauses = np.where(rng.uniform(size=n) < 0.3, 2.0, 0.0)
+    plate = st.simulate_plate(systems, power, te, oth, MAT.recoat_s, act, idt_s=idt, pause_s=pauses)
+    for j, s in enumerate(systems):
+        alone = st.simulate_plate([s], power[:, j:j + 1], te[:, j:j + 1], oth[:, j:j + 1], MAT.recoat_s,
+                                  act[:, j:j + 1], idt_s=idt, pause_s=pauses)
+        np.testing.assert_allclose(plate.ilt_k[:, j], alone.ilt_k[:, 0], rtol=1e-13, atol=1e-9)
+        np.testing.assert_allclose(plate.pre_idt_k[:, j], alone.pre_idt_k[:, 0], rtol=1e-13, atol=1e-9)
+        np.testing.assert_allclose(plate.states_k[j], alone.states_k[0], rtol=1e-13, atol=1e-9)
+        if j == 0:  # a part that runs to the last layer keeps the plate's clock
+            np.testing.assert_array_equal(plate.fused_at_s, alone.fused_at_s)
