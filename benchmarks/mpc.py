@@ -238,7 +238,7 @@ def bench_stack(ctl, first: int, last: int, peers: bool, seed: int = 0) -> dict:
     last_power = power
     for layer in range(1, last + 1):
         i = layer - 1
-        ilt = float(machine.states[0][0]) + float(rng.normal(0.0, NOISE_K))
+        ilt = float(machine.states_k[0, 0]) + float(rng.normal(0.0, NOISE_K))
         if layer >= first:
             t0 = time.perf_counter()
             ctl._record = {}
@@ -278,7 +278,7 @@ def _peer_times(ctl, i: int, last_power: float) -> tuple[float, float]:
     part = ctl.parts[0]
     n_own = len(ctl.sp.systems[0])
     h = min(ctl.h, n_own - i)
-    big_m, m = window_response(ctl._maps[0], i, h, ctl.stepper.states[0])
+    big_m, m = window_response(ctl._maps[0], i, h, ctl.stepper.states_k[0])
     w = ctl.mp.weights
     t_ref = float(ctl.t_ref[part])
     s_t = np.sqrt(w.track) / (t_ref * TRACK_UNIT)

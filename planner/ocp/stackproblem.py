@@ -74,7 +74,7 @@ class StackPlate:
 
 
 def _n_coef(nn: int) -> int:
-    return 3 * nn * nn + 4 * nn
+    return 2 * nn * nn + 4 * nn
 
 
 def cell_coefficients(plate: StackPlate, ref: st.PlateTrajectory, power_min_w: float, span_w: float,
@@ -83,9 +83,11 @@ def cell_coefficients(plate: StackPlate, ref: st.PlateTrajectory, power_min_w: f
     reference trajectory ``ref`` (radiation at its top temperatures, powder at its ages), with
     the machine's pause pause_s (N,) [s] before each layer's exposure (the reference plan's).
 
-    Per cell: A (nn x nn, column-major), c0, cu (pre-dwell state = A x + c0 + cu u, scaled),
-    V, W (column-major), lambda * IDT_SCALE_S, x_inf (scaled). A cell without a layer keeps its
-    state (A = V = W = I, the rest 0).
+    Per cell, in the modes of its dwell (pre-dwell state = A x + c0 + cu u, scaled, and the dwell
+    x_inf + V exp(-lambda d) W (pre - x_inf)): B = W A (nn x nn, column-major), b0 = W (c0 -
+    x_inf), bu = W cu, V (column-major), lambda * IDT_SCALE_S, x_inf (scaled); the cell's next
+    state is x_inf + V exp(-lambda d) (B x + b0 + bu u). A cell without a layer keeps its state
+    (B = V = I, the rest 0).
     """
     n_p, n_l = plate.shape
     nn = plate.n_nodes
@@ -98,18 +100,18 @@ def cell_coefficients(plate: StackPlate, ref: st.PlateTrajectory, power_min_w: f
         pause = 0.0 if pause_s is None else np.asarray(pause_s, float)[:n_own]
         lm = st.layer_maps(maps, plate.exposure_s[j, :n_own], plate.other_laser_s[j, :n_own] + plate.recoat_s, 0.0, pause)
         k = min(n_own, n_l - 1)
+        W, x_inf = maps.modes_w[:k], maps.x_inf_k[:k] / T_SCALE_K
+        c0 = (lm.pre_offset_k[:k] + power_min_w * lm.pre_gain_k_per_w[:k]) / T_SCALE_K
         blocks = [
-            lm.pre[:k].transpose(0, 2, 1).reshape(k, -1),  # column-major
-            (lm.pre_offset_k[:k] + power_min_w * lm.pre_gain_k_per_w[:k]) / T_SCALE_K,
-            lm.pre_gain_k_per_w[:k] * span_w / T_SCALE_K,
+            (W @ lm.pre[:k]).transpose(0, 2, 1).reshape(k, -1),  # column-major
+            (W @ (c0 - x_inf)[..., None])[..., 0],
+            (W @ (lm.pre_gain_k_per_w[:k] * span_w / T_SCALE_K)[..., None])[..., 0],
             maps.modes_v[:k].transpose(0, 2, 1).reshape(k, -1),
-            maps.modes_w[:k].transpose(0, 2, 1).reshape(k, -1),
             maps.rates_per_s[:k] * IDT_SCALE_S,
-            maps.x_inf_k[:k] / T_SCALE_K,
+            x_inf,
         ]
         col = np.concatenate(blocks, axis=1)  # (k, n_coef)
-        idle = np.concatenate([eye.ravel(order="F"), np.zeros(2 * nn), eye.ravel(order="F"), eye.ravel(order="F"),
-                               np.zeros(2 * nn)])
+        idle = np.concatenate([eye.ravel(order="F"), np.zeros(2 * nn), eye.ravel(order="F"), np.zeros(2 * nn)])
         full = np.tile(idle, (n_l - 1, 1))
         on = plate.active[j, :k]
         full[:k][on] = col[on]
@@ -123,7 +125,8 @@ def _cell_functions(nn: int):
     (:func:`cell_coefficients`), its derivatives, and lam^T times its second derivatives.
 
     The cell is affine in x and u; only the dwell enters through exp(-lambda d), so the only
-    second derivatives are d-d, d-x and d-u (checked here, once, on CasADi's AD).
+    second derivatives are d-d, d-x and d-u (checked here, once, on CasADi's AD). In the modes
+    of the dwell (B = W A) a cell takes ~300 operations with its Jacobian, not ~560.
     """
     import casadi as ca
 
@@ -139,12 +142,11 @@ def _cell_functions(nn: int):
         i += m
         return v
 
-    A = ca.reshape(take(nn * nn), nn, nn)
-    c0, cu = take(nn), take(nn)
-    V, W = ca.reshape(take(nn * nn), nn, nn), ca.reshape(take(nn * nn), nn, nn)
+    B = ca.reshape(take(nn * nn), nn, nn)
+    b0, bu = take(nn), take(nn)
+    V = ca.reshape(take(nn * nn), nn, nn)
     rate, x_inf = take(nn), take(nn)
-    pre = ca.mtimes(A, x) + c0 + cu * u
-    nxt = x_inf + ca.mtimes(V, ca.exp(-rate * d) * ca.mtimes(W, pre - x_inf))
+    nxt = x_inf + ca.mtimes(V, ca.exp(-rate * d) * (ca.mtimes(B, x) + b0 + bu * u))
     z = ca.vertcat(x, u, d)
     jac = ca.jacobian(nxt, z)
     hess = ca.hessian(ca.dot(lam, nxt), z)[0]
@@ -157,6 +159,34 @@ def _cell_functions(nn: int):
         "jac": ca.Function("cell_jac", [x, u, d, c], [nxt, ca.reshape(jac[:, :nn], -1, 1), jac[:, nn], jac[:, nn + 1]]),
         "hess": ca.Function("cell_hess", [x, u, d, c, lam], [hess[nn + 1, nn + 1], hess[:nn, nn + 1], hess[nn, nn + 1]]),
     }
+
+
+# Cells per SX block function: CasADi's map over single cells spent more on each call than on
+# its ~500 operations; blocks of cells are one SX function each (planner.ocp.problem does the same).
+_CELL_BLOCK = 32
+
+
+@lru_cache(maxsize=16)
+def _cell_block(fn):
+    """``fn`` (one cell's, columns per argument) over _CELL_BLOCK cells as one SX function."""
+    import casadi as ca
+
+    ins = [ca.SX.sym(fn.name_in(k), fn.size1_in(k), _CELL_BLOCK * fn.size2_in(k)) for k in range(fn.n_in())]
+    outs = fn.map(_CELL_BLOCK)(*ins)
+    return ca.Function(f"{fn.name()}_block", ins, list(outs) if isinstance(outs, (list, tuple)) else [outs])
+
+
+def _over_cells(fn, args, n_cells: int) -> list:
+    """``fn`` mapped over n_cells cells (arguments and results one column per cell, MX), in
+    blocks of _CELL_BLOCK cells (the last padded with zeros, which every cell function takes)."""
+    import casadi as ca
+
+    n_blocks = -(-n_cells // _CELL_BLOCK)
+    pad = n_blocks * _CELL_BLOCK - n_cells
+    padded = [ca.horzcat(a, ca.DM.zeros(a.size1(), pad)) if pad else a for a in args]
+    outs = _cell_block(fn).map(n_blocks)(*padded)
+    outs = list(outs) if isinstance(outs, (list, tuple)) else [outs]
+    return [o[:, :n_cells] if pad else o for o in outs]
 
 
 class StackProblem:
@@ -204,12 +234,12 @@ class StackProblem:
         u_next = ca.vertcat(*[u[q * n_l + 1: q * n_l + n_l] for q in range(n_p)])
         d_cell = ca.repmat(d[:m], n_p, 1)
         fns = _cell_functions(nn)
-        args = (x_cell, u_cell.T, d_cell.T, coef)
-        nxt = fns["nxt"].map(n_s)(*args)
-        nxt_j, dx, du, dd = fns["jac"].map(n_s)(*args)
         lam_g = ca.MX.sym("lam_g", n_s * nn)
         sigma = ca.MX.sym("sigma")
-        h_dd, h_dx, h_du = fns["hess"].map(n_s)(*args, ca.reshape(lam_g, nn, n_s))
+        args = (x_cell, u_cell.T, d_cell.T, coef)
+        nxt, = _over_cells(fns["nxt"], args, n_s)
+        nxt_j, dx, du, dd = _over_cells(fns["jac"], args, n_s)
+        h_dd, h_dx, h_du = _over_cells(fns["hess"], (*args, ca.reshape(lam_g, nn, n_s)), n_s)
 
         top = X[0, :].T
         err = track_a * top - 1.0 / TRACK_UNIT
@@ -271,6 +301,9 @@ class StackProblem:
         self._opts = {
             "ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False, "ipopt.max_iter": max_iter,
             "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-6, "ipopt.mu_strategy": "adaptive", "calc_lam_p": False,
+            # MUMPS' AMD ordering of the banded KKT system and no forced refinement step: the same
+            # iterates, 5..20 % less CPU per solve (totem, pyramid, 4 totems; docs/benchmarks.md).
+            "ipopt.mumps_pivot_order": 0, "ipopt.min_refinement_steps": 0,
             "no_nlp_grad": True,
             "grad_f": ca.Function("stack_grad_f", [w, p], [objective, grad]),
             "jac_g": ca.Function("stack_jac_g", [w, p], [ca.reshape(nxt_j - X, -1, 1), jac]),
@@ -355,6 +388,7 @@ class StackProblem:
             "ilt_k": np.concatenate([np.asarray(x0_states, float)[:, :1], X[:, 0].reshape(n_p, m) * T_SCALE_K], axis=1),
             "status": stats.get("return_status", "unknown"), "success": bool(stats.get("success", False)),
             "iterations": int(stats.get("iter_count", 0)), "solve_s": time.perf_counter() - t0,
+            "function_s": float(sum(v for k, v in stats.items() if k.startswith("t_wall_nlp"))),
             "objective": float(res["f"]), "w": w, "lam_g": np.asarray(res["lam_g"]).ravel(),
             "lam_x": np.asarray(res["lam_x"]).ravel(),
         }

@@ -157,7 +157,7 @@ class StackMpcController(MpcController):
         for j, part in enumerate(self.parts):
             if not self.sp.active[j, i]:
                 continue
-            pred = float(self.stepper.states[j][0])
+            pred = float(self.stepper.states_k[j][0])
             model_ilt[part] = round(pred, 3)
             y = ilt_k.get(part)
             if y is not None and self.mp.bias_gain > 0 and layer >= 2:
@@ -195,7 +195,7 @@ class StackMpcController(MpcController):
                     continue
                 last = self.s[part].power_w
                 last = float(self.feedforward_w(part, layer)) if last is None else float(last)
-                sol = solve_window(self._maps[j], i, h, self.stepper.states[j], float(self.t_ref[part]),
+                sol = solve_window(self._maps[j], i, h, self.stepper.states_k[j], float(self.t_ref[part]),
                                    float(self.bias[part]), last, self.sp.exposure_s[j, i:i + h], self.lo, self.hi,
                                    self.mp.weights, tracked, self._warm_start(part, layer, h))
                 self._warm[part] = (layer, sol.power_w)

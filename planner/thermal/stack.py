@@ -330,26 +330,40 @@ def side_loss_w_per_k(system: StackSystem, fused_at_s) -> np.ndarray:
 
 
 def _side_sum(s, node_start, fused_at_s, params: StackParams, rows=None) -> np.ndarray:
-    """Each node's sum of side face times :func:`powder_contact` at the layers' ages, (len(rows),
-    nn), at the layers ``rows`` (default: every layer; layer i counts layers 0..i, fused at
-    fused_at_s [s])."""
+    """Each node's sum of side face times :func:`powder_contact` at the layers' ages, (...,
+    len(rows), nn), at the layers ``rows`` (default: every layer; layer i counts layers 0..i,
+    fused at fused_at_s (n,) [s]); s: side faces [m^2], (n,) or (..., n) for several parts on
+    one plate's clock."""
     start = np.asarray(fused_at_s, dtype=float)
-    rows = np.arange(len(s)) if rows is None else np.asarray(rows)
+    s = np.asarray(s, dtype=float)
+    rows = np.arange(s.shape[-1]) if rows is None else np.asarray(rows)
     nn = len(node_start)
-    out = np.zeros((len(rows), nn))
+    out = np.zeros(s.shape[:-1] + (len(rows), nn))
     if rows.size == 0:
+        return out
+    ns = np.asarray(node_start)
+    if rows.size == 1:  # one row, as the sequential simulation asks: by depth, one run per node
+        i = int(rows[0])
+        by_depth = s[..., i::-1] * powder_contact(start[i] - start[i::-1], params)
+        held = int(np.searchsorted(ns, i, side="right"))  # nodes with a layer at this row
+        out[..., 0, :held] = np.add.reduceat(by_depth, ns[:held], axis=-1)
         return out
     cols = int(rows.max()) + 1  # no row counts a layer fused after it
     j = np.arange(cols)
     chunk = max(1, 1_000_000 // cols)
     for r0 in range(0, len(rows), chunk):
         i = rows[r0:r0 + chunk]
-        depth = i[:, None] - j[None, :]  # 0 for layer i itself, < 0 for layers not yet fused
         age = np.maximum(start[i][:, None] - start[None, :cols], 0.0)
-        contrib = np.where(depth >= 0, s[None, :cols] * powder_contact(age, params), 0.0)
-        node = np.searchsorted(node_start, depth, side="right") - 1
-        for k in range(nn):
-            out[r0:r0 + chunk, k] = np.where(node == k, contrib, 0.0).sum(axis=1)
+        contrib = np.where(j[None, :] <= i[:, None], s[..., None, :cols] * powder_contact(age, params), 0.0)
+        # Summed from the newest layer down (tail[j]: layers j.. of the row), so each node's
+        # layers are one run and the top nodes' sums are not differences of the bulk's.
+        tail = np.zeros(contrib.shape[:-1] + (cols + 1,))
+        tail[..., :cols] = np.cumsum(contrib[..., ::-1], axis=-1)[..., ::-1]
+        # Node k of row i holds the layers i - depth, depth in [ns[k], ns[k + 1]) (the bulk: all below).
+        lo = np.clip(i[:, None] + 1 - np.append(ns[1:], cols + i.max() + 1)[None, :], 0, cols)
+        hi = np.clip(i[:, None] + 1 - ns[None, :], 0, cols)
+        r = np.arange(len(i))[:, None]
+        out[..., r0:r0 + len(i), :] = tail[..., r, lo] - tail[..., r, hi]
     return out
 
 
@@ -437,14 +451,17 @@ def stack_system(stack: PartStack, params: StackParams, mat: ThermalConstants, l
 def _modes(K, q, capacity, absorbed):
     """Eigen-decomposition of C^-1 K (stacked (..., nn, nn)) and the asymptotes: (V, W, rates,
     x_inf, gain) with C^-1 K = V diag(rates) W, x_inf = K^-1 q, gain = K^-1 absorbed."""
-    d = 1.0 / np.sqrt(capacity)  # C^-1/2
+    root = np.sqrt(capacity)
+    d = 1.0 / root  # C^-1/2
     sym = d[..., :, None] * K * d[..., None, :]
     rates, Q = np.linalg.eigh(sym)
     V = d[..., :, None] * Q
     Qt = np.swapaxes(Q, -1, -2)
-    W = Qt * np.sqrt(capacity)[..., None, :]
+    W = Qt * root[..., None, :]
     # K^-1 = C^-1/2 Q diag(1 / rates) Q^T C^-1/2 = V diag(1 / rates) Q^T C^-1/2: no second factorisation.
-    rhs = np.stack([q, np.broadcast_to(absorbed, q.shape)], axis=-1) * d[..., :, None]
+    rhs = np.empty(q.shape + (2,))
+    rhs[..., 0] = q * d
+    rhs[..., 1] = absorbed * d
     both = V @ ((Qt @ rhs) / rates[..., :, None])
     return V, W, rates, both[..., 0], both[..., 1]
 
@@ -557,8 +574,10 @@ def simulate_maps(maps: StackMaps, power_w, exposure_s, off_s, idt_s, x0, pause_
 
 
 def _phase(V, W, rates, x_inf, x, t):
-    """The state after t [s] of one phase from x, toward x_inf, with modes V, W, rates."""
-    return x_inf + V @ (np.exp(-rates * t) * (W @ (x - x_inf)))
+    """The state after t [s] of one phase from x, toward x_inf, with modes V, W, rates; arrays
+    with a leading axis of parts ((..., nn, nn), (..., nn)), t scalar or (...)."""
+    decay = np.exp(-rates * np.asarray(t, dtype=float)[..., None])
+    return x_inf + (V @ (decay * (W @ (x - x_inf)[..., None])[..., 0])[..., None])[..., 0]
 
 
 # Dwells are searched on this grid [s] (then refined); beyond its end a layer counts as
@@ -628,20 +647,46 @@ class PlateStepper:
 
     Each layer is :meth:`expose` (pause, the new layer, exposure, the rest of the scan and the
     recoat: the radiation at the top's temperature when the layer starts, the powder at the
-    layers' true ages) then :meth:`dwell`. states: per part (nn,) [K]; fused_at_s (n_layers,):
-    when each plate layer started [s]; layer: the next plate layer (0-based).
+    layers' true ages) then :meth:`dwell`. Parts with the same parameters and node depths (every
+    part of one model's plate) step together: one eigen-decomposition per layer for all of them.
+    states_k: (n_parts, nn) [K]; fused_at_s (n_layers,): when each plate layer started [s];
+    layer: the next plate layer (0-based).
     """
 
     def __init__(self, systems: list[StackSystem], recoat_s: float, n_layers: int, x0=None):
         self.systems = systems
         self.recoat_s = float(recoat_s)
-        self.states = [np.asarray(x0[j], float).copy() if x0 is not None else np.full(s.n_nodes, s.initial_k)
-                       for j, s in enumerate(systems)]
+        n_parts, nn = len(systems), systems[0].n_nodes
+        self.states_k = np.array([np.asarray(x0[j], float) if x0 is not None else np.full(nn, s.initial_k)
+                                  for j, s in enumerate(systems)]).reshape(n_parts, nn)
         self.fused_at_s = np.zeros(n_layers)
         self.clock_s = 0.0
         self.layer = 0
-        self._modes: dict = {}  # part -> (V, W, rates, x_inf) of the layer in progress (its dwell's)
+
+        def stacked(name, shape):  # a per-layer array of every part, (n_parts, n_layers, *shape)
+            out = np.ones((n_parts, n_layers) + shape)
+            for j, s in enumerate(systems):
+                v = getattr(s, name)[:n_layers]
+                out[j, :len(v)] = v
+            return out
+
+        self._k0, self._q0, self._cap, self._remap, self._remap_offset = (
+            stacked(k, sh) for k, sh in (("conductance", (nn, nn)), ("source", (nn,)), ("capacity", (nn,)),
+                                         ("remap", (nn, nn)), ("remap_offset_k", (nn,))))
+        self._top_a, self._side_a = stacked("top_area_m2", ()), stacked("side_area_m2", ())
+        groups: dict = {}
+        for j, s in enumerate(systems):
+            groups.setdefault((s.params, tuple(s.node_start), s.plate_k, s.ambient_k, tuple(s.absorbed)), []).append(j)
+        self._groups = [(systems[js[0]], np.array(js),
+                         slice(js[0], js[-1] + 1) if js == list(range(js[0], js[-1] + 1)) else np.array(js))
+                        for js in groups.values()]
+        self._steps: list = []  # (parts, V, W, rates, x_inf) of the layer in progress (its dwell's)
         self._laser_s = 0.0
+
+    @property
+    def states(self) -> list[np.ndarray]:
+        """Each part's nodes [K], (nn,) per part."""
+        return list(self.states_k)
 
     def expose(self, power_w, exposure_s, other_laser_s, active, pause_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """Plate layer ``layer`` up to its dwell, from the parts' states at its start. power_w,
@@ -649,29 +694,33 @@ class PlateStepper:
         exposure. Returns (ILT before, temperature after the recoat) [K], (n_parts,), NaN where
         a part has no layer."""
         i = self.layer
-        n_parts = len(self.systems)
         act = np.asarray(active, dtype=bool)
+        p, te, oth = (np.asarray(v, dtype=float) for v in (power_w, exposure_s, other_laser_s))
+        n_parts = len(self.systems)
         ilt, pre = np.full(n_parts, np.nan), np.full(n_parts, np.nan)
         self.fused_at_s[i] = self.clock_s
-        self._modes = {}
-        te, oth = np.asarray(exposure_s, float), np.asarray(other_laser_s, float)
-        for j, sys_ in enumerate(self.systems):
-            if not act[j]:
+        self._steps = []
+        x_all = self.states_k
+        for sys_, members, whole in self._groups:
+            on = act[members]
+            n_on = int(np.count_nonzero(on))
+            if n_on == 0:
                 continue
-            x = self.states[j]
-            ilt[j] = x[0]
-            g_side = _side_sum(sys_.side_area_m2, sys_.node_start, self.fused_at_s, sys_.params, [i])[0]
-            g_rad = float(radiation_w_per_m2_k(sys_.params.emissivity, x[0], sys_.ambient_k)) * sys_.top_area_m2[i]
-            K, q = _with_losses(sys_, sys_.conductance[i], sys_.source[i], g_side, g_rad)
-            V, W, rates, x_inf, gain = _modes(K, q, sys_.capacity[i], sys_.absorbed)
+            J = whole if n_on == len(members) else members[on]  # a slice (a view, no copies) when it can
+            x = x_all[J]
+            ilt[J] = x[:, 0]
+            g_side = _side_sum(self._side_a[J], sys_.node_start, self.fused_at_s, sys_.params, [i])[:, 0]
+            g_rad = radiation_w_per_m2_k(sys_.params.emissivity, x[:, 0], sys_.ambient_k) * self._top_a[J, i]
+            K, q = _with_losses(sys_, self._k0[J, i], self._q0[J, i], g_side, g_rad)
+            V, W, rates, x_inf, gain = _modes(K, q, self._cap[J, i], sys_.absorbed)
             if pause_s > 0.0:
                 x = _phase(V, W, rates, x_inf, x, pause_s)
-            x = sys_.remap[i] @ x + sys_.remap_offset_k[i]
-            x = _phase(V, W, rates, x_inf + float(power_w[j]) * gain, x, te[j])
-            x = _phase(V, W, rates, x_inf, x, oth[j] + self.recoat_s)
-            pre[j] = x[0]
-            self.states[j] = x
-            self._modes[j] = (V, W, rates, x_inf)
+            x = (self._remap[J, i] @ x[..., None])[..., 0] + self._remap_offset[J, i]
+            x = _phase(V, W, rates, x_inf + p[J, None] * gain, x, te[J])
+            x = _phase(V, W, rates, x_inf, x, oth[J] + self.recoat_s)
+            pre[J] = x[:, 0]
+            x_all[J] = x
+            self._steps.append((J, members[on], V, W, rates, x_inf))
         self._laser_s = float(pause_s) + float(np.where(act, te + oth, 0.0).max(initial=0.0)) + self.recoat_s
         return ilt, pre
 
@@ -679,32 +728,35 @@ class PlateStepper:
         """Each exposed part's dwell [s] to fall to its T_ref (t_ref_k (n_parts,) [K]) from the
         end of the recoat: 0 if it is there, inf if it never gets there; NaN without a layer."""
         need = np.full(len(self.systems), np.nan)
-        for j, (V, W, rates, x_inf) in self._modes.items():
-            need[j] = dwell_to_reach(V[0], W @ (self.states[j] - x_inf), rates, x_inf[0], float(t_ref_k[j]))
+        t_ref = np.asarray(t_ref_k, dtype=float)
+        for J, parts, V, W, rates, x_inf in self._steps:
+            coef = (W @ (self.states_k[J] - x_inf)[..., None])[..., 0]
+            for a, j in enumerate(parts):
+                need[j] = dwell_to_reach(V[a, 0], coef[a], rates[a], x_inf[a, 0], float(t_ref[j]))
         return need
 
     def dwell(self, idt_s: float) -> None:
         """The layer's dwell [s] with the laser off; the next layer starts after it."""
         d = float(idt_s)
         if d > 0.0:
-            for j, (V, W, rates, x_inf) in self._modes.items():
-                self.states[j] = _phase(V, W, rates, x_inf, self.states[j], d)
+            for J, _, V, W, rates, x_inf in self._steps:
+                self.states_k[J] = _phase(V, W, rates, x_inf, self.states_k[J], d)
         self.clock_s += self._laser_s + d
-        self._modes, self._laser_s = {}, 0.0
+        self._steps, self._laser_s = [], 0.0
         self.layer += 1
 
     def to_json_dict(self) -> dict:
         """The state between layers (after a :meth:`dwell`), plain JSON."""
-        return {"states_k": [s.tolist() for s in self.states], "fused_at_s": self.fused_at_s[: self.layer].tolist(),
+        return {"states_k": self.states_k.tolist(), "fused_at_s": self.fused_at_s[: self.layer].tolist(),
                 "clock_s": self.clock_s, "layer": self.layer}
 
     def restore(self, data: dict) -> None:
-        self.states = [np.asarray(s, float) for s in data["states_k"]]
+        self.states_k = np.asarray(data["states_k"], float).reshape(self.states_k.shape)
         self.layer = int(data["layer"])
         self.fused_at_s[:] = 0.0
         self.fused_at_s[: self.layer] = data["fused_at_s"]
         self.clock_s = float(data["clock_s"])
-        self._modes, self._laser_s = {}, 0.0
+        self._steps, self._laser_s = [], 0.0
 
 
 def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_s, recoat_s: float, active,
@@ -729,19 +781,18 @@ def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_
     need = np.full((n_layers, n_parts), np.nan)
     dwell = np.zeros(n_layers)
     pauses = np.zeros(n_layers) if pause_s is None else np.broadcast_to(np.asarray(pause_s, dtype=float), (n_layers,))
-    history = [np.empty((n_layers + 1, s.n_nodes)) for s in systems]
+    given = None if idt_s is None else np.asarray(idt_s, dtype=float)
+    history = np.empty((n_parts, n_layers + 1, systems[0].n_nodes))
     for i in range(n_layers):
-        for j in range(n_parts):
-            history[j][i] = stepper.states[j]
+        history[:, i] = stepper.states_k
         ilt[i], pre[i] = stepper.expose(p[i], te[i], oth[i], act[i], float(pauses[i]))
         if t_ref_k is not None:
             need[i] = stepper.dwell_needed_s(t_ref_k)
-        if idt_s is not None:
-            d = float(np.asarray(idt_s, float)[i])
+        if given is not None:
+            d = float(given[i])
         else:
             d = min(max((v for v in need[i] if np.isfinite(v) or v == math.inf), default=0.0), max_idt_s)
         dwell[i] = d
         stepper.dwell(d)
-    for j in range(n_parts):
-        history[j][n_layers] = stepper.states[j]
-    return PlateTrajectory(ilt, pre, need, dwell, stepper.fused_at_s, history)
+    history[:, n_layers] = stepper.states_k
+    return PlateTrajectory(ilt, pre, need, dwell, stepper.fused_at_s, list(history))
