@@ -48,26 +48,27 @@ def _plate(n=80, seed=0):
 
 def test_the_window_is_the_models_own_simulation_along_its_reference():
     """With the reference trajectory the schedule's own, the window's affine ILTs M P + m are
-    the stepping simulation's (the same pauses: one before each heating layer, none where the
-    plan dwells), from any layer on."""
+    the stepping simulation's (the same pauses: one before the window's first layer if its
+    power changes, none after), from any layer on."""
     plate = _plate()
     n = plate.shape[1]
     rng = np.random.default_rng(1)
     power = rng.uniform(120, 200, (1, n))
     idt = np.where(rng.uniform(size=n) < 0.3, rng.uniform(1, 8, n), 0.0)
     first, h = 30, 40
-    pause = np.where(idt > 0, 0.0, PAUSE_S)
-    pause[first] = PAUSE_S  # the window's first layer: heating, after a power change
     idt_run = idt.copy()
     idt_run[first] = 0.0  # heating holds no dwell
-    ref = st.simulate_plate(plate.systems, power.T, plate.exposure_s.T, plate.other_laser_s.T, plate.recoat_s,
-                            plate.active.T, idt_s=idt_run, pause_s=pause)
-    maps = window_maps(plate.systems[0], ref, 0, plate.exposure_s[0], plate.other_laser_s[0] + plate.recoat_s, idt,
-                       PAUSE_S, h)
-    big_m, m = window_response(maps, first, h, ref.states_k[0][first])
-    pred = big_m @ power[0, first:first + h] + m
-    np.testing.assert_allclose(pred, ref.ilt_k[first + 1:first + h + 1, 0], rtol=0, atol=1e-8)
-    assert np.allclose(np.triu(big_m, 1), 0.0) and (np.diag(big_m) > 0).all()  # causal, heating heats
+    for hold in (False, True):
+        pause = np.zeros(n)
+        pause[first] = 0.0 if hold else PAUSE_S  # the window's first layer: heating, after a power change or not
+        ref = st.simulate_plate(plate.systems, power.T, plate.exposure_s.T, plate.other_laser_s.T, plate.recoat_s,
+                                plate.active.T, idt_s=idt_run, pause_s=pause)
+        maps = window_maps(plate.systems[0], ref, 0, plate.exposure_s[0], plate.other_laser_s[0] + plate.recoat_s,
+                           idt, PAUSE_S, h)
+        big_m, m = window_response(maps, first, h, ref.states_k[0][first], hold)
+        pred = big_m @ power[0, first:first + h] + m
+        np.testing.assert_allclose(pred, ref.ilt_k[first + 1:first + h + 1, 0], rtol=0, atol=1e-8)
+        assert np.allclose(np.triu(big_m, 1), 0.0) and (np.diag(big_m) > 0).all()  # causal, heating heats
 
 
 @settings(max_examples=30, deadline=None)
@@ -117,6 +118,12 @@ def test_the_window_minimises_the_plans_objective():
     assert sol.success
     assert objective(sol.power_w) <= objective(other.x) + 1e-9 * max(1.0, other.fun)
     np.testing.assert_allclose(sol.ilt_k, big_m @ sol.power_w + m + bias)
+    assert sol.objective == pytest.approx(objective(sol.power_w), rel=1e-9)
+    # held: the first power is the last one, the rest free (the objective of that problem)
+    held = solve_window(maps, first, h, x0, t_ref, bias, last, te, 100.0, 200.0, w, hold=True)
+    big_h, m_h = window_response(maps, first, h, x0, hold=True)
+    assert held.success and held.power_w[0] == last
+    np.testing.assert_allclose(held.ilt_k, big_h @ held.power_w + m_h + bias)
 
 
 def test_a_parameter_held_on_its_range_is_warned_once():

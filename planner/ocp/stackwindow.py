@@ -13,9 +13,10 @@ What the window holds fixed, and why:
 
 * the radiation's secant and the powder's ages are taken along the plan's own trajectory (the
   part is held near T_ref, where the plan puts it);
-* the machine pauses before a layer whose power changes: the window assumes one before every
-  heating layer (the MPC moves the power every layer) and none where the plan dwells (it holds
-  P_low there);
+* the machine pauses before a layer whose power changes, which no continuous power can say:
+  the window is solved twice, once with this layer's power changed (and the pause before it)
+  and once with it held (no pause), and the better of the two is taken; later layers are
+  taken without a pause (they are solved again, each in its turn);
 * parts do not interact once the dwells are fixed, so a plate is one QP per part.
 """
 
@@ -36,8 +37,9 @@ _MIN_DPOWER_WEIGHT = 1e-9
 @dataclass(frozen=True)
 class WindowMaps:
     """One part's whole-layer maps ``x_next = a x + c + P g`` for every layer, (n, nn, nn) and
-    (n, nn): ``now`` as a heating layer (no dwell, after a power-change pause), ``ahead`` as the
-    window expects the later layers (the plan's dwell, a pause unless it dwells).
+    (n, nn): ``now`` as a heating layer whose power changes (no dwell, the machine's pause
+    before the exposure), ``hold`` as one that keeps the last power (no dwell, no pause),
+    ``ahead`` as the window expects the later layers (the plan's dwell, no pause).
 
     The ahead maps' products, once for every window: rows (n, H + 1, nn), the top node's row of
     A_k A_k-1 ... A_k-d+1 (d = 0: the identity's); gain_k_per_w (n, H + 1): that row times
@@ -47,6 +49,9 @@ class WindowMaps:
     a_now: np.ndarray
     c_now: np.ndarray
     g_now: np.ndarray
+    a_hold: np.ndarray
+    c_hold: np.ndarray
+    g_hold: np.ndarray
     a_ahead: np.ndarray
     c_ahead: np.ndarray
     g_ahead: np.ndarray
@@ -72,7 +77,8 @@ def window_maps(system: st.StackSystem, ref: st.PlateTrajectory, part_index: int
     maps = st.stack_maps(system, ref.states_k[part_index][:n, 0], ref.fused_at_s[:n])
     te, off, idt = (np.asarray(v, float)[:n] for v in (exposure_s, off_s, idt_s))
     now = st.layer_maps(maps, te, off, 0.0, pause_s)
-    ahead = st.layer_maps(maps, te, off, idt, np.where(idt > 0.0, 0.0, pause_s))
+    hold = st.layer_maps(maps, te, off, 0.0, 0.0)
+    ahead = st.layer_maps(maps, te, off, idt, 0.0)
     a, c, g = ahead.full, ahead.full_offset_k, ahead.full_gain_k_per_w
     nn = a.shape[1]
     band = max(int(horizon), 1)
@@ -88,7 +94,8 @@ def window_maps(system: st.StackSystem, ref: st.PlateTrajectory, part_index: int
         if d < band:
             cum[ok, d + 1] = cum[ok, d] + np.einsum("ki,ki->k", rows[ok, d], c[j[ok]])
             rows[ok, d + 1] = np.einsum("ki,kij->kj", rows[ok, d], a[j[ok]])
-    return WindowMaps(now.full, now.full_offset_k, now.full_gain_k_per_w, a, c, g, rows, gain, cum)
+    return WindowMaps(now.full, now.full_offset_k, now.full_gain_k_per_w, hold.full, hold.full_offset_k,
+                      hold.full_gain_k_per_w, a, c, g, rows, gain, cum)
 
 
 @dataclass(frozen=True)
@@ -102,14 +109,15 @@ class WindowSolution:
     success: bool
     solve_s: float
     iterations: int = 0
+    objective: float = float("nan")  # the plan's objective at power_w (its weights and units)
 
 
-def window_response(maps: WindowMaps, first: int, h: int, x0) -> tuple[np.ndarray, np.ndarray]:
+def window_response(maps: WindowMaps, first: int, h: int, x0, hold: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """The ILTs after each of the h layers from layer index ``first`` as ``M P + m``: M (h, h)
     [K/W] (lower triangular), m (h,) [K], from the state x0 (nn,) [K] at the start of layer
-    ``first`` (h <= the maps' horizon + 1). The first layer is a heating layer (the now map);
-    the ILT after layer first + k answers to layer first + j's power through the ahead maps'
-    products (:class:`WindowMaps`)."""
+    ``first`` (h <= the maps' horizon + 1). The first layer is a heating layer (the now map, or
+    with ``hold`` the one that keeps the last power: no pause); the ILT after layer first + k
+    answers to layer first + j's power through the ahead maps' products (:class:`WindowMaps`)."""
     if h > maps.horizon + 1:
         raise ValueError(f"window of {h} layers: the maps were built for at most {maps.horizon + 1}")
     k = np.arange(h)
@@ -119,26 +127,28 @@ def window_response(maps: WindowMaps, first: int, h: int, x0) -> tuple[np.ndarra
     big_m = np.where(low, maps.gain_k_per_w[kk[:, None], np.where(low, d, 0)], 0.0)
     # The first layer's power and free response go through its own (now) map, then the ahead
     # maps of the layers after it: the row d = k of the ILT after layer first + k.
-    x1 = maps.a_now[first] @ np.asarray(x0, float) + maps.c_now[first]
+    a, c, g = (maps.a_hold, maps.c_hold, maps.g_hold) if hold else (maps.a_now, maps.c_now, maps.g_now)
+    x1 = a[first] @ np.asarray(x0, float) + c[first]
     to_first = maps.rows[kk, k]  # (h, nn)
-    big_m[:, 0] = to_first @ maps.g_now[first]
+    big_m[:, 0] = to_first @ g[first]
     m = to_first @ x1 + maps.offset_cum_k[kk, k]
     return big_m, m
 
 
 def solve_window(maps: WindowMaps, first: int, h: int, x0, t_ref_k: float, bias_k: float, last_power_w: float,
                  exposure_s, power_min_w: float, power_max_w: float, weights: Weights,
-                 tracked=None, warm_power_w=None) -> WindowSolution:
+                 tracked=None, warm_power_w=None, hold: bool = False) -> WindowSolution:
     """The powers [W] of the h layers from index ``first`` (h <= the part's layers left) that
     minimise the plan's objective on their ILTs (the model's plus ``bias_k`` [K]) within
     [power_min_w, power_max_w], from the state x0 (nn,) [K]. exposure_s (h,) [s]: the layers' own
     exposure (the energy term); last_power_w [W]: the power before the window (the first step's
     reference); tracked (h,) bool: which resulting ILTs count (default all); warm_power_w (h,):
-    a start for the active set (e.g. the last layer's window, shifted)."""
+    a start for the active set (e.g. the last layer's window, shifted); hold: the first layer
+    keeps last_power_w (and the machine does not pause), the later ones are free."""
     import time
 
     t0 = time.perf_counter()
-    big_m, m = window_response(maps, first, h, x0)
+    big_m, m = window_response(maps, first, h, x0, hold)
     m = m + bias_k
     tracked = np.ones(h, bool) if tracked is None else np.asarray(tracked, bool)
     s_track = np.where(tracked, np.sqrt(weights.track) / (t_ref_k * TRACK_UNIT), 0.0)
@@ -154,11 +164,18 @@ def solve_window(maps: WindowMaps, first: int, h: int, x0, t_ref_k: float, bias_
     hess[h - 1, h - 1] -= s_step**2  # the last power has one step, into it
     grad = wm.T @ (s_track * (m - t_ref_k))
     grad[0] -= s_step**2 * last_power_w
-    grad += 0.5 * weights.energy * np.asarray(exposure_s, float)[:h] / ENERGY_UNIT_J
-    p, iters, ok = box_qp(2 * hess, 2 * grad, power_min_w, power_max_w,
+    energy = weights.energy * np.asarray(exposure_s, float)[:h] / ENERGY_UNIT_J
+    grad += 0.5 * energy
+    lo, hi = np.full(h, float(power_min_w)), np.full(h, float(power_max_w))
+    if hold:
+        lo[0] = hi[0] = last_power_w
+    p, iters, ok = box_qp(2 * hess, 2 * grad, lo, hi,
                           x0=np.full(h, last_power_w) if warm_power_w is None else warm_power_w)
+    ilt = big_m @ p + m
+    steps = np.diff(np.concatenate([[last_power_w], p]))
+    objective = float(np.sum((s_track * (ilt - t_ref_k)) ** 2) + s_step**2 * np.sum(steps**2) + energy @ p)
     status = "Solve_Succeeded" if ok else "box_qp: iteration limit"
-    return WindowSolution(p, big_m @ p + m, status, ok, time.perf_counter() - t0, iters)
+    return WindowSolution(p, ilt, status, ok, time.perf_counter() - t0, iters, objective)
 
 
 def box_qp(hess, grad0, lo, hi, x0=None, max_iter: int = 100, tol: float = 1e-9) -> tuple[np.ndarray, int, bool]:
@@ -174,7 +191,8 @@ def box_qp(hess, grad0, lo, hi, x0=None, max_iter: int = 100, tol: float = 1e-9)
     lo = np.broadcast_to(np.asarray(lo, float), grad0.shape)
     hi = np.broadcast_to(np.asarray(hi, float), grad0.shape)
     x = np.clip(lo if x0 is None else np.asarray(x0, float), lo, hi)
-    width = float(np.min(hi - lo)) if x.size else 1.0
+    room = hi - lo
+    width = float(np.min(room[room > 0])) if np.any(room > 0) else 1.0
 
     def objective(v):
         return 0.5 * v @ (hess @ v) + grad0 @ v

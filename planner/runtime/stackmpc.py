@@ -18,7 +18,8 @@ differs is the model the window predicts with:
   from layer 1 with the new parameters, and the window's maps rebuilt.
 
 Per-layer record (``policy_layers``): ``mpc`` (status, solver ``projected-newton``, solve and total ms,
-fallback, projected Newton iterations), ``bias_k``, ``ilt_model_k`` (the state's top node per part before the layer) and,
+fallback, projected Newton iterations, ``held``: the parts whose window kept the last
+power), ``bias_k``, ``ilt_model_k`` (the state's top node per part before the layer) and,
 with the online model, ``model`` (the parameters) and ``refit`` on the layers it ran.
 """
 
@@ -181,7 +182,7 @@ class StackMpcController(MpcController):
         self._solved_layer = layer
         self._power, self._fell_back = {}, True
         i = layer - 1
-        solve_s, status, ok, iters = 0.0, "no part to solve", True, 0
+        solve_s, status, ok, iters, held = 0.0, "no part to solve", True, 0, {}
         warm = any(w[0] == layer - 1 for w in self._warm.values())
         try:
             for j, part in enumerate(self.parts):
@@ -195,12 +196,17 @@ class StackMpcController(MpcController):
                     continue
                 last = self.s[part].power_w
                 last = float(self.feedforward_w(part, layer)) if last is None else float(last)
-                sol = solve_window(self._maps[j], i, h, self.stepper.states_k[j], float(self.t_ref[part]),
-                                   float(self.bias[part]), last, self.sp.exposure_s[j, i:i + h], self.lo, self.hi,
-                                   self.mp.weights, tracked, self._warm_start(part, layer, h))
+                args = (self._maps[j], i, h, self.stepper.states_k[j], float(self.t_ref[part]), float(self.bias[part]),
+                        last, self.sp.exposure_s[j, i:i + h], self.lo, self.hi, self.mp.weights, tracked,
+                        self._warm_start(part, layer, h))
+                # A changed power costs the machine's pause before the exposure, a held one does not:
+                # both are solved, the better taken.
+                change, hold = solve_window(*args), solve_window(*args, hold=True)
+                sol = hold if hold.success and not hold.objective > change.objective else change
+                held[part] = sol is hold
                 self._warm[part] = (layer, sol.power_w)
-                solve_s += sol.solve_s
-                iters = max(iters, sol.iterations)
+                solve_s += change.solve_s + hold.solve_s
+                iters = max(iters, change.iterations, hold.iterations)
                 status = sol.status
                 ok = ok and sol.success
                 self._power[part] = float(sol.power_w[0])
@@ -219,7 +225,7 @@ class StackMpcController(MpcController):
                             "solver": "projected-newton"}
         self._record["mpc"] = {"status": status, "solver": "projected-newton", "solve_ms": round(1000 * solve_s, 3),
                                "total_ms": round(1000 * total, 3), "iterations": iters, "fallback": self._fell_back,
-                               "warm": warm, "cold_retry": False}
+                               "warm": warm, "cold_retry": False, "held": held}
 
     def _warm_start(self, part: str, layer: int, h: int):
         """The last layer's window shifted to this one (its last power repeated), or None."""
