@@ -33,7 +33,7 @@ from planner.errors import PlannerError
 from planner.ocp.rule import switched_rule
 from planner.thermal.affine import (LayerCoefficients, dwell_to_reach, layer_coefficients, next_ilt,
                                    power_to_reach, pre_dwell)
-from planner.thermal.model import ThermalConstants
+from planner.thermal.model import ThermalConstants, off_phase_k
 
 T_SCALE_K = 1000.0
 IDT_SCALE_S = 10.0
@@ -630,7 +630,7 @@ class PlateProblem:
         if b > 0:
             ck = c.map(lambda v: v[:, b - 1])
             idt[b - 1] = min(float(np.max(np.where(act[:, b - 1], dwell_to_reach(ck, t, t_ref[:, 0]), 0.0))), max_idt)
-            t = np.where(act[:, b - 1], ck.t_inf_k + (t - ck.t_inf_k) * np.exp(-idt[b - 1] / ck.tau_s), t)
+            t = np.where(act[:, b - 1], off_phase_k(t, ck.t_inf_k, ck.tau_s, idt[b - 1]), t)
         ilt[:, b] = t
         with np.errstate(divide="ignore", invalid="ignore"):
             free = np.clip(power_to_reach(c, ilt, t_ref), lo, hi)

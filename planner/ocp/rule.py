@@ -10,11 +10,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import math
-
 import numpy as np
 
-from planner.thermal.affine import LayerCoefficients
+from planner.thermal.affine import LayerCoefficients, dwell_to_reach, next_ilt, power_to_reach, pre_dwell
 
 
 @dataclass(frozen=True)
@@ -29,35 +27,29 @@ def switched_rule(c: LayerCoefficients, active: np.ndarray, ilt0_k: np.ndarray, 
                   max_idt_s: float, fix_power: bool = False, no_dwell: bool = False) -> RuleResult:
     """Arrays (n_parts, n_layers) in ``c`` and ``active``; ilt0_k, t_ref_k (n_parts,).
 
-    The process is sequential, so this runs layer by layer, over Python floats: a few parts per
-    plate make numpy's per-call overhead dominate (85 ms vs ~10 ms for the totem). The power
-    is :func:`planner.thermal.affine.power_to_reach` clipped to the window, the dwell
-    :func:`planner.thermal.affine.dwell_to_reach` (both inverse the layer map; tests compare).
+    The process is sequential, so this runs layer by layer, each layer over the plate's parts:
+    the power is :func:`planner.thermal.affine.power_to_reach` clipped to the window, the dwell
+    :func:`planner.thermal.affine.dwell_to_reach`, and the next ILT
+    :func:`planner.thermal.affine.next_ilt` (the layer map itself).
     """
-    n_p, n_l = np.asarray(active).shape
+    act = np.asarray(active, dtype=bool)
+    n_p, n_l = act.shape
     b = buffer_layers
-    lo, hi, nominal = power_min_w, power_max_w, power_nominal_w
     max_idt = 0.0 if no_dwell else max_idt_s
-    exp, log, inf = math.exp, math.log, math.inf
-    rows = zip(*(np.asarray(v).T.tolist() for v in (*c.arrays(), np.asarray(active, bool))))
-    tref = [float(v) for v in np.asarray(t_ref_k)]
-    t = [float(v) for v in np.asarray(ilt0_k)]
-    ilt, power, idt = [], [], []
-    for k, (sl, of, ga, ti, ta, on) in enumerate(rows):
-        ilt.append(t)
+    t_ref = np.asarray(t_ref_k, dtype=float)
+    t = np.asarray(ilt0_k, dtype=float).copy()
+    ilt, power, idt = np.empty((n_p, n_l)), np.full((n_p, n_l), float(power_nominal_w)), np.zeros(n_l)
+    for k in range(n_l):
+        ilt[:, k] = t
+        ck = c.map(lambda v: v[:, k])
+        on = act[:, k]
         if k >= b and not fix_power:
-            pw = [min(max((r - a * x - o) / g, lo), hi) if q and g > 0.0 else nominal
-                  for r, a, x, o, g, q in zip(tref, sl, t, of, ga, on)]
-        else:
-            pw = [nominal] * n_p
-        pre = [a * x + o + g * w for a, x, o, g, w in zip(sl, t, of, ga, pw)]
-        wait = 0.0
+            with np.errstate(divide="ignore", invalid="ignore"):
+                free = np.clip(power_to_reach(ck, t, t_ref), power_min_w, power_max_w)
+            power[:, k] = np.where(on & (ck.gain_k_per_w > 0.0), free, power_nominal_w)
+        pre = pre_dwell(ck, t, power[:, k])
         if k >= b - 1 and max_idt > 0.0:
-            for q, y, r, i, tc in zip(on, pre, tref, ti, ta):
-                if q and y > r:
-                    wait = max(wait, inf if r <= i else tc * log((y - i) / (r - i)))
-            wait = min(wait, max_idt)
-        t = [i + (y - i) * exp(-wait / tc) if q else x for q, y, i, tc, x in zip(on, pre, ti, ta, t)]
-        power.append(pw)
-        idt.append(wait)
-    return RuleResult(np.array(power).T, np.array(idt), np.array(ilt).T)
+            need = np.where(on & (pre > t_ref), dwell_to_reach(ck, pre, t_ref), 0.0)
+            idt[k] = min(float(need.max(initial=0.0)), max_idt)
+        t = np.where(on, next_ilt(ck, t, power[:, k], idt[k]), t)
+    return RuleResult(power, idt, ilt)

@@ -18,7 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner.thermal.model import ThermalConstants, _dwell_core, layer_map, layer_slope, namespace, off_asymptote_k
+from planner.thermal.model import (ThermalConstants, _dwell_core, layer_map, layer_slope, off_asymptote_k,
+                                   off_phase_k)
 
 
 @dataclass(frozen=True)
@@ -62,9 +63,8 @@ def next_ilt(c: LayerCoefficients | tuple, ilt_k, power_w, idt_s):
     tau_s) of arrays or symbols of matching shape.
     """
     slope, offset, gain, t_inf, tau = c.arrays() if isinstance(c, LayerCoefficients) else c
-    ns = namespace(ilt_k, power_w, idt_s, slope, tau)
     pre = slope * ilt_k + offset + gain * power_w
-    return t_inf + (pre - t_inf) * ns.exp(-idt_s / tau)
+    return off_phase_k(pre, t_inf, tau, idt_s)
 
 
 def pre_dwell(c: LayerCoefficients, ilt_k, power_w):

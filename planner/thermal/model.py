@@ -431,13 +431,12 @@ def _dwell_core(t_pre, t_ref, t_inf, tau):
     return np.where(nan, np.nan, out)
 
 
-def _dwell_scalar(t_pre: float, t_ref: float, t_inf: float, tau: float) -> float:
-    """:func:`_dwell_core` for Python floats (the cooling loop's inner step)."""
-    if t_pre <= t_ref:
-        return 0.0
-    if t_ref <= t_inf:
-        return math.inf
-    return tau * math.log((t_pre - t_inf) / (t_ref - t_inf))
+def off_phase_k(t_pre_k, t_inf_k, tau_s, t_s):
+    """The temperature [K] after t_s [s] of the laser-off phase from t_pre_k toward the asymptote
+    t_inf_k with time constant tau_s [s] (:func:`phase_end` in its asymptote form; numpy or
+    CasADi). :func:`_dwell_core` is its inverse in t_s."""
+    ns = namespace(t_pre_k, t_inf_k, tau_s, t_s)
+    return t_inf_k + (t_pre_k - t_inf_k) * ns.exp(-t_s / tau_s)
 
 
 def _time_constant_s(a_m2, g_w_per_k, mat: ThermalConstants):
@@ -564,25 +563,19 @@ def simulate_cooled(ilt0_k, a_m2, power_w, exposure_s, g_w_per_k, t_ref_k, mat: 
     t_ref = float(t_ref_k)
     n_layers = shape[0]
     flat = (n_layers, -1)
-    # The loop runs on Python floats (a few parts per plate): numpy's per-call overhead would
-    # dominate. The needs are recomputed vectorised from the pre-dwell temperatures below.
-    sp, cp = s_pre.reshape(flat).tolist(), c_pre.reshape(flat).tolist()
-    ti, ta, ac = t_inf.reshape(flat).tolist(), tau.reshape(flat).tolist(), act.reshape(flat).tolist()
-    t = np.broadcast_to(np.asarray(ilt0_k, dtype=float), shape[1:]).reshape(-1).tolist()
-    ilt, pre, end = (np.empty((n_layers, len(t))) for _ in range(3))
+    sp, cp, ti, ta = (v.reshape(flat) for v in (s_pre, c_pre, t_inf, np.broadcast_to(tau, shape)))
+    ac = act.reshape(flat)
+    t = np.broadcast_to(np.asarray(ilt0_k, dtype=float), shape[1:]).reshape(-1).copy()
+    ilt, pre, end = (np.empty((n_layers, t.size)) for _ in range(3))
     plate = np.empty(n_layers)
     for k in range(n_layers):
         ilt[k] = t
-        t = [s * x + c for s, x, c in zip(sp[k], t, cp[k])]
+        t = sp[k] * t + cp[k]
         pre[k] = t
-        dwell = 0.0
-        for x, tinf_j, tau_j, on in zip(t, ti[k], ta[k], ac[k]):
-            if on and x > t_ref:
-                dwell = max(dwell, _dwell_scalar(x, t_ref, tinf_j, tau_j))
-        dwell = min(dwell, max_idt_s)
+        need = np.where(ac[k] & (t > t_ref), _dwell_core(t, t_ref, ti[k], ta[k]), 0.0)
+        dwell = min(float(need.max(initial=0.0)), max_idt_s)
         if dwell > 0.0:
-            t = [tinf_j + (x - tinf_j) * math.exp(-dwell / tau_j) if on else x
-                 for x, tinf_j, tau_j, on in zip(t, ti[k], ta[k], ac[k])]
+            t = np.where(ac[k], off_phase_k(t, ti[k], ta[k], dwell), t)
         plate[k] = dwell
         end[k] = t
     ilt, pre, end = (v.reshape(shape) for v in (ilt, pre, end))
