@@ -137,20 +137,29 @@ def window_response(maps: WindowMaps, first: int, h: int, x0, hold: bool = False
 
 def solve_window(maps: WindowMaps, first: int, h: int, x0, t_ref_k: float, bias_k: float, last_power_w: float,
                  exposure_s, power_min_w: float, power_max_w: float, weights: Weights,
-                 tracked=None, warm_power_w=None, hold: bool = False) -> WindowSolution:
+                 tracked=None, warm_power_w=None, hold: bool = False, band_rel: float | None = None) -> WindowSolution:
     """The powers [W] of the h layers from index ``first`` (h <= the part's layers left) that
     minimise the plan's objective on their ILTs (the model's plus ``bias_k`` [K]) within
     [power_min_w, power_max_w], from the state x0 (nn,) [K]. exposure_s (h,) [s]: the layers' own
     exposure (the energy term); last_power_w [W]: the power before the window (the first step's
     reference); tracked (h,) bool: which resulting ILTs count (default all); warm_power_w (h,):
     a start for the active set (e.g. the last layer's window, shifted); hold: the first layer
-    keeps last_power_w (and the machine does not pause), the later ones are free."""
+    keeps last_power_w (and the machine does not pause), the later ones are free. band_rel:
+    with it, an ILT that stays below T_ref (1 - band_rel) even with every power of the window at
+    power_max_w is not tracked: no power can bring it into the band, and tracking it would only
+    overheat the layers before it (a part's top whose sections shrink faster than P_high
+    replaces their heat)."""
     import time
 
     t0 = time.perf_counter()
     big_m, m = window_response(maps, first, h, x0, hold)
     m = m + bias_k
     tracked = np.ones(h, bool) if tracked is None else np.asarray(tracked, bool)
+    if band_rel is not None:
+        hottest = big_m @ np.full(h, float(power_max_w)) + m
+        if hold:
+            hottest += big_m[:, 0] * (last_power_w - power_max_w)
+        tracked = tracked & (hottest >= t_ref_k * (1.0 - band_rel))
     s_track = np.where(tracked, np.sqrt(weights.track) / (t_ref_k * TRACK_UNIT), 0.0)
     s_step = np.sqrt(max(weights.dpower, _MIN_DPOWER_WEIGHT)) / DPOWER_UNIT_W
     # 0.5 P'HP + g'P, the objective's sum of squares expanded: tracking (M P + m - T_ref), the

@@ -13,6 +13,9 @@ differs is the model the window predicts with:
 * The window (:mod:`planner.ocp.stackwindow`): the next H layers' powers as a bounded least
   squares on the plan's own objective, with the later layers' dwells the plan's (the stack
   along the plan's trajectory); ``stays_low`` is whether the plan dwells after the next layer.
+  Layers that no power can bring into the 1 % band are not tracked (they would only make the
+  window overheat the layers before them), and a held power, which spares the machine's
+  pause, is weighed against a changed one.
 * Online model (``--online-model``): the stack's parameters refitted on the build's own readings
   every few dozen layers (:mod:`planner.runtime.stackrefit`); the state is then simulated again
   from layer 1 with the new parameters, and the window's maps rebuilt.
@@ -36,6 +39,7 @@ from planner.runtime.controller import SwitchedController
 from planner.runtime.mpc import _PLAN_DWELL_S, MpcController, MpcParams
 from planner.runtime.stackrefit import PlateHistory, StackRefit
 from planner.thermal import stack as st
+from planner.tracking import WITHIN_REL
 
 
 class StackMpcController(MpcController):
@@ -198,10 +202,10 @@ class StackMpcController(MpcController):
                 last = float(self.feedforward_w(part, layer)) if last is None else float(last)
                 args = (self._maps[j], i, h, self.stepper.states_k[j], float(self.t_ref[part]), float(self.bias[part]),
                         last, self.sp.exposure_s[j, i:i + h], self.lo, self.hi, self.mp.weights, tracked,
-                        self._warm_start(part, layer, h))
+                        self._warm_start(part, layer, h), False, WITHIN_REL)
                 # A changed power costs the machine's pause before the exposure, a held one does not:
                 # both are solved, the better taken.
-                change, hold = solve_window(*args), solve_window(*args, hold=True)
+                change, hold = solve_window(*args), solve_window(*args[:-2], hold=True, band_rel=WITHIN_REL)
                 sol = hold if hold.success and not hold.objective > change.objective else change
                 held[part] = sol is hold
                 self._warm[part] = (layer, sol.power_w)
