@@ -14,6 +14,8 @@ build and solve (``_solve``). The peers solve the same window QP (the Hessian an
 (an active-set QP solver, cold) and scipy's BVLS (``lsq_linear``); the ratios of the medians of
 the solver alone are printed.
 
+The peers run on the first ``--peer-layers`` (100) steps.
+
 ``--model lumped``:
 In one process (imports, slicing and the problem's build not timed). The totem
 (``examples/stl/totem.stl``, 1000 layers) is sliced into a temporary workspace by planner's own
@@ -225,8 +227,9 @@ def dompc_peer(ctl, first: int, last: int, seed: int = 0) -> dict | None:
     return rows
 
 
-def bench_stack(ctl, first: int, last: int, peers: bool, seed: int = 0) -> dict:
-    """The stack window's steps on the stack model as the machine (see the module)."""
+def bench_stack(ctl, first: int, last: int, peers: int, seed: int = 0) -> dict:
+    """The stack window's steps on the stack model as the machine (see the module); the peers
+    on the first ``peers`` steps."""
     from planner.thermal import stack as st
 
     rng = np.random.default_rng(seed)
@@ -251,7 +254,7 @@ def bench_stack(ctl, first: int, last: int, peers: bool, seed: int = 0) -> dict:
             rows["iterations"].append(t["iterations"])
             rows["status"].append(t["status"])
             power = ctl._power.get(part, ctl.hi) if not ctl._fell_back else 150.0
-            if peers:
+            if len(rows["qpoases_ms"]) < peers:
                 q, b = _peer_times(ctl, i, last_power)
                 rows["qpoases_ms"].append(q)
                 rows["bvls_ms"].append(b)
@@ -308,7 +311,7 @@ def main_stack(args, ws, cfg) -> None:
         build = time.perf_counter() - t0
         first = ctl.p.buffer_layers + 1
         last = min(first + args.layers - 1, ctl.sp.shape[1] - 1)
-        rows = bench_stack(ctl, first, last, args.peer)
+        rows = bench_stack(ctl, first, last, args.peer_layers if args.peer else 0)
         name = f"stack window {ctl.h} layers" + (" (full)" if h == 0 else "")
         for key in ("step_ms", "solver_ms"):
             print(f"{name:28s} {key[:-3]:9s} {_stats(rows[key][1:])}")
@@ -317,10 +320,12 @@ def main_stack(args, ws, cfg) -> None:
         print(f"{'':28s} {len(it)} steps ({ok} solved; the first, {rows['step_ms'][0]:.2f} ms, apart), projected "
               f"Newton iterations median {statistics.median(it):g}, max {it.max()}; controller built in {build:.2f} s")
         if args.peer:
+            n_peer = len(rows["qpoases_ms"])
             for peer in ("qpoases", "bvls"):
                 v = rows[f"{peer}_ms"][1:]
-                ratio = np.median(v) / np.median(rows["solver_ms"][1:])
-                print(f"{name:28s} {peer:9s} {_stats(v)}   peer median / planner solver median = x{ratio:.1f}")
+                ratio = np.median(v) / np.median(rows["solver_ms"][1:n_peer])
+                print(f"{name:28s} {peer:9s} {_stats(v)}   peer median / planner solver median (the same "
+                      f"{n_peer - 1} steps) = x{ratio:.1f}")
 
 
 def _stats(v) -> str:
