@@ -106,7 +106,13 @@ def slice_cmd(
         str, typer.Option(help="'none', 'lines' (generate breakaway line supports) or an STL of the supports.")
     ] = "none",
     offset: Annotated[
-        Optional[list[str]], typer.Option(help="Placement X,Y [mm] of each part on the plate, in the order given.")
+        Optional[list[str]], typer.Option(metavar="X,Y", help="Shift X,Y [mm] added to each part's STL x, y, in the order given.")
+    ] = None,
+    place: Annotated[
+        Optional[list[str]],
+        typer.Option(metavar="center|keep|X,Y", help="Where each part goes (one for all, or one per part): 'center' "
+                     "on the plate, 'keep' its STL x, y, or its centre at X,Y [mm]. Default: keep, and centre a part "
+                     "that does not fit where it is (said)."),
     ] = None,
     part_id: Annotated[Optional[list[str]], typer.Option("--id", help="Part id of each part (default: file stem).")] = None,
     units: Annotated[
@@ -117,16 +123,21 @@ def slice_cmd(
     ] = None,
 ):
     """Slice parts into per-layer areas, scan-vector lengths and exposure times (layers.csv)."""
-    from planner.slicing.stage import PartSpec, parse_offset, run_slice
+    from planner.slicing.stage import PartSpec, parse_offset, parse_place, run_slice
     from planner.workspace import Workspace
 
     cfg, source = _load(work, config)
     offsets = [parse_offset(o) for o in (offset or [])]
+    places = [parse_place(p) for p in (place or [])]
     ids = list(part_id or [])
-    if len(offsets) > len(parts) or len(ids) > len(parts):
-        raise PlannerError(f"got {len(offsets)} --offset and {len(ids)} --id for {len(parts)} part(s)")
+    if len(offsets) > len(parts) or len(ids) > len(parts) or len(places) > len(parts):
+        raise PlannerError(f"got {len(offsets)} --offset, {len(places)} --place and {len(ids)} --id "
+                           f"for {len(parts)} part(s)")
+    if len(places) == 1:
+        places = places * len(parts)
     specs = [
-        PartSpec(path, ids[i] if i < len(ids) else None, offsets[i] if i < len(offsets) else (0.0, 0.0))
+        PartSpec(path, ids[i] if i < len(ids) else None, offsets[i] if i < len(offsets) else (0.0, 0.0),
+                 places[i] if i < len(places) else None)
         for i, path in enumerate(parts)
     ]
     console = _console()

@@ -230,3 +230,39 @@ def test_a_supports_stl_sliced_as_a_part_gets_a_hint(tmp_path, examples_dir):
     # the part itself, and the supports given as --supports, are not warned about
     res = run("slice", examples_dir / "inverted_pyramid.stl", "--supports", supports, "--work", tmp_path)
     assert res.exit_code == 0 and "warning" not in res.output, res.output
+
+
+# -- issue 17 item 6: placement --------------------------------------------------------------
+
+def test_part_in_plate_coordinates_is_centred_with_a_note(tmp_path, meshes_dir):
+    counter = meshes_dir / "trimesh_counter.unitsmm.STL"
+    res = run("slice", counter, "--work", tmp_path / "w")
+    assert res.exit_code == 0, res.output
+    assert "centred on the plate" in res.output and "--place keep" in res.output
+    entry = json.loads((tmp_path / "w" / "layers.json").read_text())["inputs"][0]
+    lo, hi = np.array(entry["bounds_mm"])
+    assert (lo[:2] + hi[:2]) / 2 == pytest.approx([0, 0], abs=1e-6)
+    assert entry["placed_mm"] != [0.0, 0.0]
+    res = run("slice", counter, "--work", tmp_path / "k", "--place", "keep")
+    assert res.exit_code == 2 and "outside the 400 mm plate" in res.output and "--place center" in res.output
+
+
+def test_place_x_y_and_keep(tmp_path, examples_dir):
+    res = run("slice", examples_dir / "totem.stl", "--work", tmp_path, "--place", "50,-20", "--json")
+    assert res.exit_code == 0, res.output
+    lo, hi = np.array(json.loads((tmp_path / "layers.json").read_text())["inputs"][0]["bounds_mm"])
+    assert (lo[:2] + hi[:2]) / 2 == pytest.approx([50, -20], abs=1e-6)
+    res = run("slice", examples_dir / "totem.stl", "--work", tmp_path, "--place", "195,0")
+    assert res.exit_code == 2 and "--place 195,0 puts the part at" in res.output
+    res = run("slice", examples_dir / "totem.stl", "--work", tmp_path, "--place", "left")
+    assert res.exit_code == 2 and "--place 'left': expected center, keep or X,Y" in res.output
+
+
+def test_part_larger_than_the_plate_is_refused(tmp_path):
+    import trimesh
+
+    m = trimesh.creation.box(extents=(420, 20, 5))
+    p = tmp_path / "long.stl"
+    m.export(p)
+    res = run("slice", p, "--work", tmp_path / "w")
+    assert res.exit_code == 2 and "part is 420.0 x 20.0 mm, larger than the 400 mm plate" in res.output

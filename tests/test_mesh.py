@@ -1,5 +1,8 @@
 """Loading, checking, repairing and placing meshes: every bad input is one clear line."""
 
+import re
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
@@ -111,3 +114,149 @@ def test_overlapping_shells_are_united(tmp_path):
     part = load_part(p)
     assert any("2 shells" in n for n in part.notes)
     assert part.solid.volume() == pytest.approx(1500.0, rel=1e-6)
+
+
+# -- issue 17 item 5: meshes that used to be sliced wrong or leak an exception --------------
+
+def _write_stl(path, triangles, tail=b""):
+    """A binary STL of (n, 3, 3) corners, with ``tail`` bytes appended."""
+    tri = np.asarray(triangles, np.float32)
+    rec = np.zeros(len(tri), dtype=mesh_mod._STL_RECORD)
+    rec["corners"] = tri
+    path.write_bytes(b"\0" * 80 + len(tri).to_bytes(4, "little") + rec.tobytes() + tail)
+    return path
+
+
+def _cube(size=10.0, at=(0, 0, 0)):
+    m = trimesh.creation.box(extents=(size,) * 3)
+    m.apply_translation(np.array(at, float) + size / 2)
+    return m
+
+
+def test_self_intersecting_single_shell_is_sliced_as_its_union(tmp_path):
+    """Two cubes welded at one corner are one shell that overlaps itself: the outline's
+    areas counted the overlap twice (202 mm² where the union has 140)."""
+    from scipy.spatial.transform import Rotation
+
+    from planner.config import Config
+    from planner.slicing.slicer import slice_part
+
+    a = _cube()
+    b = a.copy()
+    turn = np.eye(4)
+    turn[:3, :3] = Rotation.from_rotvec([0, 0, np.pi / 6]).as_matrix() @ Rotation.from_rotvec([0.2, 0, 0]).as_matrix()
+    b.apply_transform(turn)
+    both = trimesh.util.concatenate([a, b])
+    both.merge_vertices()
+    assert both.body_count == 1
+    p = tmp_path / "welded.stl"
+    both.export(p)
+    part = load_part(p)
+    sp = slice_part(part, Config())
+    union = np.array([part.solid.slice(z).area() for z in sp.outline.z_mm])
+    assert sp.outline.area_mm2 == pytest.approx(union, rel=1e-9, abs=1e-9)
+    assert any("intersects itself" in n and "union" in n for n in sp.notes)
+
+
+def test_surface_folded_through_itself_is_refused_with_where(tmp_path):
+    """A cube with two top corners pushed through its bottom encloses a region inside out:
+    it was sliced with negative areas and hatch."""
+    m = _cube()
+    v = m.vertices.copy()
+    v[(v[:, 2] > 9) & (v[:, 0] > 9), 2] = -5
+    p = tmp_path / "folded.stl"
+    trimesh.Trimesh(v, m.faces, process=False).export(p)
+    from planner.config import Config
+    from planner.slicing.slicer import slice_part
+
+    with pytest.raises(PlannerError, match=r"folded.stl: the surface passes through itself.*inside out \(first at layer \d+, z = "):
+        slice_part(load_part(p), Config())
+
+
+def test_non_finite_vertex_is_named(tmp_path):
+    tri = _cube().triangles.copy()
+    tri[3, 1, 0] = np.nan
+    tri[5, 2, 2] = np.inf
+    with pytest.raises(PlannerError, match=r"nan.stl: triangle 4, corner 2 is \(nan, .*not a finite coordinate \(2 such"):
+        load_part(_write_stl(tmp_path / "nan.stl", tri))
+
+
+def test_binary_stl_with_trailing_bytes_is_read_and_said(tmp_path):
+    p = _write_stl(tmp_path / "tail.stl", _cube().triangles, tail=b"\x00\x13" * 20)
+    part = load_part(p)
+    assert part.solid.volume() == pytest.approx(1000.0, rel=1e-6)
+    assert any("40 bytes after the 12 triangles" in n for n in part.notes)
+
+
+def _write_3mf(path, mesh, unit="millimeter", transform="1 0 0 0 1 0 0 0 1 0 0 0"):
+    import zipfile
+
+    verts = "".join(f'<vertex x="{x}" y="{y}" z="{z}"/>' for x, y, z in mesh.vertices)
+    tris = "".join(f'<triangle v1="{a}" v2="{b}" v3="{c}"/>' for a, b, c in mesh.faces)
+    model = (f'<?xml version="1.0" encoding="UTF-8"?><model unit="{unit}" '
+             'xmlns="http://schemas.microsoft.com/3dmanufacturing/core/2015/02"><resources>'
+             f'<object id="1" type="model"><mesh><vertices>{verts}</vertices><triangles>{tris}</triangles></mesh>'
+             f'</object></resources><build><item objectid="1" transform="{transform}"/></build></model>')
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("3D/3dmodel.model", model)
+    return path
+
+
+def test_3mf_is_read_with_its_unit_and_transform(tmp_path):
+    p = _write_3mf(tmp_path / "cube.3mf", _cube(1.0), unit="inch", transform="1 0 0 0 1 0 0 0 2 5 0 0")
+    part = load_part(p)
+    assert part.height_mm == pytest.approx(2 * 25.4)
+    assert part.solid.volume() == pytest.approx(2 * 25.4 ** 3, rel=1e-6)
+    assert part.bounds_mm[0, 0] == pytest.approx(5 * 25.4)
+
+
+@pytest.mark.parametrize("name, data, words", [
+    ("junk.3mf", b"PK\x03\x04 not a zip", "junk.3mf: not a readable 3MF file"),
+    ("part.step", b"ISO-10303-21;", "part.step: unsupported mesh format .step; expected .stl, .3mf"),
+])
+def test_unreadable_formats_refused_by_name(tmp_path, name, data, words):
+    p = tmp_path / name
+    p.write_bytes(data)
+    with pytest.raises(PlannerError, match=re.escape(words)):
+        load_part(p)
+
+
+# -- issue 17 item 6: inches -----------------------------------------------------------------
+
+@pytest.mark.parametrize("extents, unit", [((0.94, 0.5, 0.3), "inches"), ((0.02, 0.02, 0.01), "metres")])
+def test_sub_millimetre_part_is_called_the_unit_that_fits_the_plate(tmp_path, extents, unit):
+    with pytest.raises(PlannerError, match=f"looks like {unit}"):
+        load_part(_box(tmp_path, extents=extents))
+
+
+def test_small_part_says_it_may_be_inches(tmp_path):
+    part = load_part(_box(tmp_path, extents=(4.7, 3.1, 2.2)))
+    assert any("if the file is in inches, rerun with --units in" in n for n in part.notes)
+
+
+@pytest.mark.slow
+def test_memory_guard_holds_for_five_million_triangles_under_a_4_gib_limit(tmp_path):
+    """It estimated 300 B per triangle and read only MemAvailable: a 5M-triangle STL passed
+    and died in trimesh with a traceback under `ulimit -v 4G` (benchmarks/mesh_memory.py
+    measures the real cost)."""
+    import resource
+    import subprocess
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from mesh_memory import sphere_stl
+
+    stl = tmp_path / "sphere5m.stl"
+    n = sphere_stl(stl, 5_010_000)
+    assert n >= 5_000_000
+    limit = 4 * 2**30
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "planner", "slice", str(stl), "--work", str(tmp_path / "w")],
+        capture_output=True, text=True, preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_AS, (limit, limit)),
+    )
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "triangles need" in lines[0] and "sphere5m.stl" in lines[0]
+    assert not (tmp_path / "w" / "layers.csv").exists()

@@ -27,6 +27,7 @@ class SlicedPart:
     angles_rad: np.ndarray
     spacing_mm: float
     support_sections: Sections | None = None
+    notes: tuple[str, ...] = ()
 
     @property
     def n_layers(self) -> int:
@@ -103,12 +104,45 @@ def slice_part(part: Part, cfg: Config, supports=None) -> SlicedPart:
         )
     z = mid_planes_mm(n, t)
     angles = hatch_angles_rad(n, cfg)
-    outline = plane_outline(*solid_mesh(part.solid), z)
+    outline, notes = _united(part, plane_outline(*solid_mesh(part.solid), z))
     spacing = cfg.process.hatch_spacing_mm
     if supports is None or supports.is_empty():
-        return SlicedPart(part, outline, angles, spacing)
+        return SlicedPart(part, outline, angles, spacing, notes=notes)
     support_sections = section_layers(supports, z, minus=part.solid)
-    return SlicedPart(part, outline, angles, spacing, support_sections)
+    return SlicedPart(part, outline, angles, spacing, support_sections, notes)
+
+
+def _united(part: Part, outline: Outline) -> tuple[Outline | Sections, tuple[str, ...]]:
+    """The outline, or where the surface passes through itself, the sections of its union.
+
+    The outline sums the boundary's segments, so a region the surface encloses twice counts
+    twice and one it encloses inside out counts negative (areas, hatch and energy below zero
+    in layers.csv). manifold3d's section of the same solid is the region enclosed at least
+    once, so the two areas differ exactly in the layers where the surface intersects itself.
+    A region enclosed inside out (the surface folds through itself) has no meaning to slice:
+    refused, with where it is.
+    """
+    import manifold3d as m3
+
+    z = outline.z_mm
+    united = np.fromiter((part.solid.slice(h).area() for h in z.tolist()), float, len(z))
+    tol = 1e-6 * max(1.0, float(np.abs(united).max(initial=0.0)))
+    bad = np.flatnonzero(np.abs(outline.area_mm2 - united) > tol)
+    if bad.size == 0:
+        return outline, ()
+    v, f = solid_mesh(part.solid)
+    flipped = m3.Manifold(m3.Mesh(vert_properties=v.astype(np.float32), tri_verts=f[:, ::-1].astype(np.uint32)))
+    inside_out = np.array([flipped.slice(h).area() for h in z[bad].tolist()])
+    if (inside_out > tol).any():
+        i = int(bad[np.argmax(inside_out > tol)])
+        raise PlannerError(
+            f"{part.source}: the surface passes through itself and encloses {float(inside_out.max()):.3g} mm² inside "
+            f"out (first at layer {i + 1}, z = {z[i]:.4g} mm, {int((inside_out > tol).sum())} layers in all); "
+            "repair the mesh in CAD or a mesh tool (a self-intersection fix), then slice again"
+        )
+    note = (f"the surface intersects itself in {bad.size} layers ({bad[0] + 1}..{bad[-1] + 1}); "
+            "sliced as the union of what it encloses")
+    return section_layers(part.solid, z), (note,)
 
 
 def layer_table(sliced: list[SlicedPart], cfg: Config) -> LayerTable:

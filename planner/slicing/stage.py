@@ -22,6 +22,7 @@ class PartSpec:
     path: Path
     part_id: str | None = None
     offset_mm: tuple[float, float] = (0.0, 0.0)
+    place: str | tuple[float, float] | None = None  # "keep", "center", (x, y) [mm]; None: keep if it fits
 
 
 def parse_offset(text: str) -> tuple[float, float]:
@@ -31,6 +32,20 @@ def parse_offset(text: str) -> tuple[float, float]:
         raise PlannerError(f"--offset {text!r}: expected X,Y in mm, e.g. 40,0") from None
     if not (np.isfinite(x) and np.isfinite(y)):
         raise PlannerError(f"--offset {text!r}: expected finite numbers")
+    return x, y
+
+
+def parse_place(text: str) -> str | tuple[float, float]:
+    """``--place center|keep|X,Y`` -> "center", "keep" or the part's centre (x, y) [mm]."""
+    word = text.strip().lower()
+    if word in ("center", "centre", "keep"):
+        return "center" if word != "keep" else "keep"
+    try:
+        x, y = (float(v) for v in word.split(","))
+    except ValueError:
+        raise PlannerError(f"--place {text!r}: expected center, keep or X,Y in mm (where the part's centre goes)") from None
+    if not (np.isfinite(x) and np.isfinite(y)):
+        raise PlannerError(f"--place {text!r}: expected finite numbers")
     return x, y
 
 
@@ -82,7 +97,9 @@ def run_slice(
                                "--t-ref PART=T and --order A,B); give --id NAME")
     parts, warnings = [], {}
     for spec, part_id in zip(specs, ids):
-        part = load_part(spec.path, part_id, units, spec.offset_mm, cfg.slicing.max_memory_fraction)
+        part = load_part(spec.path, part_id, units, spec.offset_mm, cfg.slicing.max_memory_fraction,
+                         cfg.machine.plate_size_mm)
+        part = _placed(part, spec.place, cfg)
         for note in part.notes:
             notify(f"{spec.path}: {note}")
         warning = _named_as_supports(spec.path, part_id)
@@ -90,7 +107,7 @@ def run_slice(
             warnings[part_id] = warning
             notify(f"warning: {spec.path}: {warning}")
         parts.append(part)
-    _check_plate(parts, cfg)
+    _check_overlaps(parts, specs)
 
     support_solids: dict[str, object] = {}
     support_files: dict[str, dict] = {}
@@ -114,6 +131,10 @@ def run_slice(
     notify(f"slicing {len(parts)} part(s) at {cfg.process.layer_thickness_mm * 1000:g} um")
     result = slice_plate(parts, cfg, support_solids)
     table = result.table
+    slice_notes = {sp.part.part_id: list(sp.notes) for sp in result.parts}
+    for part in parts:
+        for note in slice_notes[part.part_id]:
+            notify(f"{part.source}: {note}")
 
     # Everything is computed: now write, each artefact atomically.
     written = {}
@@ -135,10 +156,13 @@ def run_slice(
             "sha256": part.sha256,
             "triangles": part.triangles,
             "offset_mm": list(spec.offset_mm),
+            "place": spec.place if isinstance(spec.place, (str, type(None))) else list(spec.place),
+            "placed_mm": list(part.placed_mm),
             "units": units or "mm",
             "translation_mm": list(part.translation_mm),
             "bounds_mm": part.bounds_mm.tolist(),
-            "notes": list(part.notes) + ([warnings[part.part_id]] if part.part_id in warnings else []),
+            "notes": list(part.notes) + slice_notes[part.part_id]
+            + ([warnings[part.part_id]] if part.part_id in warnings else []),
         }
         if part.part_id in written:
             entry["supports"] = {"generated": "lines", **written[part.part_id]}
@@ -167,7 +191,7 @@ def reslice_from_sidecar(workspace: Workspace, cfg: Config):
 
     The sources are checked against the SHA-256 recorded when they were sliced.
     """
-    from planner.slicing.mesh import load_companion, load_part
+    from planner.slicing.mesh import load_companion, load_part, moved
     from planner.slicing.slicer import slice_plate
     from planner.workspace import read_sidecar
 
@@ -183,7 +207,10 @@ def reslice_from_sidecar(workspace: Workspace, cfg: Config):
         if sha256_file(path) != entry["sha256"]:
             raise PlannerError(f"{path}: changed since it was sliced; run `planner slice` again")
         units = entry.get("units", "mm")
-        part = load_part(path, entry["part"], units, tuple(entry["offset_mm"]), cfg.slicing.max_memory_fraction)
+        part = load_part(path, entry["part"], units, tuple(entry["offset_mm"]), cfg.slicing.max_memory_fraction,
+                         cfg.machine.plate_size_mm)
+        dx, dy = entry.get("placed_mm", (0.0, 0.0))
+        part = moved(part, float(dx), float(dy))
         parts.append(part)
         sup = entry.get("supports")
         if sup:
@@ -210,16 +237,52 @@ def _named_as_supports(path: Path, part_id: str) -> str | None:
             f"the supports of its part: planner slice {part} --supports {path}")
 
 
-def _check_plate(parts, cfg: Config) -> None:
+def _placed(part, place, cfg: Config):
+    """The part where ``place`` puts it (see PartSpec); refused only when it fits nowhere."""
+    from planner.slicing.mesh import moved
+
     half = cfg.machine.plate_size_mm / 2
-    for part in parts:
-        lo, hi = part.bounds_mm
-        if lo[0] < -half or lo[1] < -half or hi[0] > half or hi[1] > half:
-            raise PlannerError(
-                f"{part.source}: part spans x {lo[0]:.1f}..{hi[0]:.1f}, y {lo[1]:.1f}..{hi[1]:.1f} mm, "
-                f"outside the {cfg.machine.plate_size_mm:g} mm plate centred on 0 (machine.plate_size_mm); "
-                "use --offset X,Y"
-            )
+    lo, hi = part.bounds_mm
+    size = hi[:2] - lo[:2]
+    span = f"x {lo[0]:.1f}..{hi[0]:.1f}, y {lo[1]:.1f}..{hi[1]:.1f} mm"
+    plate = f"the {cfg.machine.plate_size_mm:g} mm plate centred on 0 (machine.plate_size_mm)"
+    if (size > 2 * half).any():
+        raise PlannerError(f"{part.source}: part is {size[0]:.1f} x {size[1]:.1f} mm, larger than {plate}")
+    fits = lo[0] >= -half and lo[1] >= -half and hi[0] <= half and hi[1] <= half
+    centre = (lo[:2] + hi[:2]) / 2
+    if place == "keep" or (place is None and fits):
+        if not fits:
+            raise PlannerError(f"{part.source}: part spans {span}, outside {plate}; "
+                               "use --place center (or --place X,Y, or --offset X,Y)")
+        return part
+    if place is None or place == "center":
+        target, why = np.zeros(2), "centred on the plate"
+    else:
+        target, why = np.asarray(place, float), f"its centre placed at {place[0]:g}, {place[1]:g} mm"
+    dx, dy = (float(v) for v in target - centre)
+    if place is None:
+        note = (f"part spans {span} in its file, outside {plate}; {why} (moved by {dx:+.1f}, {dy:+.1f} mm; "
+                "--place keep refuses instead)")
+    else:
+        note = f"{why} (moved by {dx:+.1f}, {dy:+.1f} mm)"
+    new = moved(part, dx, dy, note)
+    lo, hi = new.bounds_mm
+    if lo[0] < -half - 1e-9 or lo[1] < -half - 1e-9 or hi[0] > half + 1e-9 or hi[1] > half + 1e-9:
+        raise PlannerError(f"{part.source}: --place {place[0]:g},{place[1]:g} puts the part at x {lo[0]:.1f}..{hi[0]:.1f}, "
+                           f"y {lo[1]:.1f}..{hi[1]:.1f} mm, outside {plate}")
+    return new
+
+
+def _check_overlaps(parts, specs) -> None:
+    """Parts that placement moved must not land on each other (two centred parts would)."""
+    for i, a in enumerate(parts):
+        for b in parts[i + 1:]:
+            if a.placed_mm == (0.0, 0.0) and b.placed_mm == (0.0, 0.0):
+                continue  # where the user put them
+            (alo, ahi), (blo, bhi) = a.bounds_mm, b.bounds_mm
+            if (alo[:2] < bhi[:2]).all() and (blo[:2] < ahi[:2]).all():
+                raise PlannerError(f"parts {a.part_id} and {b.part_id} overlap on the plate after placement; "
+                                   "give each its own --place X,Y")
 
 
 def _write_supports(workspace: Workspace, part, solid) -> dict:
