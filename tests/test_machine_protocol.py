@@ -278,3 +278,39 @@ def test_machine_latencies_floor_the_dwell_and_heartbeats_keep_a_slow_machine_al
     assert s["last_layer"] == 1
     with Journal(ws.root / "runs" / "slow" / "journal.sqlite") as j:
         assert j.layers()["idt_s"].tolist() == [3.0]
+
+
+# -- a bridge written from the doc (issue 17 item 3) -------------------------------------------
+
+
+def test_a_bridge_written_from_the_doc_builds_the_job(tmp_path, examples_dir):
+    """tests/doc_bridge.py follows docs/machine-protocol.md and docs/camera.md only: the job's
+    geometry and plate position from layers.json (the part is moved by --offset), frames through
+    the configured camera and calibration, hold refused when finished (the state table). The
+    planner must read the temperatures it rendered, and its energy is its own estimate."""
+    work = tmp_path / "w"
+    res = runner.invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(work),
+                              "--offset", "40,-15"])
+    assert res.exit_code == 0, res.output
+    bridge = Path(__file__).with_name("doc_bridge.py")
+    truth = tmp_path / "truth.jsonl"
+    command = shlex.join([sys.executable, str(bridge), str(work), str(tmp_path / "frames"), str(truth)])
+    res = runner.invoke(app, ["run", "--closed-loop", "--t-ref", "620C", "--work", str(work), "--id", "doc",
+                              "--machine", "exec:" + command, "--json"])
+    assert res.exit_code == 0, res.output
+    rendered: dict[int, list[float]] = {}
+    for line in truth.read_text().splitlines():
+        rec = json.loads(line)
+        rendered.setdefault(rec["layer"], []).append(rec["temp_k"]["inverted_pyramid"])
+    with Journal(work / "runs" / "doc" / "journal.sqlite") as j:
+        pl = j.part_layers("inverted_pyramid")
+    assert len(pl["layer"]) == 333
+    read = {int(k): float(v) for k, v in zip(pl["layer"], pl["ilt_k"]) if v is not None and np.isfinite(v)}
+    assert len(read) > 300  # the pyramid's first layers are too small for the ROI
+    for k, ilt in read.items():  # the ROI saw the part where layers.json put it, not powder
+        # layer k's ILT is read before layer k is exposed: the frames after layer k - 1
+        assert min(abs(ilt - r) for r in rendered[k - 1]) < 0.05, (k, ilt, rendered[k - 1])
+    assert max(read.values()) > 893.15  # the bridge's part overheats late: the cooling mode held dwells
+    table = LayerTable.from_csv(work / "layers.csv")
+    expect = float(np.sum(pl["power_w"] * table.exposure_s))
+    assert float(np.sum(pl["energy_j"])) == pytest.approx(expect, rel=1e-9)
