@@ -9,18 +9,76 @@ from __future__ import annotations
 import functools
 import json
 import math
+import signal
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
-import typer
+_TERM = {"pending": False, "armed": False}  # a SIGTERM not yet handled; main() has started
+
+
+def _note_sigterm(signum, frame):
+    _TERM["pending"] = True  # main() says it in one line
+
+
+if __name__ in ("planner.cli", "__main__"):
+    try:
+        signal.signal(signal.SIGTERM, _note_sigterm)  # from the first import on (typer's takes ~0.2 s)
+    except ValueError:  # imported outside the main thread
+        pass
+
+import typer  # noqa: E402
 
 from planner.errors import PlannerError
+
+# What each option's value is, for the help (typer's default shows Python types: <list[str]>).
+_VALUE_NAMES = {
+    "work": "DIR", "config": "FILE", "out": "PATH", "model": "FILE", "frames": "DIR", "transcript": "FILE",
+    "export_cli": "FILE", "table": "LAYERS.csv", "supports": "none|lines|FILE", "units": "mm|cm|m|in",
+    "part_id": "NAME", "run_id": "NAME", "id": "NAME", "part": "NAME", "t_ref": "TEMP", "seed": "N", "seeds": "N",
+    "resume": "RUN|latest", "machine": "virtual|exec:COMMAND", "family": "stack|constant|area|linear|best",
+    "select": "constant|area|linear", "residual": "ilt|g", "layers": "FIRST:LAST", "order": "A,B,...",
+    "weights": "NAME=W,...", "timeout": "OP=S", "camera_fault": "INDEX:KIND", "mpc_solver": "NAME",
+    "buffer_layers": "N", "mpc_horizon": "N", "fail_at_layer": "N", "hang_at_layer": "N", "die_at_layer": "N",
+    "power": "W", "power_min": "W", "power_max": "W", "idt": "S", "static_idt": "S", "max_idt": "S",
+    "time_limit": "S", "heartbeat": "S", "latency_pause": "S", "latency_call": "S", "mpc_budget": "S",
+    "mpc_max_offset": "W", "mismatch": "FRACTION",
+}
+
+
+def _value_names() -> None:
+    """Show value names (DIR, TEMP, N) in the help instead of typer's Python types; arguments
+    by their name alone. Only where this typer has the hooks (0.2x); older ones show click's."""
+    from typer import core
+
+    def option_value(self, ctx):
+        if self.metavar is not None:
+            return self.metavar
+        return _VALUE_NAMES.get(self.name, (self.name or "value").upper())
+
+    def argument_value(self, ctx):
+        return None
+
+    def usage_name(self):
+        name = self.metavar or (self.name or "ARG").upper()
+        name = name if self.required else f"[{name}]"
+        return name + ("..." if self.nargs != 1 else "")
+
+    if hasattr(core, "TyperOption") and hasattr(core.TyperOption, "display_type_rich"):
+        core.TyperOption.display_type_rich = option_value
+    if hasattr(core, "TyperArgument"):
+        if hasattr(core.TyperArgument, "display_type_rich"):
+            core.TyperArgument.display_type_rich = argument_value
+        if hasattr(core.TyperArgument, "_usage_display_name"):
+            core.TyperArgument._usage_display_name = usage_name
+
+
+_value_names()
 
 app = typer.Typer(
     help="Interlayer-temperature planning and control for laser powder bed fusion.",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,  # --install-completion / --show-completion [bash|zsh|fish|powershell]
     pretty_exceptions_enable=False,
     rich_markup_mode=None,  # help texts carry units like [s] and [W]: print them as written
 )
@@ -68,20 +126,67 @@ def _notifier(console, as_json: bool):
 
 
 def _command(fn):
-    """Turn PlannerError (and Ctrl-C) into one line on stderr and a non-zero exit."""
+    """Turn PlannerError (and Ctrl-C) into one line on stderr and a non-zero exit; with
+    --json also one JSON object on stdout (``{"error": ..., "exit_code": ...}``)."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        as_json = bool(kwargs.get("as_json"))
         try:
             return fn(*args, **kwargs)
         except PlannerError as exc:
-            print(f"planner: {exc.message}", file=sys.stderr)
-            raise typer.Exit(exc.exit_code) from None
-        except KeyboardInterrupt:
-            print("planner: interrupted", file=sys.stderr)
-            raise typer.Exit(130) from None
+            _fail(exc.message, exc.exit_code, as_json)
+        except KeyboardInterrupt as exc:
+            _fail(*_interrupted(exc, fn.__name__, kwargs.get("work"), kwargs.get("run_id")), as_json)
 
     return wrapper
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM outside a run's layer loop (which stops after the current layer instead)."""
+
+
+def _on_sigterm(signum, frame):
+    """Raise Terminated, and again every 0.2 s until it is handled: some libraries' optional
+    imports catch BaseException (trimesh's do), which swallowed a single one, and the run went
+    on to its end. Once a run's loop has its own handler, it gets one SIGTERM (stop after the
+    layer) and no more. Before main() (the imports of this module) it is only noted."""
+    first = not _TERM["pending"]
+    _TERM["pending"] = True
+    if not _TERM["armed"]:
+        return
+    if first:
+        import threading
+
+        threading.Thread(target=_redeliver, args=(threading.main_thread().ident,), daemon=True).start()
+    raise Terminated()
+
+
+def _redeliver(main_thread: int) -> None:
+    import time
+
+    while True:
+        time.sleep(0.2)
+        if not _TERM["pending"]:
+            return
+        ours = signal.getsignal(signal.SIGTERM) is _on_sigterm
+        signal.pthread_kill(main_thread, signal.SIGTERM)
+        if not ours:  # the run's GracefulStop has it now
+            _TERM["pending"] = False
+            return
+
+
+EXIT_CODES = {0: "done", 1: "a bug (a traceback; please report it)", 2: "bad input or usage: the message says which",
+              3: "the optimisation failed (no plan written)", 4: "the machine failed during a run (stopped, laser off, "
+              "journal intact, resumable)", 130: "stopped by Ctrl-C (a run: after a complete layer, resumable)",
+              143: "stopped by SIGTERM (a run: after a complete layer, resumable)"}
+
+
+def _fail(message: str, exit_code: int, as_json: bool):
+    print(f"planner: {message}", file=sys.stderr)
+    if as_json:
+        sys.stdout.write(json.dumps({"error": message, "exit_code": exit_code}) + "\n")
+    raise typer.Exit(exit_code) from None
 
 
 def _emit(as_json: bool, payload: dict) -> None:
@@ -98,7 +203,8 @@ def _load(work: Path, config: Optional[Path]):
 @app.command("slice")
 @_command
 def slice_cmd(
-    parts: Annotated[list[Path], typer.Argument(help="STL file(s) of the part(s) on one plate.")],
+    parts: Annotated[list[Path], typer.Argument(metavar="PART.stl", help="Mesh file(s) of the part(s) on one plate "
+                                                "(.stl, .3mf, .obj, .ply, .off).")],
     work: WorkOpt = DEFAULT_WORK,
     config: ConfigOpt = None,
     as_json: JsonOpt = False,
@@ -147,6 +253,10 @@ def slice_cmd(
         summary = run_slice(specs, Workspace(work), cfg, source, supports, units, export_cli, notify)
     if not quiet:
         _print_slice(console, summary)
+        if "cli" in summary:
+            console.print(f"wrote {summary['cli']} (contours and hatches, CLI ASCII, mm)")
+    if "cli" in summary:
+        summary["cli_files"] = [summary["cli"]]
     _emit(as_json, summary)
 
 
@@ -279,9 +389,14 @@ def optimize_cmd(
         if export_cli is not None:
             from planner.ocp.export import export_plan_cli
 
+            from planner.ocp.export import dwell_paths
+
             summary["cli"] = export_plan_cli(ws, cfg, export_cli)
+            summary["cli_files"] = [summary["cli"], *(str(p) for p in dwell_paths(Path(summary["cli"])))]
     if not as_json:
         _print_plan(console, summary)
+        if "cli_files" in summary:
+            console.print(f"wrote {', '.join(summary['cli_files'])} (the job as CLI+, its dwell schedule beside it)")
     _emit(as_json, summary)
 
 
@@ -494,8 +609,28 @@ def run_cmd(
     if not as_json:
         _print_run(console, summary)
     _emit(as_json, summary)
-    if not summary["finished"]:
-        raise typer.Exit(130)  # stopped by Ctrl-C / SIGTERM after a complete layer; resumable
+    if not summary["finished"]:  # stopped after a complete layer; resumable
+        raise typer.Exit(143 if summary.get("stopped_by") == "SIGTERM" else 130)
+
+
+def _interrupted(exc: BaseException, command: str | None, work: Path | None, run_id: str | None) -> tuple[str, int]:
+    """The one line and exit code of a stop request (Ctrl-C, SIGTERM) outside a run's layer
+    loop (which stops after its layer and says so): for a run, nothing was exposed yet."""
+    _TERM["pending"] = False
+    how, code = ("SIGTERM", 143) if isinstance(exc, Terminated) else ("Ctrl-C", 130)
+    if command not in ("run_cmd", "run"):
+        return f"interrupted ({how})", code
+    runs = Path(work or DEFAULT_WORK) / "runs"
+    started = run_id if run_id and (runs / run_id / "journal.sqlite").exists() else None
+    if run_id is None and runs.exists():
+        import time
+
+        journals = sorted(runs.glob("*/journal.sqlite"), key=lambda p: p.stat().st_mtime)
+        if journals and time.time() - journals[-1].stat().st_mtime < 120:
+            started = journals[-1].parent.name
+    resume = (f"resume with `planner run --resume {started}` (it starts at layer 1)" if started
+              else "nothing was started; run the same command again")
+    return f"stopped safely before layer 1 ({how}), laser never on; {resume}", code
 
 
 class _progress:
@@ -819,8 +954,48 @@ def _print_table(console, title: str, header: list[str], rows: list[list[str]], 
     console.print(table)
 
 
+def _say_interrupted(exc: BaseException, argv: list[str]) -> None:
+    message, rc = _interrupted(exc, argv[0] if argv else None, None, None)
+    print(f"planner: {message}", file=sys.stderr)
+    if "--json" in argv:
+        sys.stdout.write(json.dumps({"error": message, "exit_code": rc}) + "\n")
+    sys.exit(rc)
+
+
 def main() -> None:
-    app()
+    """The console script: a usage error (exit 2) is one line too, and JSON with --json;
+    SIGTERM stops as Ctrl-C does (exit 143), from the first instant."""
+    argv = sys.argv[1:]
+    if _TERM["pending"]:  # SIGTERM during the imports
+        _say_interrupted(Terminated(), argv)
+    _TERM["armed"] = True
+    try:
+        signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:
+        pass
+    try:
+        rc = app(standalone_mode=False, prog_name="planner")
+    except typer.Exit as exc:
+        rc = getattr(exc, "exit_code", getattr(exc, "code", 0))
+        if isinstance(exc.__cause__, KeyboardInterrupt):  # typer's own: Exit(130), silent
+            _say_interrupted(exc.__cause__, argv)
+    except (typer.Abort, KeyboardInterrupt) as exc:  # before a command's own handler took over
+        _say_interrupted(exc, argv)
+    except Exception as exc:
+        # click's (or typer's own click's) UsageError: the class moved between typer versions
+        if not (hasattr(exc, "format_message") and hasattr(exc, "exit_code")):
+            raise
+        if type(exc).__name__ == "NoArgsIsHelpError":
+            print(exc.format_message(), file=sys.stderr)
+            sys.exit(0 if len(sys.argv) <= 1 else 2)
+        ctx = getattr(exc, "ctx", None)
+        where = f" (see `{ctx.command_path} --help`)" if ctx is not None else ""
+        message = f"{exc.format_message()}{where}"
+        print(f"planner: {message}", file=sys.stderr)
+        if "--json" in sys.argv[1:]:
+            sys.stdout.write(json.dumps({"error": message, "exit_code": exc.exit_code}) + "\n")
+        rc = exc.exit_code
+    sys.exit(rc if isinstance(rc, int) else 0)
 
 
 if __name__ == "__main__":

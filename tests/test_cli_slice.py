@@ -121,8 +121,9 @@ def test_layer_far_too_thin_is_refused_before_slicing(tmp_path):
     (tmp_path / "w" / "config.toml").write_text("[process]\nlayer_thickness_mm = 1e-9\n")
     res = run("slice", tmp_path / "box.stl", "--work", tmp_path / "w", "--json")
     assert res.exit_code == 2
-    assert "3000000000 layers at process.layer_thickness_mm = 1e-09, more than the 100000" in res.output
-    assert len(res.output.strip().splitlines()) == 1
+    assert "3000000000 layers at process.layer_thickness_mm = 1e-09, more than the 100000" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+    assert json.loads(res.stdout)["exit_code"] == 2  # with --json, the error on stdout too
     assert not (tmp_path / "w" / "layers.csv").exists()
 
 

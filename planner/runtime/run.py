@@ -273,6 +273,7 @@ class GracefulStop:
 
     def __init__(self):
         self.requested = False
+        self.signum: int | None = None  # what asked: signal.SIGINT or signal.SIGTERM
         self._old = {}
 
     def __enter__(self):
@@ -287,6 +288,7 @@ class GracefulStop:
         if self.requested:  # a second Ctrl-C: stop now
             raise KeyboardInterrupt
         self.requested = True
+        self.signum = signum
 
     def __exit__(self, *exc):
         for sig, old in self._old.items():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
+import signal
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -527,6 +528,8 @@ def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, f
             notify(f"note: MPC: the feedback law heated {n} of the {heating} heating layers of part {part}: the "
                    f"model's one-step error was above --mpc-max-offset {meta['mpc'].get('mpc_max_offset_k')} K there")
     extra = {"mpc_law_layers": {p: n for p, (n, _) in law.items()}} if law else {}
+    if not finished and stop.signum is not None:
+        extra["stopped_by"] = signal.Signals(stop.signum).name
     return {"run": meta["run"], "journal": str(journal.path), "mode": meta["mode"], "finished": finished,
             "last_layer": journal.last_layer(), **metrics, **extra}
 
