@@ -200,15 +200,65 @@ def whole_numbers(path: Path, name: str, values: list[str], arr, rerun: str):
     return arr.astype(np.int64)
 
 
+def shown_path(path, root: Path) -> str:
+    """A path as an artefact records it, never absolute (issue 17 item 9): relative to the
+    workspace ``root`` when inside it, ``planner/...`` for a file shipped with the planner (the
+    built-in models), else relative to ``root`` (``../parts/x.stl``)."""
+    if path is None:
+        return None
+    text = str(path)
+    p = Path(text)
+    if not p.is_absolute():
+        return text
+    package = Path(planner.__file__).resolve().parent
+    for base, prefix in ((Path(root).resolve(), ""), (package, "planner/")):
+        try:
+            return prefix + p.resolve().relative_to(base).as_posix()
+        except ValueError:
+            pass
+    return os.path.relpath(p.resolve(), Path(root).resolve())
+
+
 def sidecar(kind: str, units: dict[str, str], **extra) -> dict:
     """The common head of every JSON sidecar."""
     return {"artefact": kind, "planner_version": planner.__version__, "units": units, **extra}
 
 
+# Columns without a physical unit, and what they hold instead (issue 17 item 9: every column of
+# every sidecar says its unit).
+_UNITLESS = {"part": "text (part id)", "layer": "1 (layer number, from 1)", "mode": "text", "note": "text",
+             "contours": "1 (count)", "hatch_vectors": "1 (count)", "support_hatch_vectors": "1 (count)",
+             "fallback": "1 (0 or 1)"}
+# A column's unit from its name's suffix (style.md: names carry units), longest first.
+_SUFFIX_UNITS = (("_w_per_k", "W/K"), ("_k_per_w", "K/W"), ("_mm2", "mm^2"), ("_m2", "m^2"), ("_mm", "mm"),
+                 ("_kj", "kJ"), ("_j", "J"), ("_w", "W"), ("_k", "K"), ("_s", "s"), ("_h", "h"), ("_min", "min"),
+                 ("_deg", "deg"), ("_pct", "%"))
+
+
+def column_units(columns, units: dict[str, str]) -> dict[str, str]:
+    """``units`` completed for every column: the unitless ones said, the rest from the name's
+    suffix; a column neither covers is a bug (ValueError)."""
+    out = dict(units)
+    for c in columns:
+        if c in out:
+            continue
+        if c in _UNITLESS:
+            out[c] = _UNITLESS[c]
+            continue
+        unit = next((u for suffix, u in _SUFFIX_UNITS if c.endswith(suffix)), None)
+        if unit is None:
+            raise ValueError(f"column {c!r} has no unit: name it with a unit suffix or add it to the sidecar's units")
+        out[c] = unit
+    return out
+
+
 def write_artefact(csv_path: Path, table_text: str, meta: dict) -> None:
-    """Write a CSV and its ``.json`` sidecar atomically, as a pair."""
+    """Write a CSV and its ``.json`` sidecar atomically, as a pair; the sidecar's ``units``
+    name every column of the CSV."""
     json_path = csv_path.with_suffix(".json")
     meta = dict(meta)
+    header = next(csv.reader(io.StringIO(table_text.split("\n", 1)[0])), [])
+    meta["units"] = column_units(header, meta.get("units") or {})
     meta["table"] = csv_path.name
     meta["table_sha256"] = sha256_bytes(table_text.encode("utf-8"))
     with atomic_files(csv_path, json_path) as (tmp_csv, tmp_json):

@@ -46,7 +46,7 @@ def export_plan_cli(workspace: Workspace, cfg: Config, cli_path: Path) -> str:
     with atomic_files(csv_path, json_path) as (tmp_csv, tmp_json):
         tmp_csv.write_text(csv_text({"layer": list(range(1, n_layers + 1)), "idt_s": idt.tolist()}, {"idt_s": ".4f"}))
         tmp_json.write_text(json.dumps({
-            "job": Path(cli_path).name, "units": {"idt_s": "s"},
+            "job": Path(cli_path).name, "units": {"layer": "1 (layer number, from 1)", "idt_s": "s"},
             "meaning": "hold the plate this long after layer's recoat, before the next layer's exposure",
             "recoat_s": cfg.machine.recoat_s, "idt_s": idt.tolist(), "total_idt_min": float(idt.sum() / 60),
         }, indent=1) + "\n")

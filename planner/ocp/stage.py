@@ -17,7 +17,7 @@ from planner.thermal.model import ThermalConstants, effective_g
 from planner.thermal.modelfile import ModelFile
 from planner.thermal.stack import power_change_pauses
 from planner.tracking import relative_error, within_band
-from planner.workspace import Workspace, read_sidecar, sidecar, write_artefact
+from planner.workspace import Workspace, read_sidecar, shown_path, sidecar, write_artefact
 
 PLAN_CSV = "plan.csv"
 WINDOW_TOL_W = 1e-3  # a power within this of a bound counts as at the bound
@@ -315,12 +315,13 @@ def run_optimize(workspace: Workspace, cfg: Config, config_source: str, model: M
         "plan", Plan.units(),
         columns={name: meaning for name, (_, meaning) in COLUMNS.items()},
         inputs={"layers_csv": layers_path.name, "layers_sha256": layers_meta.get("table_sha256"),
-                "model": model.source},
+                "model": shown_path(model.source, workspace.root)},
         config_source=config_source, config=cfg.to_dict(),
         options={"t_ref_k": opts.t_ref_k, "buffer_layers": opts.buffer_layers, "max_idt_s": opts.max_idt_s,
                  "weights": opts.weights.__dict__, "idt_only": opts.idt_only, "power_only": opts.power_only,
                  "order": plate.parts},
-        summary=summary,
+        summary={**summary, "plan_csv": PLAN_CSV,
+                 "model": {**summary["model"], "source": shown_path(model.source, workspace.root)}},
     )
     summary["total_s"] = time.perf_counter() - t_start
     meta["summary"]["total_s"] = summary["total_s"]

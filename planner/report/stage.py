@@ -87,7 +87,7 @@ def run_report(workspace: Workspace, cfg: Config, runs: list[str] | None = None,
     from planner.report.html import page
 
     header, body = table_rows(cols)
-    intro = [f"workspace {workspace.root}", "runs: " + ", ".join(f"{r.run} ({r.mode})" for r in loaded)]
+    intro = [f"workspace {workspace.root.name or workspace.root}", "runs: " + ", ".join(f"{r.run} ({r.mode})" for r in loaded)]
     html_text = page("planner report", intro, [("Metrics", header, body, "Numbers from each run's journal "
                      "(run_metrics); metrics.json holds them unrounded, in kelvin.")], figs, notes)
     write_text_atomic(out_dir / "report.html", html_text)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from planner.config import Config
 from planner.errors import PlannerError
-from planner.workspace import Workspace, write_text_atomic
+from planner.workspace import Workspace, shown_path, write_text_atomic
 
 STUDY_DIR = "study-supports"
 VARIANTS = (("unsupported", "none"), ("supported", "lines"))
@@ -65,19 +65,20 @@ def run_supports_study(part: Path, workspace: Workspace, cfg: Config, config_sou
     if mine.exists():
         for sub in subs.values():
             shutil.copyfile(mine, sub.path("heating_model.json"))
-        heating = str(mine)
-        notes.append(f"heating model: {mine}")
+        heating = shown_path(mine, workspace.root)
+        notes.append(f"heating model: {heating}")
     else:
         for sub in subs.values():
             stale = sub.path("heating_model.json")
             if stale.exists():
                 stale.unlink()  # an earlier study's copy: this one uses what WORK holds now
         if DEFAULT_HEATING_MODEL.exists():
-            heating = str(DEFAULT_HEATING_MODEL)
-            notes.append(f"heating model: none in {workspace.root}, used the shipped {DEFAULT_HEATING_MODEL.name}")
+            heating = shown_path(DEFAULT_HEATING_MODEL, workspace.root)
+            notes.append(f"heating model: none in the workspace, used the shipped {DEFAULT_HEATING_MODEL.name}")
         else:
             heating = _identify_here(subs, cfg, config_source, seed, progress, notify)
-            notes.append(f"heating model: none in {workspace.root} and none shipped; identified {heating} from a "
+            heating = shown_path(heating, workspace.root)
+            notes.append(f"heating model: none in the workspace and none shipped; identified {heating} from a "
                          f"PRBS excitation run of the unsupported part (run {EXCITE_ID})")
 
     journals = {}
@@ -111,13 +112,13 @@ def study_outputs(base: Path, part: Path, part_id: str, journals: dict[str, Path
     change = _change(cols[0], cols[1])
     md = markdown(cols, title=f"Supports against dwell: {part_id}")
     md += "\n" + _change_markdown(change)
-    body = {**json_table(cols), "part": part_id, "stl": str(part), "heating_model": heating,
+    body = {**json_table(cols), "part": part_id, "stl": shown_path(part, base), "heating_model": heating,
             "change_supported_vs_unsupported": change, "notes": notes}
     write_text_atomic(base / "study.md", md)
     write_text_atomic(base / "study.json", json.dumps(body, indent=2) + "\n")
     fig = study_figure([runs[n].parts[part_id] for n in journals], [HEADS[n] for n in journals], base / "study.png")
     header, rows = table_rows(cols)
-    html_text = page(f"Supports against dwell: {part_id}", [f"part {part}", f"heating model {heating}"],
+    html_text = page(f"Supports against dwell: {part_id}", [f"part {Path(part).name}", f"heating model {heating}"],
                      [("Trade-off", header, rows, "Numbers from each run's journal (run_metrics).")], [fig], notes)
     write_text_atomic(base / "study.html", html_text)
     return {"study": str(base), "md": str(base / "study.md"), "json": str(base / "study.json"),
@@ -324,7 +325,7 @@ def _control_row(case: str, name: str, seed: int, path: Path, part_id: str) -> d
             "mpc_step_median_ms": float(np.median(steps)) if steps else None,
             "mpc_step_max_ms": float(np.max(steps)) if steps else None, "seed": seed,
             "mpc_law_layers": law if steps else None,
-            "journal": str(path)}
+            "journal": f"runs/{Path(path).parent.name}/{Path(path).name}"}
 
 
 def _acceptance(rows: list[dict]) -> dict:

@@ -12,7 +12,8 @@ from planner.config import Config
 from planner.errors import PlannerError
 from planner.slicing.table import LayerTable
 from planner.thermal.modelfile import MODEL_JSON, ModelFile
-from planner.workspace import Workspace, read_sidecar, sha256_file, sidecar, write_artefact, write_text_atomic
+from planner.workspace import (Workspace, read_sidecar, sha256_file, shown_path, sidecar, write_artefact,
+                               write_text_atomic)
 
 PREDICTION_CSV = "prediction.csv"
 
@@ -148,7 +149,8 @@ def run_predict(workspace: Workspace, cfg: Config, config_source: str, model: Mo
     totals = pred.totals()
     meta = sidecar("ILT prediction", {"ilt_k": "K", "idt_needed_s": "s", "pre_idt_k": "K"},
                    inputs={"layers_csv": layers_path.name, "layers_sha256": read_sidecar(layers_path).get("table_sha256"),
-                           "model": model.source, "family": model.family, "schedule": schedule},
+                           "model": shown_path(model.source, workspace.root), "family": model.family,
+                           "schedule": schedule},
                    config_source=config_source, totals=totals)
     write_artefact(workspace.path(PREDICTION_CSV), pred.to_csv_text(), meta)
     return {"prediction_csv": str(workspace.path(PREDICTION_CSV)), "schedule": schedule,
