@@ -87,9 +87,9 @@ def _recompute(journal_path, part):
     }
 
 
-def _check_columns(cols):
+def _check_columns(cols, work):
     for c in cols:
-        want = _recompute(c["journal"], c["part"])
+        want = _recompute(work / c["journal"], c["part"])
         for key, value in want.items():
             if isinstance(value, int) or value is None:
                 assert c[key] == value, (c["column"], key)
@@ -122,7 +122,7 @@ def test_metrics_json_equals_the_journals(work, report):
     table = json.loads((work / "report" / "metrics.json").read_text())
     assert [c["run"] for c in table["columns"]] == ["a-uncontrolled", "b-static15", "c-switched", "d-openloop"]
     assert table["columns"] == report["columns"]
-    _check_columns(table["columns"])
+    _check_columns(table["columns"], work)
     switched = table["columns"][2]
     assert switched["heating_layers"] > 0 and switched["cooling_layers"] > 0  # the table is not all zeros
     assert switched["layers_within_1pct"] > 0
@@ -132,7 +132,7 @@ def test_metrics_markdown_shows_the_journal_numbers(work, report):
     header, rows = _md_table((work / "report" / "metrics.md").read_text())
     assert header[1:] == [c["column"] for c in report["columns"]]
     for j, c in enumerate(report["columns"]):
-        for label, text in _expected_md(_recompute(c["journal"], c["part"])).items():
+        for label, text in _expected_md(_recompute(work / c["journal"], c["part"])).items():
             assert rows[label][j] == text, (c["column"], label)
 
 
@@ -203,7 +203,7 @@ def test_default_is_the_latest_run(work, tmp_path):
     summary = cli_json("report", "--work", work, "--out", tmp_path / "r")
     assert summary["runs"] == ["d-openloop"]
     assert [f["name"] for f in summary["figures"]] == ["run_d-openloop", "plan", "fit"]
-    _check_columns(summary["columns"])
+    _check_columns(summary["columns"], work)
 
 
 def test_named_runs_and_unknown_run(work, tmp_path):
@@ -255,7 +255,7 @@ def test_study_supports_end_to_end(tmp_path, examples_dir):
     body = json.loads((base / "study.json").read_text())
     assert [c["column"] for c in body["columns"]] == ["unsupported", "supported"]
     assert body["columns"] == s["columns"]
-    _check_columns(body["columns"])
+    _check_columns(body["columns"], base)
     unsup, sup = body["columns"]
     assert sup["t_ref_k"] == unsup["t_ref_k"] == pytest.approx(T_REF_K)
     # the supports take laser energy (and the heat), as in the paper
@@ -275,7 +275,7 @@ def test_study_supports_end_to_end(tmp_path, examples_dir):
     header, rows = _md_table((base / "study.md").read_text().split("## Supported against unsupported")[0])
     assert header[1:] == ["unsupported", "supported"]
     for j, c in enumerate(body["columns"]):
-        for label, text in _expected_md(_recompute(c["journal"], c["part"])).items():
+        for label, text in _expected_md(_recompute(base / c["journal"], c["part"])).items():
             assert rows[label][j] == text
     # a second run of the study replaces its runs instead of failing on them
     again = cli_json("study", "supports", examples_dir / "inverted_pyramid.stl", "--t-ref", "620C",

@@ -21,7 +21,7 @@ from planner.errors import PlannerError
 from planner.report import figures as F
 from planner.report.runs import PartRun, Run, load_run, resolve_runs, sections
 from planner.report.tables import json_table, markdown, metrics_columns, table_rows
-from planner.workspace import Workspace, sha256_file, write_text_atomic
+from planner.workspace import Workspace, sha256_file, shown_path, write_text_atomic
 
 PLAN_DRIVEN = ("open-loop", "closed-loop", "heating-only")
 
@@ -60,6 +60,8 @@ def run_report(workspace: Workspace, cfg: Config, runs: list[str] | None = None,
         raise PlannerError(f"{out_dir}: cannot create the report folder ({exc.strerror})") from None
 
     cols = metrics_columns(loaded)
+    for c in cols:  # relative to the workspace: no absolute path in the report
+        c["journal"] = shown_path(c["journal"], workspace.root)
     write_text_atomic(out_dir / "metrics.md", markdown(cols))
     write_text_atomic(out_dir / "metrics.json", json.dumps(json_table(cols), indent=2) + "\n")
 

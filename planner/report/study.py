@@ -112,6 +112,8 @@ def study_outputs(base: Path, part: Path, part_id: str, journals: dict[str, Path
     change = _change(cols[0], cols[1])
     md = markdown(cols, title=f"Supports against dwell: {part_id}")
     md += "\n" + _change_markdown(change)
+    for c in cols:
+        c["journal"] = shown_path(c["journal"], base)
     body = {**json_table(cols), "part": part_id, "stl": shown_path(part, base), "heating_model": heating,
             "change_supported_vs_unsupported": change, "notes": notes}
     write_text_atomic(base / "study.md", md)
@@ -325,7 +327,7 @@ def _control_row(case: str, name: str, seed: int, path: Path, part_id: str) -> d
             "mpc_step_median_ms": float(np.median(steps)) if steps else None,
             "mpc_step_max_ms": float(np.max(steps)) if steps else None, "seed": seed,
             "mpc_law_layers": law if steps else None,
-            "journal": f"runs/{Path(path).parent.name}/{Path(path).name}"}
+            "journal": str(path)}
 
 
 def _acceptance(rows: list[dict]) -> dict:

@@ -11,7 +11,6 @@ the build time belong to the plate (every part of a run shows the same); the res
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 from planner.report.runs import MODE_NAMES, Run
 
@@ -45,7 +44,7 @@ def metrics_columns(runs: list[Run]) -> list[dict]:
                 "run": run.run,
                 "part": part,
                 "mode": run.mode,
-                "journal": _journal_shown(run.journal),
+                "journal": str(run.journal),
                 "finished": bool(run.meta.get("finished", False)),
                 "layers": int(m["layers"]),
                 "t_ref_k": float(run.meta["t_ref_k"][part]),
@@ -120,9 +119,3 @@ def json_table(cols: list[dict]) -> dict:
         "columns": cols,
         "within_1pct": "|ILT - T_ref| / T_ref <= 0.01, kelvin; rise time: first layer within 1 %",
     }
-
-
-def _journal_shown(path: Path) -> str:
-    """``runs/<id>/journal.sqlite``: relative to the run's workspace, never absolute."""
-    p = Path(path)
-    return f"runs/{p.parent.name}/{p.name}" if p.parent.parent.name == "runs" else p.name
