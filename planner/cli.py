@@ -471,9 +471,25 @@ def fit_cmd(
                       f"MAPE {_fmt(li.get('mape_pct'))} % (in range {_fmt(li.get('mape_in_pct'))} %, outside {_fmt(li.get('mape_out_pct'))} %)")
         bad = summary["no_solution_layers"]
         if bad:
-            shown = ", ".join(f"{b['part']}:{b['layer']}" for b in bad[:10])
-            console.print(f"{len(bad)} layer(s) without a G solution: {shown}{' ...' if len(bad) > 10 else ''} (see model.json)")
+            by_reason: dict[str, list[dict]] = {}
+            for b in bad:
+                by_reason.setdefault(b.get("reason") or "no reason recorded", []).append(b)
+            for why, rows in by_reason.items():
+                shown = _layer_ranges(rows)
+                console.print(f"{len(rows)} layer(s) without a G solution: {shown}: {why} (see model.json)")
     _emit(as_json, summary)
+
+
+def _layer_ranges(rows: list[dict], most: int = 6) -> str:
+    """``totem:1..41, totem:97`` from [{part, layer}, ...] in order."""
+    spans: list[list] = []
+    for r in rows:
+        if spans and spans[-1][0] == r["part"] and spans[-1][2] == r["layer"] - 1:
+            spans[-1][2] = r["layer"]
+        else:
+            spans.append([r["part"], r["layer"], r["layer"]])
+    text = [f"{p}:{a}" if a == b else f"{p}:{a}..{b}" for p, a, b in spans[:most]]
+    return ", ".join(text) + (" ..." if len(spans) > most else "")
 
 
 def _fmt(v) -> str:

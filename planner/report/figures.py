@@ -294,6 +294,11 @@ def run_figure(pr: PartRun, secs: Sections | None, path: Path) -> FigureInfo:
     if np.any(pr.idt_s > 0):  # else the two are the same reading
         a.plot(xp, pre, color="#9467bd", linewidth=0.9, zorder=2, label="after the recoat, before the dwell")
     _t_ref(a, pr.t_ref_k)
+    unread = _unread_spans(pr)
+    for lo, hi in unread:  # layers without an ILT: the camera could not read the part
+        a.axvspan(lo - 0.5, hi + 0.5, facecolor="0.85", hatch="//", edgecolor="0.6", linewidth=0, zorder=0)
+    if unread:
+        a.fill_between([], [], facecolor="0.85", hatch="//", edgecolor="0.6", label=f"no camera reading: {_spans_text(unread)}")
     m = _within_text(pr)
     a.plot([], [], " ", label=m)
     _ylabel(a, "temperature [°C]")
@@ -328,7 +333,24 @@ def run_figure(pr: PartRun, secs: Sections | None, path: Path) -> FigureInfo:
     caption = ("Per layer: laser power, dwell, ILT (red: just before the exposure; purple: after the previous "
                "layer's recoat, before its dwell), cross-section area and laser energy. Shading: controller mode; "
                "dashed lines: diverging/converging transitions of the area profile.")
+    if unread:
+        caption += (f" Hatched: layers {_spans_text(unread)} have no ILT: the camera could not read the part there "
+                    "(its region of interest too small, or a camera fault; the run's journal warnings say which).")
     return _save(fig, path, path.stem, title, caption)
+
+
+def _unread_spans(pr: PartRun) -> list[tuple[int, int]]:
+    """(first, last) layer of each stretch without a measured ILT."""
+    ks = pr.layer[~np.isfinite(pr.ilt_k)].astype(int)
+    if ks.size == 0:
+        return []
+    breaks = np.flatnonzero(np.diff(ks) != 1)
+    return list(zip(np.r_[ks[0], ks[breaks + 1]].tolist(), np.r_[ks[breaks], ks[-1]].tolist()))
+
+
+def _spans_text(spans: list[tuple[int, int]], most: int = 4) -> str:
+    text = [f"{a}" if a == b else f"{a}..{b}" for a, b in spans[:most]]
+    return ", ".join(text) + (" ..." if len(spans) > most else "")
 
 
 def _within_short(pr: PartRun) -> str:

@@ -490,6 +490,29 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
         held.close()
 
 
+def _say_unreadable(journal: Journal, reader: Reader, first: int, notify) -> None:
+    """One journal warning per stretch of this session's layers whose part the camera could not
+    read at all (its region of interest too small: the totem's first 41 layers), with why; those
+    layers ran without a measured ILT (issue 17 item 11). Camera faults warn as they happen."""
+    for part in journal.meta()["parts"]:
+        pl = journal.part_layers(part)
+        layers = pl["layer"].astype(int)
+        # Layer k's ILT is the frame after layer k - 1, read through that layer's region.
+        region = {int(k): max(int(k) - 1, 1) for k in layers[(layers >= first) & ~np.isfinite(pl["ilt_k"].astype(float))]}
+        ks = np.array([k for k, r in region.items() if part in reader.rois(r)[1]], dtype=int)
+        if ks.size == 0:
+            continue
+        breaks = np.flatnonzero(np.diff(ks) != 1)
+        starts, ends = np.r_[ks[0], ks[breaks + 1]], np.r_[ks[breaks], ks[-1]]
+        for a, b in zip(starts.tolist(), ends.tolist()):
+            why = reader.rois(region[a])[1][part]
+            span = f"layer {a}" if a == b else f"layers {a}..{b}"
+            msg = (f"camera: part {part} could not be read in {span} ({why}); no ILT was measured there, the "
+                   "controller acted on the plan or the model")
+            journal.event(b, None, "warning", msg)
+            notify(f"warning: {msg}")
+
+
 def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, first: int, pending, opts: RunOptions,
            progress, notify) -> dict:
     stop_after = None if opts.max_layers is None else opts.max_layers
@@ -512,6 +535,7 @@ def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, f
                                "laser off, journal intact", exit_code=4) from None
         finally:
             machine.stop()
+    _say_unreadable(journal, reader, first, notify)
     metrics = run_metrics(journal)
     for part, pm in metrics["parts"].items():
         if pm.get("max_ilt_k") is None and journal.last_layer() > 0:

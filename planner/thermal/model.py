@@ -646,6 +646,11 @@ def g_from_ilt_pair(
     ambiguous = np.zeros(n, dtype=bool)
     finite = np.isfinite(t0) & np.isfinite(t1) & np.isfinite(a) & np.isfinite(p) & np.isfinite(te) & np.isfinite(off) & (a > 0)
     reason[~finite] = "missing or invalid input (ILT, area, power or time)"
+    # Said apart: a layer the camera could not read (a section too small for its region of
+    # interest, a camera fault) has no ILT in the log, and that is the usual reason (issue 17 item 11).
+    unread = ~np.isfinite(t0) | ~np.isfinite(t1)
+    reason[unread] = ("no measured ILT, missing (the camera could not read this layer or the next; see the run's "
+                      "journal warnings)")
     idx = np.nonzero(finite)[0]
     if idx.size:
         t0, t1, a, p, te, off = (x[idx] for x in (t0, t1, a, p, te, off))
