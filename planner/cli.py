@@ -75,6 +75,62 @@ def _value_names() -> None:
 
 _value_names()
 
+
+def _plain_coercion() -> None:
+    """Coerce plain parameters (bool, str, int, float, Path and lists of them) without pydantic.
+
+    typer 0.2x builds a pydantic TypeAdapter for every parameter it parses, and importing
+    pydantic costs 0.1-0.2 s of every command's start-up (docs/benchmarks.md, "Start-up"); our
+    parameters are all plain. Anything else keeps typer's own coercion."""
+    try:
+        from dataclasses import dataclass
+
+        from typer import core
+        from typer._click.exceptions import BadParameter
+        from typer._coercion import RuntimeParam
+    except ImportError:  # another typer: nothing to change
+        return
+    from typing import get_args, get_origin
+
+    plain = {bool: None, str: str, int: int, float: float, Path: Path}
+    names = {int: "integer", float: "number", Path: "path", str: "text", bool: "boolean"}
+
+    @dataclass(frozen=True)
+    class Plain(RuntimeParam):
+        kind: type = str
+
+        def _coerce_value(self, value, param, ctx):
+            def one(v):
+                if isinstance(v, self.kind) and not (self.kind is int and isinstance(v, bool)):
+                    return v
+                if self.kind is bool:
+                    raise BadParameter(f"{v!r} is not a valid boolean.", ctx=ctx, param=param)
+                try:
+                    return plain[self.kind](v)
+                except (TypeError, ValueError):
+                    raise BadParameter(f"{v!r} is not a valid {names[self.kind]}.", ctx=ctx, param=param) from None
+            if isinstance(value, (list, tuple)):
+                return [one(v) for v in value]
+            return one(value)
+
+    original = core._TyperParameter.get_runtime_param
+
+    def get_runtime_param(self):
+        if self._runtime_param is None:
+            d = self.type_descriptor
+            ann = d.annotation
+            item = get_args(ann)[0] if get_origin(ann) is list and len(get_args(ann)) == 1 else ann
+            info = d.parameter_info
+            if (item in plain and d.file_annotation is None and not d.is_choice and not d.is_ranged
+                    and getattr(info, "parser", None) is None and getattr(info, "click_type", None) is None):
+                self._runtime_param = Plain(annotation=ann, parameter_info=info, kind=item)
+        return original(self)
+
+    core._TyperParameter.get_runtime_param = get_runtime_param
+
+
+_plain_coercion()
+
 app = typer.Typer(
     help="Interlayer-temperature planning and control for laser powder bed fusion.",
     no_args_is_help=True,

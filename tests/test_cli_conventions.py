@@ -84,3 +84,38 @@ def test_sigterm_in_a_runs_first_seconds_stops_in_one_line(tmp_path, examples_di
         assert "Traceback" not in err
         said = [line for line in err.replace("\r", "\n").splitlines() if "stopped safely" in line]
         assert len(said) == 1, (delay, err[-2000:])
+
+
+# -- start-up (issue 17 item 7; the times are in docs/benchmarks.md, not asserted) ---------------
+
+_PROBE = """
+import atexit, sys
+atexit.register(lambda: print(sorted(m for m in {mods} if m in sys.modules), file=sys.stderr))
+sys.argv = ["planner", *{argv}]
+from planner._entry import main
+main()
+"""
+
+
+def _loaded(argv, mods, env):
+    import os
+
+    code = _PROBE.format(mods=repr(mods), argv=repr(argv))
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, **env})
+    return proc, proc.stderr.strip().splitlines()[-1]
+
+
+def test_help_is_printed_from_the_cache_without_typer(tmp_path):
+    env = {"XDG_CACHE_HOME": str(tmp_path), "COLUMNS": "100"}
+    first, _ = _loaded(["slice", "--help"], ("typer",), env)
+    again, loaded = _loaded(["slice", "--help"], ("typer", "numpy"), env)
+    assert first.returncode == again.returncode == 0
+    assert again.stdout == first.stdout and "PART.stl" in again.stdout
+    assert loaded == "[]"
+
+
+def test_slicing_a_clean_stl_imports_neither_trimesh_scipy_nor_pydantic(tmp_path, examples_dir):
+    argv = ["slice", str(examples_dir / "totem.stl"), "--work", str(tmp_path)]
+    proc, loaded = _loaded(argv, ("trimesh", "scipy", "pydantic", "matplotlib", "casadi"), {})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert loaded == "[]"

@@ -319,8 +319,6 @@ def load_part(
     """Read, check, repair where possible, scale to mm, drop onto the plate, offset in x, y.
 
     plate_mm: the plate's side [mm], for telling a part in metres from one in inches."""
-    import trimesh  # heavy: only when slicing
-
     from planner.workspace import sha256_file
 
     path = Path(path)
@@ -340,36 +338,17 @@ def load_part(
     try:
         vertices, faces, corner_of, unit_known = _read_mesh(path, notes)
         _check_finite(path, vertices, corner_of)
-        mesh = trimesh.Trimesh(vertices, faces, process=True)
+        clean = _clean_solid(vertices, faces, notes)
+        if clean is None:
+            solid, shells, extents = _repaired(path, vertices, faces, notes)
+        else:
+            solid, shells = clean
+            box = solid.bounding_box()
+            extents = np.array(box[3:], float) - np.array(box[:3], float)
     except MemoryError:
         raise PlannerError(f"{path}: ran out of memory reading {triangles:,} triangles; decimate the mesh or "
                            "lower slicing.max_memory_fraction to be refused earlier") from None
-    if len(mesh.faces) == 0:
-        raise PlannerError(f"{path}: contains no triangles")
 
-    degenerate = ~mesh.nondegenerate_faces()
-    if degenerate.any():
-        mesh.update_faces(~degenerate)
-        mesh.remove_unreferenced_vertices()
-        notes.append(f"removed {int(degenerate.sum())} degenerate triangles")
-
-    if not mesh.is_watertight:
-        open_edges = _open_edge_count(mesh)
-        before = len(mesh.faces)
-        trimesh.repair.fill_holes(mesh)
-        if not mesh.is_watertight:
-            why = (f"{open_edges} open edges" if open_edges else
-                   "no open edges, but edges shared by more than two triangles or a surface without volume")
-            raise PlannerError(
-                f"{path}: mesh is not watertight ({why}) and filling holes did not close it; "
-                "repair it in CAD or a mesh tool"
-            )
-        notes.append(f"mesh was not watertight ({open_edges} open edges); repaired by adding {len(mesh.faces) - before} triangles")
-    if mesh.volume < 0:
-        mesh.invert()
-        notes.append("triangles were oriented inside out; flipped")
-
-    extents = mesh.extents.astype(float)
     if unit_known:  # 3MF: read in mm already
         if units not in (None, "mm"):
             notes.append(f"the 3MF file says its unit (read as mm); --units {units} ignored")
@@ -387,10 +366,8 @@ def load_part(
         units = "mm"
     scale = UNIT_SCALE_TO_MM[units]
     if scale != 1.0:
-        mesh.apply_scale(scale)
+        solid = solid.scale((scale, scale, scale))
         notes.append(f"scaled from {units} to mm (x{scale:g})")
-
-    solid, shells = _to_manifold(mesh, path)
     if shells > 1:
         notes.append(f"{shells} shells; sliced as their union")
 
@@ -419,6 +396,72 @@ def load_part(
         translation_mm=(dx, dy, dz),
         scale_to_mm=scale,
     )
+
+
+def _clean_solid(vertices: np.ndarray, faces: np.ndarray, notes: list[str]):
+    """(manifold3d solid, shells) straight from the triangles when they already close into a
+    solid once exact duplicate vertices are merged (an exported CAD part's usual state), else
+    None and trimesh repairs it (:func:`_repaired`). Skipping trimesh here skips its import
+    (scipy.spatial: most of a small slice's start-up, docs/benchmarks.md)."""
+    import manifold3d as m3
+
+    v = np.ascontiguousarray(vertices, dtype=np.float32)
+    if len(v) == 0 or len(faces) == 0:
+        return None
+    # exact duplicates only: a near-duplicate (float noise) leaves the mesh open, and trimesh merges it
+    key = np.ascontiguousarray(v).view(np.dtype((np.void, 12))).ravel()
+    uniq, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    f = inverse.reshape(-1)[np.asarray(faces, np.int64)].reshape(-1, 3)
+    pts = v[first]
+    degenerate = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
+    if degenerate.any():
+        f = f[~degenerate]
+    solid = m3.Manifold(m3.Mesh(vert_properties=pts, tri_verts=f.astype(np.uint32)))
+    if solid.status() != m3.Error.NoError or solid.is_empty():
+        return None
+    if degenerate.any():
+        notes.append(f"removed {int(degenerate.sum())} degenerate triangles")
+    if solid.volume() < 0:
+        solid = m3.Manifold(m3.Mesh(vert_properties=pts, tri_verts=f[:, ::-1].astype(np.uint32)))
+        notes.append("triangles were oriented inside out; flipped")
+    bodies = solid.decompose()
+    if len(bodies) > 1:
+        return m3.Manifold.batch_boolean(bodies, m3.OpType.Add), len(bodies)
+    return solid, 1
+
+
+def _repaired(path: Path, vertices: np.ndarray, faces: np.ndarray, notes: list[str]):
+    """(solid, shells, extents [file units]) of a mesh that needs trimesh: merged, degenerate
+    triangles removed, holes filled, turned outside out; one line naming the file if it cannot be."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(vertices, faces, process=True)
+    if len(mesh.faces) == 0:
+        raise PlannerError(f"{path}: contains no triangles")
+    degenerate = ~mesh.nondegenerate_faces()
+    if degenerate.any():
+        mesh.update_faces(~degenerate)
+        mesh.remove_unreferenced_vertices()
+        notes.append(f"removed {int(degenerate.sum())} degenerate triangles")
+
+    if not mesh.is_watertight:
+        open_edges = _open_edge_count(mesh)
+        before = len(mesh.faces)
+        trimesh.repair.fill_holes(mesh)
+        if not mesh.is_watertight:
+            why = (f"{open_edges} open edges" if open_edges else
+                   "no open edges, but edges shared by more than two triangles or a surface without volume")
+            raise PlannerError(
+                f"{path}: mesh is not watertight ({why}) and filling holes did not close it; "
+                "repair it in CAD or a mesh tool"
+            )
+        notes.append(f"mesh was not watertight ({open_edges} open edges); repaired by adding {len(mesh.faces) - before} triangles")
+    if mesh.volume < 0:
+        mesh.invert()
+        notes.append("triangles were oriented inside out; flipped")
+
+    solid, shells = _to_manifold(mesh, path)
+    return solid, shells, mesh.extents.astype(float)
 
 
 def _open_edge_count(mesh) -> int:

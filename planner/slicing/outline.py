@@ -23,8 +23,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 
 @dataclass(frozen=True)
@@ -130,9 +128,7 @@ def plane_outline(vertices_mm: np.ndarray, faces: np.ndarray, z_mm: np.ndarray) 
         at = np.searchsorted(start_key[order], end_key).clip(max=e - 1)
         successor = order[at]
         closed = start_key[successor] == end_key  # False only on an open (broken) mesh
-        i = np.flatnonzero(closed)
-        graph = coo_matrix((np.ones(i.size), (i, successor[i])), shape=(e, e))
-        n_comp, label = connected_components(graph, directed=False)
+        n_comp, label = _components(successor, closed)
         # A plane touching a peak or a pit yields zero-length segments only: not a loop.
         comp_length = np.bincount(label, weights=length, minlength=n_comp)
         comp_layer = np.zeros(n_comp, dtype=np.int64)
@@ -140,3 +136,27 @@ def plane_outline(vertices_mm: np.ndarray, faces: np.ndarray, z_mm: np.ndarray) 
         real = comp_length > 1e-12 * float(length.max()) if length.max() > 0 else np.zeros(n_comp, bool)
         loops = np.bincount(comp_layer[real], minlength=n_layers).astype(np.int64)
     return Outline(z, segments, layer.astype(np.int64), area, perimeter, loops)
+
+
+def _components(successor: np.ndarray, closed: np.ndarray) -> tuple[int, np.ndarray]:
+    """(count, label) of the loops the successor map (E,) forms. On a closed mesh it is a
+    permutation, whose cycles are the loops: each segment's label becomes the least index on
+    its cycle by pointer doubling (log2 of the longest loop steps, numpy only: scipy.sparse's
+    import was most of a small part's slicing time). An open mesh's paths go to scipy."""
+    if not closed.all():
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        i = np.flatnonzero(closed)
+        e = len(successor)
+        graph = coo_matrix((np.ones(i.size), (i, successor[i])), shape=(e, e))
+        return connected_components(graph, directed=False)
+    label = np.arange(len(successor))
+    jump = successor.copy()
+    while True:
+        new = np.minimum(label, label[jump])
+        if np.array_equal(new, label):
+            break
+        label, jump = new, jump[jump]
+    roots, label = np.unique(label, return_inverse=True)
+    return len(roots), label.reshape(-1)

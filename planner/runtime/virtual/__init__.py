@@ -5,8 +5,19 @@ cross-sections, supports, plate, powder, radiation and temperature-dependent 316
 fitting and control are tested against physics the planner does not assume.
 """
 
-from planner.runtime.virtual.openloop import OpenLoopRun, simulate_open_loop
 from planner.runtime.virtual.params import VirtualParams
-from planner.runtime.virtual.plate import EnergyBalance, PlateState, VirtualPlate
 
 __all__ = ["EnergyBalance", "OpenLoopRun", "PlateState", "VirtualParams", "VirtualPlate", "simulate_open_loop"]
+
+# The simulation (scipy.linalg) is imported on first use: the config's [virtual] section needs
+# only VirtualParams, and every command reads the config (planner slice's start-up).
+_LAZY = {"OpenLoopRun": "openloop", "simulate_open_loop": "openloop", "EnergyBalance": "plate",
+         "PlateState": "plate", "VirtualPlate": "plate"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f"planner.runtime.virtual.{_LAZY[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
