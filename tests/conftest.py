@@ -26,5 +26,6 @@ def examples_dir() -> Path:
 @pytest.fixture(scope="session")
 def meshes_dir() -> Path:
     if not MESHES.exists():
-        pytest.skip("shared/meshes not beside the checkout")
+        pytest.skip(f"needs the real-world test meshes in {MESHES} (../shared/meshes beside the checkout); "
+                    "not there, so this test did not run")
     return MESHES

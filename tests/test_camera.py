@@ -418,7 +418,8 @@ def test_load_frame_errors(tmp_path):
 
 
 def test_load_tiff_frame(tmp_path):
-    tifffile = pytest.importorskip("tifffile")
+    tifffile = pytest.importorskip("tifffile", reason="TIFF frames need the optional tifffile package "
+                                                      "(pip install tifffile); not installed, so not tested")
     frame = _clean()
     tifffile.imwrite(tmp_path / "snap.tiff", frame)
     assert np.array_equal(load_frame(tmp_path / "snap.tiff", P), frame)
