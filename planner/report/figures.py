@@ -84,8 +84,16 @@ def _figure(rows: list[str], cols: int = 1, sharey_rows: bool = False, row_in: f
     return fig, axs
 
 
+# A title longer than this (a long run id) runs into the two-column key at the top right (seen at
+# 88 characters in tests/test_report_browser.py's figure): it is cut,
+# and the full id stays in the subtitle's journal path.
+TITLE_CHARS = 56
+
+
 def _title(fig, title: str, subtitle: str = "") -> None:
     w, h = fig.get_size_inches()
+    if len(title) > TITLE_CHARS:
+        title = title[: TITLE_CHARS - 1] + "…"
     fig.text(LEFT_IN / w, 1 - 0.22 / h, title, ha="left", va="top", fontsize=11.5, weight="bold")
     if subtitle:
         fig.text(LEFT_IN / w, 1 - 0.50 / h, subtitle, ha="left", va="top", fontsize=8.5, color="0.3")
@@ -212,7 +220,10 @@ def _celsius(k):
 
 def _t_ref(ax, t_ref_k: float, label: bool = True) -> None:
     lo, hi = (t_ref_k * 0.99 - C0, t_ref_k * 1.01 - C0)
-    ax.axhspan(lo, hi, color="0.5", alpha=0.13, linewidth=0, zorder=0.5)
+    # ±1 % is ±9 K on a 500 K axis: a faint fill alone vanished, so its edges are drawn too
+    ax.axhspan(lo, hi, facecolor="#2ca02c", alpha=0.22, linewidth=0, zorder=0.5)
+    for edge in (lo, hi):
+        ax.axhline(edge, color="#2ca02c", linewidth=0.6, alpha=0.8, zorder=0.6)
     ax.axhline(t_ref_k - C0, color="black", linestyle=":", linewidth=0.9,
                label=f"T_ref {t_ref_k - C0:.0f} °C, band ±1 % (±{0.01 * t_ref_k:.1f} K)" if label else None)
 
@@ -241,8 +252,12 @@ def _save(fig, path: Path, name: str, title: str, caption: str) -> FigureInfo:
     panels = tuple(ax.get_label() for ax in fig.axes)
     w, h = fig.get_size_inches()
     with atomic_files(Path(path)) as (tmp,):
-        fig.savefig(tmp, format="png", dpi=DPI)
-    return FigureInfo(name, Path(path), title, caption, panels, int(round(w * DPI)), int(round(h * DPI)))
+        # tight: a long tick or axis label grows the image instead of being cut at its edge
+        fig.savefig(tmp, format="png", dpi=DPI, bbox_inches="tight", pad_inches=0.08)
+    with open(path, "rb") as fh:  # the PNG's own size (IHDR), which tight cropping sets
+        head = fh.read(24)
+    width, height = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    return FigureInfo(name, Path(path), title, caption, panels, width, height)
 
 
 def run_colors(runs: list[PartRun]) -> list[str]:

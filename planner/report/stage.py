@@ -89,9 +89,17 @@ def run_report(workspace: Workspace, cfg: Config, runs: list[str] | None = None,
     from planner.report.html import page
 
     header, body = table_rows(cols)
-    intro = [f"workspace {workspace.root.name or workspace.root}", "runs: " + ", ".join(f"{r.run} ({r.mode})" for r in loaded)]
-    html_text = page("planner report", intro, [("Metrics", header, body, "Numbers from each run's journal "
-                     "(run_metrics); metrics.json holds them unrounded, in kelvin.")], figs, notes)
+    import planner
+
+    intro = [f"planner {planner.__version__}; workspace {workspace.root.name or workspace.root}",
+             "runs: " + ", ".join(f"{r.run} ({r.mode})" for r in loaded)]
+    tables = [("Metrics", header, body, "Numbers from each run's journal "
+               "(run_metrics); metrics.json holds them unrounded, in kelvin.")]
+    plan_table = _plan_against_runs(workspace, loaded)
+    if plan_table is not None:
+        tables.append(plan_table)
+    tables.append(_provenance(workspace, loaded))
+    html_text = page("planner report", intro, tables, figs, notes)
     write_text_atomic(out_dir / "report.html", html_text)
     return {
         "report": str(out_dir),
@@ -105,6 +113,75 @@ def run_report(workspace: Workspace, cfg: Config, runs: list[str] | None = None,
         "notes": notes,
         "seconds": time.perf_counter() - t0,
     }
+
+
+# -- what the page was made from ----------------------------------------------------------------
+
+
+def _short_sha(value) -> str:
+    return str(value)[:12] if value else "-"
+
+
+def _provenance(workspace: Workspace, loaded: list[Run]) -> tuple[str, list[str], list[list[str]], str]:
+    """Version, config, seed, model and input hashes of every run, from its journal."""
+    import hashlib
+
+    def config_sha(meta) -> str:
+        cfg = meta.get("config")
+        return hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest() if cfg else ""
+
+    rows = {"planner version": lambda m: str(m.get("planner_version", "-")),
+            "mode": lambda m: str(m.get("mode", "-")),
+            "seed": lambda m: str(m.get("seed", "-")),
+            "machine": lambda m: str(m.get("machine") or "virtual"),
+            "config": lambda m: f"{Path(str(m.get('config_source', '-'))).name} (sha256 {_short_sha(config_sha(m))})"}
+    names = sorted({n for r in loaded for n in (r.meta.get("inputs") or {})})
+    for n in names:
+        rows[f"{n} sha256"] = (lambda name: lambda m: _short_sha((m.get("inputs") or {}).get(name)) if
+                               (m.get("inputs") or {}).get(name) else "- (built-in default)")(n)
+    if not names:
+        rows["layers.csv sha256"] = lambda m: _short_sha(m.get("layers_sha256"))
+        rows["plan.csv sha256"] = lambda m: _short_sha(m.get("plan_sha256"))
+    header = [""] + [r.run for r in loaded]
+    body = [[label] + [fn(r.meta) for r in loaded] for label, fn in rows.items()]
+    return ("Made from", header, body, "From each run's journal: the planner that ran it, its config (sha256 of "
+            "the config as the run used it) and the SHA-256 (first 12 hex digits) of every workspace file it read; "
+            "'built-in default' where the file was absent and the shipped model stood in.")
+
+
+def _plan_against_runs(workspace: Workspace, loaded: list[Run]):
+    """plan.json's totals beside the runs' (those the plan drove are marked)."""
+    plan_json = workspace.path("plan.json")
+    plan_csv = workspace.path("plan.csv")
+    if not plan_json.exists() or not plan_csv.exists():
+        return None
+    try:
+        s = json.loads(plan_json.read_text())["summary"]
+    except (OSError, ValueError, KeyError):
+        return None
+    sha = sha256_file(plan_csv)
+    header = ["", "plan (plan.json)"] + [f"{r.run}{' (this plan)' if r.meta.get('plan_sha256') == sha else ''}"
+                                         for r in loaded]
+    metrics = {r.run: (r.metrics or {}) for r in loaded}
+
+    def f(v, fmt):
+        return "-" if v is None else format(v, fmt)
+
+    body = [
+        ["total dwell [min]", f(s.get("total_idt_min"), ".2f")]
+        + [f(metrics[r.run].get("total_idt_min"), ".2f") for r in loaded],
+        ["energy [kJ]", f(s.get("energy_kj"), ".1f")] + [f(metrics[r.run].get("energy_kj"), ".1f") for r in loaded],
+        ["build time [h]", f(s.get("build_time_h"), ".2f")]
+        + [f(metrics[r.run].get("build_time_h"), ".2f") for r in loaded],
+        ["model", f"{Path(str((s.get('model') or {}).get('source', '-'))).name} "
+                  f"({(s.get('model') or {}).get('family', '-')})"] + ["" for _ in loaded],
+        ["layers outside the ±1 % band", str(s.get("layers_outside_1pct", "-"))]
+        + [str(metrics[r.run]["layers"] - metrics[r.run]["layers_within_1pct"])
+           if metrics[r.run].get("layers_within_1pct") is not None else "-" for r in loaded],
+    ]
+    return ("Plan and runs", header, body, "The plan's totals are its model's prediction (plan.json); the runs' are "
+            "what their journals recorded. 'this plan': the run was driven by this plan.csv (same SHA-256). The "
+            "plan counts tracked layers after the buffer, the runs every layer.")
 
 
 # -- the plan -----------------------------------------------------------------------------------
