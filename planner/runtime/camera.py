@@ -788,8 +788,11 @@ def save_frame(path, frame: np.ndarray) -> Path:
     return path
 
 
-def load_frame(path, params: CameraParams = CameraParams()) -> np.ndarray:
-    """A frame file (.npy; .tif/.tiff with tifffile) -> (H, W) float32 radiant temperature [K]."""
+def load_frame(path, params: CameraParams = CameraParams(), dtype: str | None = None) -> np.ndarray:
+    """A frame file (.npy; .tif/.tiff with tifffile) -> (H, W) float32 radiant temperature [K].
+
+    ``dtype``: what the file must hold (the machine's handshake says it, float32 by default): an
+    int16 or uint8 frame is counts or a colour map, not kelvin, and was read as kelvin."""
     path = Path(path)
     suffix = path.suffix.lower()
     try:
@@ -811,6 +814,9 @@ def load_frame(path, params: CameraParams = CameraParams()) -> np.ndarray:
         raise PlannerError(f"{path}: not a readable {suffix} frame ({exc.__class__.__name__}: {exc})") from None
     if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiu":
         raise PlannerError(f"{path}: frame holds {getattr(arr, 'dtype', type(arr).__name__)}, expected temperatures")
+    if dtype is not None and arr.dtype != np.dtype(dtype):
+        raise PlannerError(f"{path}: frame holds {arr.dtype}, the machine's handshake says {dtype} (radiant K); "
+                           "not read as kelvin")
     shape = (params.height_px, params.width_px)
     if arr.shape != shape:
         raise PlannerError(

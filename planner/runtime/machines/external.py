@@ -30,6 +30,7 @@ from planner.runtime.machines.base import Capabilities, LayerDone, MachineError,
 
 EXIT_GRACE_S = 5.0  # after stdin closes, before SIGTERM
 KILL_GRACE_S = 2.0  # after SIGTERM, before SIGKILL
+MAX_WAIT_SLICE_S = 60.0  # the longest single wait for a line; a longer deadline is waited in slices
 STOP_AFTER_FAULT_S = 2.0  # a machine that just failed gets this long to acknowledge stop
 INTERRUPT_POLL_S = 0.1  # how often a hold in progress looks for a stop request
 
@@ -158,7 +159,9 @@ class ExternalMachine:
                 raise MachineError(f"{self._who}: no reply to {where} within {now - t0:.1f} s ({why}); "
                                    f"{self._logref()}")
             try:
-                raw = self._lines.get(timeout=wait)
+                # In slices: a machine may advertise any timeout (1e300 s), and a lock's wait
+                # overflows past ~2**63 ns (OverflowError: timestamp out of range).
+                raw = self._lines.get(timeout=min(wait, MAX_WAIT_SLICE_S))
             except queue.Empty:
                 continue
             if raw is None:
@@ -274,7 +277,8 @@ class ExternalMachine:
         frame = None
         if res["frame"] is not None:
             try:
-                frame = cam.load_frame(res["frame"], self.cfg.camera)
+                frame = cam.load_frame(res["frame"], self.cfg.camera,
+                                       dtype=self.info.frame_dtype if self.info is not None else None)
             except PlannerError as exc:
                 # An unreadable frame is a camera fault like a dropped one: the run loop retries.
                 self._note(f"frame dropped: {exc.message}")

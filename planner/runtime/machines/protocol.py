@@ -247,6 +247,7 @@ class MachineInfo:
     state: bool = False
     frame_shape: tuple[int, int] | None = None
     frame_formats: tuple[str, ...] = ("npy",)
+    frame_dtype: str = "float32"  # what every frame file must hold (radiant K)
     latencies_s: dict[str, float] = field(default_factory=dict)
     heartbeat_s: float = 0.0
     timeouts_s: dict[str, float] = field(default_factory=dict)
@@ -277,11 +278,16 @@ def parse_hello(msg: dict) -> MachineInfo:
     if shape is not None and not (isinstance(shape, list) and len(shape) == 2 and all(_type_ok(v, "int") for v in shape)):
         raise ProtocolError(f"{where}: capabilities.frame.shape must be [height, width], got {_short(shape)}")
     formats = frame.get("formats", ["npy"]) if isinstance(frame, dict) else ["npy"]
+    dtype = frame.get("dtype", "float32") if isinstance(frame, dict) else "float32"
+    if dtype not in ("float32", "float64"):
+        raise ProtocolError(f"{where}: capabilities.frame.dtype {_short(dtype)}: frames hold radiant temperature "
+                            "in K, expected 'float32' (or 'float64')")
     return MachineInfo(
         name=msg["machine"], protocol=msg["protocol"], parts=by_id,
         power_min_w=float(power[0]), power_max_w=float(power[1]), clock=clock, state=caps.get("state") is True,
         frame_shape=tuple(shape) if shape is not None else None,
         frame_formats=tuple(str(f) for f in formats) if isinstance(formats, list) else ("npy",),
+        frame_dtype=dtype,
         latencies_s=_numbers(caps.get("latencies_s"), f"{where}: capabilities.latencies_s"),
         heartbeat_s=_number(caps.get("heartbeat_s", 0.0), f"{where}: capabilities.heartbeat_s"),
         timeouts_s=_numbers(caps.get("timeouts_s"), f"{where}: capabilities.timeouts_s", positive=True),
