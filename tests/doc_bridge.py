@@ -3,7 +3,11 @@
 holds and warms with power. It renders each frame through the planner's configured camera at
 the plate positions layers.json records, and appends what it rendered to TRUTH (JSON lines).
 
-    python doc_bridge.py WORK FRAMES TRUTH
+    python doc_bridge.py WORK FRAMES TRUTH [FAULT:LAYER]
+
+FAULT (tests/test_machine_faults.py) breaks the protocol at that layer's run_layer (nan,
+wrong-id, garbage, truncated, stdout-log, die), set_power (refuse-power) or the snapshots after
+it (future-frame). Every request's op is appended to TRUTH.ops.
 """
 
 import csv
@@ -17,6 +21,9 @@ import numpy as np
 from planner.runtime.camera import CameraParams, calibration, camera_homography, px_to_mm
 
 work, frames, truth_path = sys.argv[1:4]
+fault, fault_layer = (sys.argv[4].split(":") + ["0"])[:2] if len(sys.argv) > 4 else ("", "0")
+fault_layer = int(fault_layer)
+ops_log = open(truth_path + ".ops", "a")
 config = json.loads(subprocess.run([sys.executable, "-m", "planner", "config", "show", "--json", "--work", work],
                                    capture_output=True, text=True, check=True).stdout)["config"]
 cam = CameraParams(**config["camera"])
@@ -52,6 +59,28 @@ def error(req, code, message):
 for line in sys.stdin:
     req = json.loads(line)
     op = req.get("op")
+    ops_log.write(f"{op}\n")
+    ops_log.flush()
+    if op == "set_power" and fault == "refuse-power" and layer == fault_layer:
+        error(req, "machine_fault", "laser interlock open")
+        continue
+    if op == "run_layer" and layer == fault_layer and fault in ("nan", "wrong-id", "garbage", "truncated",
+                                                                 "stdout-log", "die"):
+        if fault == "die":
+            sys.exit(3)
+        if fault == "nan":
+            print(json.dumps({"id": req["id"], "ok": True, "time_s": float("nan"), "layer": layer}), flush=True)
+        elif fault == "wrong-id":
+            print(json.dumps({"id": req["id"] + 7, "ok": True, "time_s": t}), flush=True)
+        elif fault == "garbage":
+            print("Welcome to the printer!", flush=True)
+        elif fault == "truncated":
+            sys.stdout.write('{"id": %d, "ok": tr' % req["id"])
+            sys.stdout.flush()
+            sys.exit(0)
+        elif fault == "stdout-log":
+            print("layer started", flush=True)
+        continue
     if op == "hello":
         caps = {"parts": [{"id": p, "layers": n_layers[p]} for p in parts], "bounds": {"power_w": [140.0, 200.0]},
                 "clock": "simulated", "state": False,
@@ -105,7 +134,8 @@ for line in sys.stdin:
         os.replace(path + ".tmp.npy", path)
         truth.write(json.dumps({"layer": layer - 1, "seq": seq, "temp_k": temp, "time_s": t}) + "\n")
         truth.flush()
-        reply(req, frame=path, frame_time_s=t, seq=seq)
+        stamp = t + 100.0 if fault == "future-frame" and layer - 1 == fault_layer else t
+        reply(req, frame=path, frame_time_s=stamp, seq=seq)
         seq, shots = seq + 1, shots + 1
     elif op == "ping":
         reply(req, status=status, layer=layer)

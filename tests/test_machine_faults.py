@@ -101,3 +101,70 @@ def test_a_handshake_announcing_integer_frames_is_refused(table, fake):
     log = re.search(r"machine log (\S+?);?(?: |$)", msg)
     if log:  # kept for the user since the message cites it; the test has read it
         Path(log.group(1)).unlink()
+
+
+# -- faults in the middle of a build, through `planner run` -------------------------------------
+
+BRIDGE = __import__("pathlib").Path(__file__).with_name("doc_bridge.py")
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory, examples_dir):
+    w = tmp_path_factory.mktemp("faultrun")
+    res = runner.invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(w)])
+    assert res.exit_code == 0, res.output
+    return w
+
+
+def _run(work, tmp_path, fault, run_id):
+    import subprocess
+
+    truth = tmp_path / f"{run_id}.jsonl"
+    bridge = shlex.join([sys.executable, str(BRIDGE), str(work), str(tmp_path / "frames"), str(truth), fault])
+    proc = subprocess.run([sys.executable, "-m", "planner", "run", "--static-idt", "2", "--work", str(work),
+                           "--id", run_id, "--machine", "exec:" + bridge], capture_output=True, text=True, timeout=300)
+    ops = (tmp_path / f"{run_id}.jsonl.ops").read_text().split()
+    return proc, ops
+
+
+@pytest.mark.parametrize("fault, words", [
+    ("nan:5", "NaN is not valid JSON"),
+    ("wrong-id:5", "reply for request"),
+    ("garbage:5", "a line that breaks the protocol: not JSON"),
+    ("truncated:5", "a line that breaks the protocol: not JSON"),
+    ("stdout-log:5", "a line that breaks the protocol"),
+    ("refuse-power:5", "machine_fault: laser interlock open"),
+    ("die:5", "exited with code 3"),
+])
+def test_a_fault_mid_build_stops_in_one_line_laser_off_journal_intact(work, tmp_path, fault, words):
+    import re
+    from pathlib import Path
+
+    from planner.runtime.journal import Journal
+
+    run_id = "f-" + fault.split(":")[0]
+    proc, ops = _run(work, tmp_path, fault, run_id)
+    assert proc.returncode == 4, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr
+    lines = [s for s in proc.stderr.replace("\r", "\n").splitlines() if s.startswith("planner: ")]
+    assert len(lines) == 1 and words in lines[0] and lines[0].endswith("laser off, journal intact"), lines
+    with Journal(work / "runs" / run_id / "journal.sqlite") as j:
+        assert j.last_layer() == 4
+    if "exited" not in words and "truncated" not in fault:
+        assert ops[-1] == "stop"  # the machine was still there: stop sent
+    log = re.search(r"machine log (\S+?);?(?: |$)", lines[0])
+    if log:
+        Path(log.group(1)).unlink()
+
+
+def test_a_frame_from_the_future_is_read_around_with_a_warning(work, tmp_path):
+    from planner.runtime.journal import Journal
+
+    proc, ops = _run(work, tmp_path, "future-frame:5", "f-future")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    with Journal(work / "runs" / "f-future" / "journal.sqlite") as j:
+        events = [str(e) for e in j.events()]
+        snaps = j.snapshots()
+    assert any("after the request" in e for e in events), events[:10]
+    faults = set(np.asarray(snaps["fault"]).tolist())
+    assert "late" in faults

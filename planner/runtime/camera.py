@@ -697,6 +697,11 @@ def read_ilt(frame, rois: Sequence[Roi], calib: Calibration, *, params: CameraPa
         return _all_fault(rois, BAD_FRAME, f"frame is {what}, expected a {shape[0]} x {shape[1]} array of temperatures")
     if frame_time_s is not None and request_time_s is not None:
         age = request_time_s - frame_time_s
+        if age < -params.max_frame_age_s:
+            # Taken after it was asked for: the machine's clock and its camera's disagree, so
+            # the frame may be from any time (the next layer's, before the recoat).
+            return _all_fault(rois, LATE, f"frame time is {-age:.2f} s after the request (the machine's "
+                                          "camera clock runs ahead of its own; frame not used)")
         if not age <= params.max_frame_age_s:  # also catches a NaN time stamp
             return _all_fault(rois, LATE, f"frame is {age:.2f} s older than its request "
                                           f"(camera.max_frame_age_s = {params.max_frame_age_s:g})")
