@@ -1059,7 +1059,7 @@ def main() -> None:
             raise
         if type(exc).__name__ == "NoArgsIsHelpError":
             print(exc.format_message(), file=sys.stderr)
-            sys.exit(0 if len(sys.argv) <= 1 else 2)
+            sys.exit(exc.exit_code)  # as click: 2, help shown for a bare command
         ctx = getattr(exc, "ctx", None)
         where = f" (see `{ctx.command_path} --help`)" if ctx is not None else ""
         message = f"{exc.format_message()}{where}"

@@ -119,8 +119,9 @@ def test_error_reply_stops_the_run_in_one_line(ws, prefix, tmp_path):
     cmd = served(ws, "--fail-at-layer", 4, "--transcript", t)
     res = runner.invoke(app, ["run", "--static-idt", "2", "--work", str(ws.root), "--id", "err", "--json",
                               "--machine", cmd])
-    assert res.exit_code == 4 and res.stdout == ""
-    line = res.output.strip()
+    assert res.exit_code == 4
+    assert json.loads(res.stdout)["exit_code"] == 4  # with --json the error is one object on stdout too
+    line = res.stderr.strip()
     assert line.count("\n") == 0 and line.startswith("planner: run err: machine virtual: run_layer (layer 4) failed: "
                                                      "machine_fault: virtual machine: injected fault at layer 4")
     assert dump(ws, "err") == prefix

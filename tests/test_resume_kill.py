@@ -123,7 +123,7 @@ def test_sigterm_in_a_long_dwell_stops_at_once_and_resumes_to_the_uninterrupted_
     proc.send_signal(signal.SIGTERM)
     err = proc.communicate(timeout=60)[1]
     stopped_after_s = time.monotonic() - t0
-    assert proc.returncode == 130, err
+    assert proc.returncode == 143, err  # SIGTERM's code (README: exit codes); Ctrl-C's is 130
     assert stopped_after_s < 2.0, f"took {stopped_after_s:.1f} s to stop"
     said = " ".join(err.split())  # the console wraps long lines
     assert "stopped safely after layer 1, laser off (layer 2 was stopped in its dwell: resuming builds it " \

@@ -25,14 +25,19 @@ class PartSpec:
     place: str | tuple[float, float] | None = None  # "keep", "center", (x, y) [mm]; None: keep if it fits
 
 
-def parse_offset(text: str) -> tuple[float, float]:
+def _xy_mm(text: str, option: str, expected: str) -> tuple[float, float]:
+    """``X,Y`` [mm] of an option, or one line naming the option, the value and what was expected."""
     try:
         x, y = (float(v) for v in text.split(","))
     except ValueError:
-        raise PlannerError(f"--offset {text!r}: expected X,Y in mm, e.g. 40,0") from None
+        raise PlannerError(f"{option} {text!r}: expected {expected}") from None
     if not (np.isfinite(x) and np.isfinite(y)):
-        raise PlannerError(f"--offset {text!r}: expected finite numbers")
+        raise PlannerError(f"{option} {text!r}: expected finite numbers")
     return x, y
+
+
+def parse_offset(text: str) -> tuple[float, float]:
+    return _xy_mm(text, "--offset", "X,Y in mm, e.g. 40,0")
 
 
 def parse_place(text: str) -> str | tuple[float, float]:
@@ -40,13 +45,7 @@ def parse_place(text: str) -> str | tuple[float, float]:
     word = text.strip().lower()
     if word in ("center", "centre", "keep"):
         return "center" if word != "keep" else "keep"
-    try:
-        x, y = (float(v) for v in word.split(","))
-    except ValueError:
-        raise PlannerError(f"--place {text!r}: expected center, keep or X,Y in mm (where the part's centre goes)") from None
-    if not (np.isfinite(x) and np.isfinite(y)):
-        raise PlannerError(f"--place {text!r}: expected finite numbers")
-    return x, y
+    return _xy_mm(text, "--place", "center, keep or X,Y in mm (where the part's centre goes)")
 
 
 _ID_SEPARATORS = ("=", ",", "/", "\\")
