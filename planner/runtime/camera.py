@@ -697,6 +697,11 @@ def read_ilt(frame, rois: Sequence[Roi], calib: Calibration, *, params: CameraPa
         return _all_fault(rois, BAD_FRAME, f"frame is {what}, expected a {shape[0]} x {shape[1]} array of temperatures")
     if frame_time_s is not None and request_time_s is not None:
         age = request_time_s - frame_time_s
+        if age < -params.max_frame_age_s:
+            # Taken after it was asked for: the machine's clock and its camera's disagree, so
+            # the frame may be from any time (the next layer's, before the recoat).
+            return _all_fault(rois, LATE, f"frame time is {-age:.2f} s after the request (the machine's "
+                                          "camera clock runs ahead of its own; frame not used)")
         if not age <= params.max_frame_age_s:  # also catches a NaN time stamp
             return _all_fault(rois, LATE, f"frame is {age:.2f} s older than its request "
                                           f"(camera.max_frame_age_s = {params.max_frame_age_s:g})")
@@ -788,8 +793,11 @@ def save_frame(path, frame: np.ndarray) -> Path:
     return path
 
 
-def load_frame(path, params: CameraParams = CameraParams()) -> np.ndarray:
-    """A frame file (.npy; .tif/.tiff with tifffile) -> (H, W) float32 radiant temperature [K]."""
+def load_frame(path, params: CameraParams = CameraParams(), dtype: str | None = None) -> np.ndarray:
+    """A frame file (.npy; .tif/.tiff with tifffile) -> (H, W) float32 radiant temperature [K].
+
+    ``dtype``: what the file must hold (the machine's handshake says it, float32 by default): an
+    int16 or uint8 frame is counts or a colour map, not kelvin, and was read as kelvin."""
     path = Path(path)
     suffix = path.suffix.lower()
     try:
@@ -811,6 +819,9 @@ def load_frame(path, params: CameraParams = CameraParams()) -> np.ndarray:
         raise PlannerError(f"{path}: not a readable {suffix} frame ({exc.__class__.__name__}: {exc})") from None
     if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiu":
         raise PlannerError(f"{path}: frame holds {getattr(arr, 'dtype', type(arr).__name__)}, expected temperatures")
+    if dtype is not None and arr.dtype != np.dtype(dtype):
+        raise PlannerError(f"{path}: frame holds {arr.dtype}, the machine's handshake says {dtype} (radiant K); "
+                           "not read as kelvin")
     shape = (params.height_px, params.width_px)
     if arr.shape != shape:
         raise PlannerError(
