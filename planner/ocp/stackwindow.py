@@ -146,9 +146,9 @@ def solve_window(maps: WindowMaps, first: int, h: int, x0, t_ref_k: float, bias_
     a start for the active set (e.g. the last layer's window, shifted); hold: the first layer
     keeps last_power_w (and the machine does not pause), the later ones are free. band_rel:
     with it, an ILT that stays below T_ref (1 - band_rel) even with every power of the window at
-    power_max_w is not tracked: no power can bring it into the band, and tracking it would only
-    overheat the layers before it (a part's top whose sections shrink faster than P_high
-    replaces their heat)."""
+    power_max_w, after a layer that can reach the band, is not tracked: no power can bring it
+    into the band, and tracking it would only overheat the layers before it (a part's top whose
+    sections shrink faster than P_high replaces their heat)."""
     import time
 
     t0 = time.perf_counter()
@@ -159,7 +159,11 @@ def solve_window(maps: WindowMaps, first: int, h: int, x0, t_ref_k: float, bias_
         hottest = big_m @ np.full(h, float(power_max_w)) + m
         if hold:
             hottest += big_m[:, 0] * (last_power_w - power_max_w)
-        tracked = tracked & (hottest >= t_ref_k * (1.0 - band_rel))
+        reachable = hottest >= t_ref_k * (1.0 - band_rel)
+        # Only after the first reachable layer: before it (the rise to T_ref) every layer asks
+        # for all the heat there is, which is what reaches the band soonest.
+        past = np.cumsum(reachable) > 0
+        tracked = tracked & (reachable | ~past)
     s_track = np.where(tracked, np.sqrt(weights.track) / (t_ref_k * TRACK_UNIT), 0.0)
     s_step = np.sqrt(max(weights.dpower, _MIN_DPOWER_WEIGHT)) / DPOWER_UNIT_W
     # 0.5 P'HP + g'P, the objective's sum of squares expanded: tracking (M P + m - T_ref), the
