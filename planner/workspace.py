@@ -165,7 +165,7 @@ def read_csv_rows(path: Path, columns, what: str, make: str, rerun: str) -> tupl
     (for a missing file), ``rerun`` the command (for a damaged one)."""
     path = Path(path)
     try:
-        with open(path, newline="", encoding="utf-8") as fh:
+        with open(path, newline="", encoding="utf-8-sig") as fh:  # -sig: a spreadsheet's byte-order mark
             rows = list(csv.reader(fh))
     except FileNotFoundError:
         raise PlannerError(f"{path}: not found; run `{make}` first") from None

@@ -187,5 +187,7 @@ def test_fit_refuses_a_log_in_kilowatts(tmp_path, examples_dir):
     kw = _stack_log(tmp_path, power_scale=1e-3)
     res = run("fit", kw, "--work", work)
     assert res.exit_code == 2, res.output
-    assert "ended at the edge of its physical range" in res.output and "not kW" in res.output
+    text = " ".join(res.output.split())
+    # the lumped element's fits are refused first (G <= 0 on the fitted layers), naming the units
+    assert "a conductance must be > 0" in text and "a log in kW? (power_w is in W)" in text, text
     assert not (work / "model.json").exists()

@@ -29,7 +29,7 @@ Standard errors: sqrt(diag((J^T J)^-1) * SSR / (m - p)) from the Jacobian at the
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -41,6 +41,7 @@ from planner.thermal.model import (
     PARAM_UNITS,
     ConductanceModel,
     ThermalConstants,
+    conductance_problem,
     g_from_ilt_pair,
     layer_map,
     off_time_s,
@@ -135,6 +136,8 @@ class FitResult:
             "fit_layers": [int(self.fit_layers[0]), int(self.fit_layers[1])],
             "parts": list(self.parts),
             "n_pairs": int(self.in_fit.sum()),
+            # the areas the lumped fits were made on: model.json's G is checked over them at load
+            "fit_area_m2": [float(np.min(self.area_m2[self.in_fit])), float(np.max(self.area_m2[self.in_fit]))],
             "constant": self.constant.to_json_dict(),
             "area": self.area.to_json_dict(),
             "linear": self.linear.to_json_dict(),
@@ -293,7 +296,7 @@ def fit_log(
             converged=bool(res.success and np.all(np.isfinite(u))),
             message=str(res.message),
         )
-    select = _selected(fits, select)
+    select = _physical(fits, select, a_fit, log, (first, last))
     return FitResult(
         fit_layers=(first, last),
         residual=residual,
@@ -312,6 +315,33 @@ def fit_log(
         source=log.source,
         selected=select,
     )
+
+
+def _physical(fits: dict[str, ParamFit], select: str, a_fit: np.ndarray, log: BuildLog, layers) -> str:
+    """The fit to plan with (_selected) among those whose G is a physical conductance over the fitted
+    layers' areas ``a_fit`` [m^2]; none, or a named one that is not, is refused with the likely cause."""
+    why = {k: conductance_problem(fits[k].model, a_fit) for k in KINDS if fits[k].converged}
+    sound = {k: v if why.get(k) is None else replace(v, converged=False) for k, v in fits.items()}
+    named = select != "best" and why.get(select) is not None
+    if not named and any(why.get(k) is None for k in why):
+        return _selected(sound, select) if select == "best" else _selected(fits, select)
+    kind = select if named else next(iter(why), None)
+    if kind is None:
+        return _selected(fits, select)  # none converged: the summary says so (as before)
+    others = [k for k in why if why[k] is None]
+    way = f"--select {' or '.join(others)} fits a physical one" if others else _units_hint(log)
+    raise PlannerError(f"{log.source}: fit on layers {layers[0]}:{layers[1]}: {why[kind]}; {way}; no model.json written")
+
+
+def _units_hint(log: BuildLog) -> str:
+    """The likely cause of an unphysical fit, from the log's own values."""
+    p_max, t_max = float(np.max(log.power_w)), float(np.nanmax(log.ilt_k))
+    if 0 < p_max < 10.0:
+        return f"the log's power_w is at most {p_max:g} W: a log in kW? (power_w is in W)"
+    if t_max < 373.15:
+        return f"the log's ilt_k is at most {t_max:g} K: temperatures in C? (ilt_k is in K)"
+    return ("check the log's units (power_w in W, ilt_k in K, idt_s in s) and that the layer table (--table) is the "
+            "build's")
 
 
 def _selected(fits: dict[str, ParamFit], select: str) -> str:

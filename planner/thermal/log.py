@@ -220,6 +220,14 @@ class BuildLog:
                 i = neg[0]
                 more = f" ({neg.size} rows in all)" if neg.size > 1 else ""
                 raise PlannerError(f"{src}: column {name}, {where(i)}: {arr[i]:g} is negative{more}")
+        from planner.config import MAX_POWER_W
+
+        high = np.flatnonzero(cols["power_w"] > MAX_POWER_W)
+        if high.size:
+            i = high[0]
+            more = f" ({high.size} rows in all)" if high.size > 1 else ""
+            raise PlannerError(f"{src}: column power_w, {where(i)}: {cols['power_w'][i]:g} W is above {MAX_POWER_W:g} W "
+                               f"(an LPBF laser delivers up to a few kW): a power in mW? (power_w is in W){more}")
         if "pre_idt_k" in cols:
             arr = cols["pre_idt_k"]
             bad = np.nonzero(np.isinf(arr) | (arr < 0))[0]

@@ -273,6 +273,9 @@ class ConductanceModel:
     alpha: float = math.nan
     beta: float = math.nan
     kappa: float = math.nan
+    # [smallest, largest] area [m^2] of the layers the fit was made on (model.json's fit_area_m2);
+    # None: unknown. Outside it, effective_g bounds G from below (layers the fit cannot serve).
+    fit_area_m2: tuple[float, float] | None = None
 
     def __post_init__(self):
         if self.kind not in _KINDS:
@@ -335,13 +338,79 @@ class ConductanceModel:
         return cls(kind, **values)
 
 
+# The most a layer's top element can conduct per m^2 of its face [W/(m^2 K)]: copper (400 W/(m K))
+# across a single 30 um layer gives 1.3e7; the 316L element of 0.6 mm, 3.7e4. Above it, a fit
+# has followed something other than heat (a log in other units).
+G_PER_AREA_MAX_W_PER_M2_K = 1e8
+
+
+def conductance_problem(model: ConductanceModel, area_m2) -> str | None:
+    """Why ``model`` is no physical conductance over the areas ``area_m2`` [m^2] (G must be finite,
+    > 0 and at most G_PER_AREA_MAX_W_PER_M2_K per m^2), or None."""
+    area = np.atleast_1d(np.asarray(area_m2, dtype=float))
+    with np.errstate(all="ignore"):
+        g = np.asarray(model.g_w_per_k(area), dtype=float)
+    params = ", ".join(f"{k} = {v:.4g} {PARAM_UNITS[k]}" for k, v in model.params.items())
+    bad = np.flatnonzero(~np.isfinite(g) | (g <= 0.0))
+    if bad.size:
+        i = bad[np.argmin(g[bad])] if np.isfinite(g[bad]).any() else bad[0]
+        return (f"the {model.kind} model ({params}) gives G = {g[i]:.4g} W/K at a {area[i] * 1e6:.4g} mm^2 layer: "
+                "a conductance must be > 0")
+    high = np.flatnonzero(g / area > G_PER_AREA_MAX_W_PER_M2_K)
+    if high.size:
+        i = high[0]
+        return (f"the {model.kind} model ({params}) gives G = {g[i]:.4g} W/K at a {area[i] * 1e6:.4g} mm^2 layer, "
+                f"{g[i] / area[i]:.3g} W/(m^2 K): more than any metal conducts "
+                f"({G_PER_AREA_MAX_W_PER_M2_K:g} W/(m^2 K))")
+    return None
+
+
+# Outside the fitted areas a model's G per m^2 may drift (the fits are straight lines in A or 1/A).
+# A layer thinner than the fitted ones conducts at least the thinnest fitted layer's G per m^2 (the
+# area model's alpha / A + beta with alpha < 0 reaches G <= 0 there at once: issue 18's thin first
+# layers); a wider one at least half the widest's (a line in A may flatten; half leaves a sound
+# extrapolation alone).
+G_FLOOR_SHARE_WIDE = 0.5
+
+
+def g_floor_per_m2(model: ConductanceModel) -> tuple[float, float] | None:
+    """The least conductance per m^2 of layer [W/(m^2 K)] the fit vouches for below and above its
+    area range: G / A at the thinnest fitted layer, G_FLOOR_SHARE_WIDE of it at the widest; None
+    without a range (or a range where the model is no conductance)."""
+    if model.fit_area_m2 is None:
+        return None
+    lo, hi = model.fit_area_m2
+    with np.errstate(all="ignore"):
+        per = np.asarray(model.g_w_per_k(np.array([lo, hi])), dtype=float) / np.array([lo, hi])
+    if not (np.all(np.isfinite(per)) and np.min(per) > 0):
+        return None
+    return float(per[0]), G_FLOOR_SHARE_WIDE * float(per[1])
+
+
 def effective_g(model: ConductanceModel, area_m2) -> np.ndarray:
-    """G used for prediction: the model's value floored at 0 (pure convection), numpy only.
+    """G used for prediction [W/K] for areas [m^2]: the model's value, never below 0, numpy only.
 
     An area model alpha/A + beta with alpha < 0 turns negative for small areas outside the range
-    it was fitted on; a negative conductance would heat the part from nowhere.
+    it was fitted on; a negative conductance would heat the part from nowhere, and G = 0 leaves a
+    thin layer only its convection (an ILT of 4610 K, issue 18). With the fit's area range known,
+    a layer outside it conducts at least what :func:`g_floor_per_m2` says per m^2: the layers the
+    fit cannot serve are bounded by the ones it can (see :func:`unserved`).
     """
-    return np.maximum(model.g_w_per_k(area_m2), 0.0)
+    g = np.maximum(model.g_w_per_k(area_m2), 0.0)
+    floor = g_floor_per_m2(model)
+    if floor is None:
+        return g
+    area = np.asarray(area_m2, dtype=float)
+    lo, hi = model.fit_area_m2
+    bound = np.where(area < lo, floor[0] * area, np.where(area > hi, floor[1] * area, 0.0))
+    return np.maximum(g, bound)
+
+
+def unserved(model: ConductanceModel, area_m2) -> np.ndarray:
+    """Which areas [m^2] get another G than the model's own (effective_g): a bool array."""
+    with np.errstate(all="ignore"):
+        g_raw = np.asarray(model.g_w_per_k(area_m2), dtype=float)
+    return ~(np.abs(effective_g(model, area_m2) - g_raw) <= 1e-12 * np.maximum(np.abs(g_raw), 1e-30))
 
 
 # --------------------------------------------------------------------------------------------

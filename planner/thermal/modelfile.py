@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from planner.errors import PlannerError
@@ -47,6 +47,9 @@ def read_model(path: Path) -> ModelFile:
     if not isinstance(data, dict) or not isinstance(data.get("constants"), dict):
         raise PlannerError(f"{path}: model file has no 'constants' table")
     model = ConductanceModel.from_json_dict(data, source=str(path))
+    _check_conductance(path, model, data.get("fit_area_m2"))
+    if data.get("fit_area_m2") is not None:
+        model = replace(model, fit_area_m2=(float(data["fit_area_m2"][0]), float(data["fit_area_m2"][1])))
     constants = ThermalConstants.from_json_dict(data["constants"], source=str(path))
     stack = StackModel.from_json_dict(data["stack"], source=str(path)) if data.get("stack") is not None else None
     family = data.get("family", model.kind)
@@ -55,6 +58,22 @@ def read_model(path: Path) -> ModelFile:
     if family == "stack" and stack is None:
         raise PlannerError(f"{path}: family 'stack' but the file has no 'stack' table; run `planner fit` again")
     return ModelFile(model, constants, str(path), bool(data.get("provisional", False)), data, stack, family)
+
+
+def _check_conductance(path: Path, model: ConductanceModel, fit_area_m2) -> None:
+    """The file's lumped model must be a physical conductance where it was fitted (``fit_area_m2``,
+    [smallest, largest] area [m^2]; G is monotone in A for every kind, so the ends tell); a file
+    without the range (older fits, the built-in one) over a 1 mm^2 layer for G = gamma."""
+    from planner.thermal.model import conductance_problem
+
+    ok_range = (isinstance(fit_area_m2, list) and len(fit_area_m2) == 2
+                and all(isinstance(a, (int, float)) and not isinstance(a, bool) and a > 0 for a in fit_area_m2))
+    if fit_area_m2 is not None and not ok_range:
+        raise PlannerError(f"{path}: fit_area_m2 = {fit_area_m2!r}: expected [smallest, largest] area in m^2, both > 0")
+    areas = fit_area_m2 if ok_range else ([1e-6] if model.kind == "constant" else None)
+    why = conductance_problem(model, areas) if areas is not None else None
+    if why:
+        raise PlannerError(f"{path}: {why}; run `planner fit` again (and check the log's units: power_w in W, ilt_k in K)")
 
 
 def load_model(work: Path, explicit: Path | None = None) -> ModelFile:

@@ -27,6 +27,7 @@ from planner.thermal.model import (
     ConductanceModel,
     ThermalConstants,
     effective_g,
+    unserved,
     idt_reason,
     layer_affine,
     off_time_s,
@@ -220,9 +221,10 @@ def predict(
     g_raw = model.g_w_per_k(area)
     g = effective_g(model, area)
     note = np.full(n_rows, "", dtype=object)
-    floored = ~(g_raw > 0)
-    for i in np.nonzero(floored)[0]:
-        note[i] = f"model G {g_raw[i]:.3g} W/K <= 0 at {table.area_mm2[i]:.3g} mm^2; used G = 0"
+    fitted = ("" if model.fit_area_m2 is None else
+              f" (fitted on {model.fit_area_m2[0] * 1e6:.3g}..{model.fit_area_m2[1] * 1e6:.3g} mm^2)")
+    for i in np.nonzero(unserved(model, area))[0]:
+        note[i] = f"model G {g_raw[i]:.3g} W/K at {table.area_mm2[i]:.3g} mm^2{fitted}; used G = {g[i]:.3g} W/K"
 
     cells = _Cells(grid)
     present, gridded, rows_of = cells.present, cells.gridded, cells.rows_of

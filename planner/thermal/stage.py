@@ -142,6 +142,11 @@ def run_predict(workspace: Workspace, cfg: Config, config_source: str, model: Mo
     p = cfg.process
     if np.any(np.asarray(power) < p.power_min_w - 1e-9) or np.any(np.asarray(power) > p.power_max_w + 1e-9):
         raise PlannerError(f"--power {power_w:g}: outside the process window [{p.power_min_w:g}, {p.power_max_w:g}] W")
+    if t_ref_k is not None:
+        from planner.units import check_t_ref_above_plate
+
+        check_t_ref_above_plate({"": t_ref_k}, model.constants.plate_temperature_k,
+                                f"material.plate_temperature_k of the model, {model.source}")
     pred = predict(table, model.planning, model.constants, power_w=power, idt_s=idt, t_ref_k=t_ref_k,
                    pause_s=cfg.machine.controller_pause_s,
                    max_idt_s=cfg.machine.max_idt_s)
@@ -152,7 +157,21 @@ def run_predict(workspace: Workspace, cfg: Config, config_source: str, model: Mo
                    config_source=config_source, totals=totals)
     write_artefact(workspace.path(PREDICTION_CSV), pred.to_csv_text(), meta)
     return {"prediction_csv": str(workspace.path(PREDICTION_CSV)), "schedule": schedule,
-            "model": model.source, "family": model.family, "provisional_model": model.provisional, **totals}
+            "model": model.source, "family": model.family, "provisional_model": model.provisional, **totals,
+            **_unserved(model, pred)}
+
+
+def _unserved(model: ModelFile, pred) -> dict:
+    """The layers whose area the lumped fit cannot serve (its G there would be <= 0 or below the
+    fitted layers' least G per m^2), which the prediction bounds (thermal.model.effective_g)."""
+    from planner.thermal.model import ConductanceModel, unserved
+
+    if not isinstance(model.planning, ConductanceModel):
+        return {}
+    rows = np.flatnonzero(unserved(model.planning, pred.area_m2))
+    return {"unserved_layers": int(rows.size),
+            "unserved_first": [{"part": str(pred.part[i]), "layer": int(pred.layer[i]),
+                                "area_mm2": float(pred.area_m2[i] * 1e6)} for i in rows[:5]]}
 
 
 def _plan_schedule(plan, table: LayerTable):
