@@ -386,6 +386,10 @@ def predict_cmd(
     if not as_json:
         console = _console()
         console.print(f"prediction -> {summary['prediction_csv']} ({summary['schedule']}, model {summary['model']})")
+        if summary.get("unserved_layers"):
+            first = ", ".join(f"{u['part']} {u['layer']}" for u in summary["unserved_first"])
+            console.print(f"[yellow]warning: {summary['unserved_layers']} layers lie outside the areas the fit can "
+                          f"serve (first: {first}); their G is bounded by the fitted layers' (see the note column)[/yellow]")
         console.print(
             f"dwell needed to cool every layer to {t_ref_k - 273.15:.1f} °C: {summary['idt_needed_min']:.1f} min "
             f"({summary['layers_needing_dwell']} layers); build {summary['build_time_cooled_min'] / 60:.2f} h"
@@ -420,6 +424,7 @@ def run_cmd(
     mpc_model_gain: Annotated[bool, typer.Option("--mpc-model-gain", help="With --online-model: plan with the planning model's own power gain (no correction to the heating model's).")] = False,
     mpc_solver: Annotated[str, typer.Option("--mpc-solver", help="With --mpc: 'newton' (an active-set Newton method from the last layer's solution, IPOPT when it does not converge) or 'ipopt' (IPOPT every layer).")] = "newton",
     mpc_max_offset: Annotated[float, typer.Option("--mpc-max-offset", help="With --mpc: while the model's one-step error is above this [K], heating uses the feedback law instead of the window; inf: never.")] = 50.0,
+    on_camera_loss: Annotated[Optional[str], typer.Option("--on-camera-loss", help="After controller.camera_loss_layers layers in a row without a reading: 'stop' the run (resumable) or build on the 'plan' until the camera reads again (default: controller.on_camera_loss).")] = None,
 ):
     """Build on the virtual (or an external) machine, layer by layer; journal in WORK/runs/<id>/."""
     from planner.runtime.stage import RunOptions, resume_run, start_run
@@ -429,6 +434,8 @@ def run_cmd(
     console = _console()
     notify = _notifier(console, as_json)
     ws = Workspace(work)
+    if on_camera_loss not in (None, "stop", "plan"):
+        raise PlannerError(f"--on-camera-loss {on_camera_loss}: expected 'stop' or 'plan'")
     with _progress(console, as_json) as progress:
         if resume is not None:
             # The run's settings given again: resume_run refuses those that differ from its journal.
@@ -438,7 +445,8 @@ def run_cmd(
                       "--machine": machine, "--id": run_id, "--mpc": mpc, "--mpc-horizon": mpc_horizon or None,
                       "--mpc-budget": mpc_budget, "--mpc-replan-dwell": mpc_replan_dwell,
                       "--online-model": online_model, "--mpc-model-gain": mpc_model_gain, "--mpc-solver": mpc_solver,
-                      "--mpc-max-offset": None if math.isinf(mpc_max_offset) else mpc_max_offset}
+                      "--mpc-max-offset": None if math.isinf(mpc_max_offset) else mpc_max_offset,
+                      "--on-camera-loss": on_camera_loss}
             given = {opt: value for opt, value in values.items()
                      if ctx.get_parameter_source(opt[2:].replace("-", "_") if opt != "--id" else "run_id").name
                      in ("COMMANDLINE", "ENVIRONMENT")}
@@ -478,7 +486,8 @@ def run_cmd(
                               online_model=online_model, mpc_budget_s=mpc_budget,
                               mpc_replan_dwell=mpc_replan_dwell, mpc_model_gain=mpc_model_gain,
                               mpc_solver=mpc_solver,
-                              mpc_max_offset_k=None if math.isinf(mpc_max_offset) else mpc_max_offset)
+                              mpc_max_offset_k=None if math.isinf(mpc_max_offset) else mpc_max_offset,
+                              on_camera_loss=on_camera_loss)
             summary = start_run(ws, cfg, source, opts, progress, notify)
     if not as_json:
         _print_run(console, summary)
@@ -548,6 +557,10 @@ def _print_run(console, s: dict) -> None:
     console.print(table)
     console.print(f"total dwell {s['total_idt_min']:.2f} min, energy {s['energy_kj']:.1f} kJ, "
                   f"build {s['build_time_h']:.2f} h (simulated)")
+    if s.get("blind_layers"):
+        lost = f", {s['camera_lost_layers']} of them built on the plan (camera lost)" if s.get("camera_lost_layers") else ""
+        console.print(f"[yellow]{s['blind_layers']} of {s['last_layer']} layers ran blind (no camera reading of a "
+                      f"part after the recoat){lost}[/yellow]")
 
 
 @app.command("identify")

@@ -164,6 +164,12 @@ class Controller:
     q_per_k2: float = _key(1.0, "Q: weight of the tracking error", 0.0, None, lo_open=True)
     r_per_w2: float = _key(1e-4, "R: weight of the power deviation from the feed-forward", 0.0, None)
     step: float = _key(0.3, "alpha: step of the feedback-optimisation law", 0.0, 2.0, lo_open=True)
+    # A camera that read nothing for this many layers in a row is lost, not faulty: five layers
+    # is a minute or two of build, longer than any camera fault the retries ride out.
+    camera_loss_layers: int = _key(5, "layers in a row without a reading of a part before the camera counts as lost",
+                                   1, 100000)
+    on_camera_loss: str = _key("stop", "then: 'stop' the run (resumable) or build on the 'plan' until it reads again; "
+                                       "--on-camera-loss overrides", choices=("stop", "plan"))
 
 
 SECTIONS: dict[str, type] = {

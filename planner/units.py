@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from typing import Mapping
 
 from planner.errors import PlannerError
 
@@ -39,6 +40,21 @@ def parse_t_ref(text: str, what: str = "--t-ref") -> float:
             f"[{BUILD_T_MIN_K:g}, {BUILD_T_MAX_K:g}] K ({BUILD_T_MIN_K - 273.15:g} to {BUILD_T_MAX_K - 273.15:g} °C)"
         )
     return kelvin
+
+
+def check_t_ref_above_plate(t_ref_k: Mapping[str, float], plate_k: float, plate_source: str) -> None:
+    """Refuse a reference ILT [K] at or below the plate temperature ``plate_k`` [K] (named by
+    ``plate_source``): a part stands on the heated plate, no dwell cools it below it, and a plan or a
+    controller chasing one dwells every layer to its cap (issue 18: 36 and 40 h pyramid builds).
+    ``t_ref_k``: part (``""``: every part) -> kelvin."""
+    for part, t in t_ref_k.items():
+        if t is not None and t <= plate_k:
+            flag = f"--t-ref {part}=" if part else "--t-ref "
+            raise PlannerError(
+                f"{flag}{t - 273.15:g}C: at or below the plate's {plate_k - 273.15:g} C ({plate_source}): a part "
+                f"on the heated plate does not cool below it, so every layer would dwell to its cap; give "
+                f"{flag}above {plate_k - 273.15:g}C (optimize.t_ref_k in the config for the default)"
+            )
 
 
 def parse_layer_range(text: str, what: str = "--layers") -> tuple[int, int]:

@@ -156,19 +156,22 @@ def test_dead_machine_process(ws, prefix, tmp_path):
 
 
 def test_power_outside_the_machines_bounds_is_not_sent(ws, tmp_path):
+    """Issue 18 row 21: a schedule asking more than the machine's handshake bounds is refused before
+    the first layer (it used to stop at the first such layer, with the layers before it built)."""
     from planner.runtime.policies import prbs
 
     t = tmp_path / "t.jsonl"
     # --excite: 170 W, then a PRBS between 140 and 200 W from layer 21; the machine takes <= 190 W.
     first_high = int(np.argmax(prbs(333, 0, 140.0, 200.0, start=20) == 200.0)) + 1
-    msg = fails(ws, RunOptions("excite", run_id="bounds", machine=served(ws, "--power-max", 190, "--transcript", t)))
-    assert f"power 200 W for inverted_pyramid at layer {first_high} is outside the machine's bounds " \
-           "[140, 190] W; not sent" in msg
-    with Journal(ws.root / "runs" / "bounds" / "journal.sqlite") as j:
-        assert j.last_layer() == first_high - 1
-    sent = ops(t)
-    assert max(max(m["power_w"].values()) for m in sent if m["op"] == "set_power") <= 190
-    assert sent[-1]["op"] == "stop"
+    with pytest.raises(PlannerError) as err:
+        start_run(ws, Config(), "defaults", RunOptions("excite", run_id="bounds",
+                                                       machine=served(ws, "--power-max", 190, "--transcript", t)))
+    msg = err.value.message
+    assert "\n" not in msg and msg.startswith("machine virtual takes powers 140..190 W; the excite schedule asks 200 W "
+                                              f"for inverted_pyramid at layer {first_high} ("), msg
+    assert "refused before layer 1" in msg
+    assert not (ws.root / "runs" / "bounds").exists()
+    assert [m["op"] for m in ops(t)] == ["hello", "stop"]  # no power sent, nothing built
 
 
 # -- handshake -----------------------------------------------------------------------------------------

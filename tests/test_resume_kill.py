@@ -103,16 +103,17 @@ def test_sigterm_in_a_long_dwell_stops_at_once_and_resumes_to_the_uninterrupted_
 
     w = tmp_path / "w"
     assert runner.invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(w)]).exit_code == 0
-    (w / "config.toml").write_text("[machine]\nmax_idt_s = 90\n")  # read by the run and the served machine
-    cfg = read_config(w / "config.toml")
+    # The planner's plate at 0 C (the virtual machine's stays at 200 C), so that T_ref 1 C, never
+    # reached, is not refused as below the plate: every cooling layer dwells machine.max_idt_s (layer 1 heats).
+    (w / "config.toml").write_text("[machine]\nmax_idt_s = 90\n[material]\nplate_temperature_k = 273.15\n")
+    cfg = read_config(w / "config.toml")  # read by the run and the served machine
     ws = Workspace(w)
-    # T_ref 0 C is never reached: every cooling layer dwells machine.max_idt_s (layer 1 heats).
-    start_run(ws, cfg, "ref", RunOptions("closed-loop", seed=3, t_ref_k={"": 273.15}, buffer_layers=0, run_id="ref",
+    start_run(ws, cfg, "ref", RunOptions("closed-loop", seed=3, t_ref_k={"": 274.15}, buffer_layers=0, run_id="ref",
                                          max_layers=2))
     served = shlex.join([sys.executable, "-m", "planner.cli", "machine", "virtual", "--stdio", "--work", str(w),
                          "--seed", "3", "--latency-call", "0.02"])
     journal = w / "runs" / "cut" / "journal.sqlite"
-    proc = subprocess.Popen([sys.executable, "-m", "planner.cli", "run", "--closed-loop", "--t-ref", "0C",
+    proc = subprocess.Popen([sys.executable, "-m", "planner.cli", "run", "--closed-loop", "--t-ref", "1C",
                              "--buffer-layers", "0", "--seed", "3", "--machine", f"exec:{served}", "--work", str(w),
                              "--id", "cut"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     while proc.poll() is None and committed_layers(journal) < 1:
@@ -169,8 +170,11 @@ def test_a_machine_that_resumes_by_layer_number_keeps_the_interrupted_layer(tmp_
         return m
 
     monkeypatch.setattr(stage, "make_machine", real_machine)
-    ws, cfg = Workspace(w), Config()
-    s = start_run(ws, cfg, "defaults", RunOptions("closed-loop", t_ref_k={"": 273.15}, buffer_layers=0, run_id="r"))
+    from planner.config import config_from_dict
+
+    # T_ref 1 C is never reached: every layer dwells (the planner's plate at 0 C: not refused as below it).
+    ws, cfg = Workspace(w), config_from_dict({"material": {"plate_temperature_k": 273.15}}, source="test")
+    s = start_run(ws, cfg, "defaults", RunOptions("closed-loop", t_ref_k={"": 274.15}, buffer_layers=0, run_id="r"))
     assert s["finished"] is False and s["last_layer"] == 2
     with Journal(w / "runs" / "r" / "journal.sqlite") as j:
         layers = j.layers()

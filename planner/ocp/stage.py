@@ -134,7 +134,7 @@ def _solve(plate: Plate, data: PlateData, model: ModelFile, cfg: Config, opts: O
     if not sol.success and sol.status != "Solved_To_Acceptable_Level":
         raise PlannerError(
             f"optimize: IPOPT did not solve the plan ({sol.status} after {sol.iterations} iterations); "
-            "no plan written (try --time-limit, other --weights or --max-idt)",
+            f"no plan written ({_retry_hint(x0 is not None)})",
             exit_code=3,
         )
     return sol
@@ -196,6 +196,13 @@ def _metrics(plate: Plate, data: PlateData, cfg: Config, power: np.ndarray, idt:
         "_layer_time": layer_time,
         "_energy": energy,
     }
+
+
+def _retry_hint(warm: bool) -> str:
+    """The flags that may get a failed solve past its failure; --cold first when it started from the
+    workspace's previous plan (a plan for another T_ref can be a start IPOPT does not leave)."""
+    rest = "--time-limit, other --weights or --max-idt"
+    return f"it started from the previous plan.csv: try --cold, or {rest}" if warm else f"try {rest}"
 
 
 def _previous_plan(workspace: Workspace, plate: Plate, cfg: Config):
@@ -263,6 +270,10 @@ def run_optimize(workspace: Workspace, cfg: Config, config_source: str, model: M
     if unknown:
         raise PlannerError(f"--t-ref {unknown[0]}=...: no part {unknown[0]!r} in layers.csv "
                            f"(parts: {', '.join(plate.parts)})")
+    from planner.units import check_t_ref_above_plate
+
+    check_t_ref_above_plate(opts.t_ref_k, model.constants.plate_temperature_k,
+                            f"material.plate_temperature_k of the model, {model.source}")
     data = plate_data(plate, model, cfg, opts)
     if model.family == "stack":
         sol, ilt, pre, rule_ilt, rule_power, rule_idt, x0 = _solve_stack(workspace, table, plate, data, model, cfg, opts)
@@ -367,7 +378,7 @@ def _solve_stack(workspace: Workspace, table: LayerTable, plate: Plate, data: Pl
     if not res["success"] and res["status"] != "Solved_To_Acceptable_Level":
         raise PlannerError(
             f"optimize: IPOPT did not solve the plan ({res['status']} after {res['iterations']} iterations); "
-            "no plan written (try --time-limit, other --weights or --max-idt)",
+            f"no plan written ({_retry_hint(start is not None)})",
             exit_code=3,
         )
     traj = res["traj"]

@@ -32,6 +32,7 @@ MODE_STYLE = {  # mode -> colour, alpha, legend text (the paper: heating red, co
     "buffer": ("#7f7f7f", 0.14, "buffer layers (controller not yet on)"),
     "heating": ("#d62728", 0.13, "heating mode (power varied)"),
     "cooling": ("#1f77b4", 0.16, "cooling mode (dwell added)"),
+    "blind": ("#ffbf00", 0.20, "camera lost: the plan's power and dwell (--on-camera-loss plan)"),
 }
 RUN_COLORS = {
     "closed-loop": "#d62728", "heating-only": "#ff7f0e", "uncontrolled": "#404040",

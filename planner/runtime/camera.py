@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -43,7 +43,9 @@ NONFINITE = "nonfinite"  # too many NaN / inf pixels in the ROI
 SATURATED = "saturated"  # too many ROI pixels at the top of the range: true value unknown
 DEAD = "dead_pixels"  # too many ROI pixels stuck at the floor or far off the ROI's median
 FEW_PIXELS = "few_pixels"  # too few usable pixels left after the exclusions
-FAULTS = (DROPPED, BAD_FRAME, LATE, NONFINITE, SATURATED, DEAD, FEW_PIXELS)
+CONSTANT = "constant"  # every pixel of the frame the same value: a placeholder or frozen image, no scene
+IMPLAUSIBLE = "implausible"  # a calibrated ILT no powder bed over a heated plate has
+FAULTS = (DROPPED, BAD_FRAME, LATE, NONFINITE, SATURATED, DEAD, FEW_PIXELS, CONSTANT, IMPLAUSIBLE)
 
 
 class RoiError(PlannerError):
@@ -97,6 +99,9 @@ class CameraParams:
         8.0, "a pixel this many robust sigmas off the ROI median is dead", 0.0, None, lo_open=True
     )
     dead_sigma_floor_k: float = _key(0.25, "lower bound on the robust sigma (radiant)", 0.0, None, lo_open=True)
+    # The bed lies over a heated plate in a chamber above 0 C: a colder reading is a wrong
+    # calibration or a frame in other units, not a temperature.
+    plausible_min_k: float = _key(273.15, "an ILT reading below this (true) is implausible, a fault", 0.0, None)
     # --- synthetic camera (virtual machine only) -------------------------------------------------
     noise_k: float = _key(0.75, "per-pixel Gaussian noise, radiant (half the +-1.5 K accuracy)", 0.0, None)
     powder_gradient_k_per_mm: float = _key(0.05, "powder temperature gradient along +x (true)")
@@ -701,7 +706,20 @@ def read_ilt(frame, rois: Sequence[Roi], calib: Calibration, *, params: CameraPa
             return _all_fault(rois, LATE, f"frame is {age:.2f} s older than its request "
                                           f"(camera.max_frame_age_s = {params.max_frame_age_s:g})")
     flat = frame.reshape(-1)
-    return {roi.part: read_roi(flat, roi, calib, params) for roi in rois}
+    lo, hi = flat.min(), flat.max()
+    tol = params.range_tolerance_k
+    # A camera's noise alone makes two pixels differ (a NaN makes both NaN; a frame at a range limit
+    # is saturated or dead: read_roi says so).
+    if lo == hi and params.range_min_k + tol < lo < params.range_max_k - tol:
+        return _all_fault(rois, CONSTANT, f"every pixel of the frame is {float(lo):g} K: a placeholder or frozen "
+                                          "image, not a view of the plate")
+    out = {roi.part: read_roi(flat, roi, calib, params) for roi in rois}
+    for part, r in out.items():
+        if r.ok and r.ilt_k < params.plausible_min_k:
+            out[part] = replace(r, ilt_k=None, fault=IMPLAUSIBLE,
+                                reason=f"ILT {r.ilt_k:.1f} K is below camera.plausible_min_k = "
+                                       f"{params.plausible_min_k:g} K: a wrong calibration or a frame in other units")
+    return out
 
 
 # ================================================================================================

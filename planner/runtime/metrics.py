@@ -41,6 +41,7 @@ def run_metrics(journal: Journal) -> dict:
     layers = journal.layers()
     out_parts = {}
     energy = 0.0
+    read = _read_layers(journal)
     for part in meta["parts"]:
         pl = journal.part_layers(part)
         if len(pl.get("layer", [])) == 0:
@@ -48,6 +49,9 @@ def run_metrics(journal: Journal) -> dict:
         m = part_metrics(pl["layer"].astype(int), pl["ilt_k"], meta["t_ref_k"][part], pl["mode"], pl["power_w"],
                          meta["power_max_w"])
         m["energy_kj"] = float(np.sum(pl["energy_j"]) / 1000)
+        # Blind: no usable camera reading of the part after the layer's recoat (a fault on every try).
+        m["blind_layers"] = int(sum(1 for k in pl["layer"].astype(int) if (int(k), part) not in read))
+        m["camera_lost_layers"] = int(np.sum(pl["mode"] == "blind"))
         energy += m["energy_kj"]
         out_parts[part] = m
     n = len(layers.get("layer", []))
@@ -70,9 +74,20 @@ def run_metrics(journal: Journal) -> dict:
         summary["rise_time_layers"] = None if any(r is None for r in rises) else max(rises)
         seen = [p["max_ilt_k"] for p in out_parts.values() if p["max_ilt_k"] is not None]
         summary["max_ilt_k"] = max(seen) if seen else None  # None: the camera never read a part
+        summary["blind_layers"] = max(p["blind_layers"] for p in out_parts.values())
+        summary["camera_lost_layers"] = max(p["camera_lost_layers"] for p in out_parts.values())
     summary["parts"] = out_parts
     del first
     return summary
+
+
+def _read_layers(journal: Journal) -> set[tuple[int, str]]:
+    """(layer, part) of every layer in which the camera read the part (a reading without fault)."""
+    snaps = journal.snapshots()
+    if len(snaps.get("layer", [])) == 0:
+        return set()
+    ok = np.array([not f for f in snaps["fault"]]) & np.array([v is not None and np.isfinite(v) for v in snaps["ilt_k"]])
+    return {(int(k), str(p)) for k, p in zip(snaps["layer"][ok], snaps["part"][ok])}
 
 
 def mpc_law_layers(journal: Journal) -> dict[str, tuple[int, int]]:

@@ -23,6 +23,7 @@ import numpy as np
 
 from planner.errors import PlannerError
 from planner.runtime import camera as cam
+from planner.runtime.blind import CameraLoss, CameraLost
 from planner.runtime.journal import Journal, LayerRecord
 from planner.runtime.machines.base import Snapshot
 
@@ -153,7 +154,8 @@ def _readings(rec: LayerRecord, parts: list[str]) -> dict[str, tuple[list[float]
 def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reader: Reader, first_layer: int,
                pending_ilt: dict[str, float | None], progress: Callable[[dict], None] = lambda info: None,
                stop_flag: Callable[[], bool] = lambda: False,
-               interrupt: Callable[[], bool] = lambda: False) -> dict[str, float | None]:
+               interrupt: Callable[[], bool] = lambda: False,
+               loss: CameraLoss | None = None) -> dict[str, float | None]:
     """Run plate layers first_layer..end; returns the ILT after the last layer.
 
     ``stop_flag`` is asked before every layer. ``interrupt`` (a stop request: Ctrl-C, SIGTERM) is
@@ -163,7 +165,11 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
     restores (the virtual one) the layer in progress is dropped and built again on resume, as
     after a kill, so that the resumed build equals an uninterrupted one; a machine that resumes
     by layer number (a real one) has built the layer, which is committed with the dwell it had.
+
+    ``loss`` counts the layers in a row the camera read nothing and acts on it (planner.runtime.blind):
+    the plan's decisions while the camera is lost, or CameraLost after the layer is committed.
     """
+    loss = loss if loss is not None else CameraLoss(limit=10**9)
     n_plate = max(ctx.n_layers.values())
     cycle = ctx.snapshot_s
     ilt = dict(pending_ilt)
@@ -173,7 +179,7 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
             raise StopRequested()
         active = [p for p in ctx.parts if k <= ctx.n_layers[p]]
         rec = LayerRecord(layer=k, mode="", t_start_s=machine.now_s())
-        decision = policy.decide(k, {p: ilt.get(p) for p in active})
+        decision = loss.decide(k, policy.decide(k, {p: ilt.get(p) for p in active}))
         power = {p: float(decision.power_w[p]) for p in ctx.parts}
         for p, v in power.items():
             if not math.isfinite(v) or not (ctx.power_min_w - 1e-9 <= v <= ctx.power_max_w + 1e-9):
@@ -259,9 +265,12 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
         policy.observe(k, decision, {p: needed.get(p, snapshots) for p in active})
         rec.policy = decision.record
         ilt = {p: last.get(p) for p in ctx.parts}
-        journal.commit_layer(rec, machine.state(), {"policy": policy.state(), "pending_ilt": ilt})
+        lost = loss.after_layer(k, rec, [p for p in active if p not in reader.rois(k)[1]])
+        journal.commit_layer(rec, machine.state(), {"policy": policy.state(), "pending_ilt": ilt, **loss.state()})
         progress({"layer": k, "layers": n_plate, "parts": rec.parts, "idt_s": rec.idt_s, "time_s": rec.t_end_s,
                   "mode": rec.mode, "warnings": [m for _, lvl, m in rec.events if lvl == "warning"]})
+        if lost:
+            raise CameraLost(lost)
         if cut:
             raise StopRequested()
     return ilt

@@ -17,6 +17,7 @@ from planner.runtime import journal as journal_file
 from planner.runtime.journal import Journal
 from planner.runtime.machines.base import MachineError
 from planner.runtime.metrics import mpc_law_layers, run_metrics
+from planner.runtime.blind import CameraLoss, CameraLost
 from planner.runtime.run import GracefulStop, Reader, RunContext, StopRequested, run_layers
 from planner.slicing.table import LayerTable
 from planner.workspace import Workspace, sha256_file
@@ -44,6 +45,7 @@ class RunOptions:
     mpc_model_gain: bool = False  # --mpc-model-gain: no gain correction / keep-heating with the online model
     mpc_solver: str = "newton"  # --mpc-solver: "newton" (active-set Newton from warm starts, IPOPT if it fails) or "ipopt"
     mpc_max_offset_k: float | None = 50.0  # --mpc-max-offset: above this model offset [K] the law heats; None: never
+    on_camera_loss: str | None = None  # --on-camera-loss: "stop" or "plan"; None: controller.on_camera_loss
 
 
 def _loops(workspace: Workspace, cfg: Config) -> dict[str, list[list[np.ndarray]]]:
@@ -179,7 +181,12 @@ def _t_ref(opts: RunOptions, cfg: Config, parts: list[str]) -> dict[str, float]:
     if unknown:
         raise PlannerError(f"--t-ref {unknown[0]}=...: no part {unknown[0]!r} in layers.csv (parts: {', '.join(parts)})")
     default = given.get("", cfg.optimize.t_ref_k)
-    return {p: float(given.get(p, default)) for p in parts}
+    t_ref = {p: float(given.get(p, default)) for p in parts}
+    from planner.units import check_t_ref_above_plate
+
+    check_t_ref_above_plate({p: t for p, t in given.items() if p in t_ref or p == ""} | {"": default},
+                            cfg.material.plate_temperature_k, "material.plate_temperature_k")
+    return t_ref
 
 
 def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOptions, progress=lambda i: None,
@@ -208,11 +215,12 @@ def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOp
                      "mpc_budget_s": opts.mpc_budget_s, "mpc_replan_dwell": opts.mpc_replan_dwell,
                      "mpc_model_gain": opts.mpc_model_gain, "mpc_solver": opts.mpc_solver,
                      "mpc_max_offset_k": opts.mpc_max_offset_k},
-                inputs=_inputs(workspace, opts),
+                inputs=_inputs(workspace, opts), on_camera_loss=_camera_loss(opts, cfg, policy).action,
                 created=dt.datetime.now().isoformat(timespec="seconds"), finished=False,
             )
         machine = make_machine(opts, cfg, table, loops)
         try:
+            _check_bounds(machine, policy, ctx, 1)
             journal = Journal.create(path, meta)
         except BaseException:
             machine.stop()
@@ -228,7 +236,8 @@ def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOp
                 first, _ = _snap_and_read(machine, reader, 1, LayerRecord(0, "", 0.0), 0, ctx.snapshot_s)
             except MachineError as exc:
                 _machine_failed(machine, journal, run_id, exc)
-            return _drive(machine, policy, journal, ctx, reader, 1, first, opts, progress, notify)
+            return _drive(machine, policy, journal, ctx, reader, 1, first, opts, progress, notify,
+                          _camera_loss(opts, cfg, policy))
         finally:
             machine.stop()
             journal.close()
@@ -463,6 +472,9 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
             policy = _policy(opts, cfg, workspace, table, ctx)
         machine = make_machine(opts, cfg, table, loops)
         last, mstate, cstate = journal.last_state()
+        _check_bounds(machine, policy, ctx, last + 1)
+        loss = _camera_loss(replace(opts, on_camera_loss=_resumed_loss(journal, meta, given or {}, last)), cfg, policy)
+        loss.restore(cstate or {})
         pending = {p: None for p in ctx.parts}
         try:
             if last > 0:
@@ -481,7 +493,7 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
         notify(f"resuming run {meta['run']} after layer {last}")
         journal.event(last, machine.now_s(), "info", f"resumed after layer {last}")
         reader = Reader(ctx, cfg.camera)
-        return _drive(machine, policy, journal, ctx, reader, last + 1, pending, opts, progress, notify)
+        return _drive(machine, policy, journal, ctx, reader, last + 1, pending, opts, progress, notify, loss)
     finally:
         if "machine" in locals():
             machine.stop()
@@ -489,16 +501,74 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
         held.close()
 
 
+def _check_bounds(machine, policy, ctx: RunContext, first: int) -> None:
+    """Before the first layer: every power the run may ask from layer ``first`` on [W] within the
+    bounds the machine's handshake gave (issue 18: a machine narrower than the plan stopped the
+    run at layer 101, after 100 layers were built). A schedule asks its own powers; a controller
+    any power in the process window."""
+    caps = machine.capabilities()
+    lo, hi = caps.power_min_w, caps.power_max_w
+    tol = 1e-9
+    schedule = getattr(policy, "power_w", None)
+    if isinstance(schedule, dict):
+        for p in ctx.parts:
+            power = np.asarray(schedule[p], dtype=float)[first - 1:]
+            bad = np.flatnonzero((power < lo - tol) | (power > hi + tol))
+            if bad.size:
+                k = first + int(bad[0])
+                raise PlannerError(f"machine {caps.name} takes powers {lo:g}..{hi:g} W; the {policy.name} schedule asks "
+                                   f"{power[bad[0]]:g} W for {p} at layer {k} ({bad.size} layers outside), refused before layer {first}; "
+                                   "plan inside the machine's bounds (process.power_min_w, process.power_max_w)")
+        return
+    if ctx.power_min_w < lo - tol or ctx.power_max_w > hi + tol:
+        raise PlannerError(f"machine {caps.name} takes powers {lo:g}..{hi:g} W, narrower than the process window "
+                           f"{ctx.power_min_w:g}..{ctx.power_max_w:g} W the controller may ask, refused before layer {first}; set "
+                           "process.power_min_w and process.power_max_w inside the machine's bounds")
+
+
+def _camera_loss(opts: RunOptions, cfg: Config, policy) -> CameraLoss:
+    """What the run does when the camera is lost (planner.runtime.blind): the controller's modes
+    fall back on the plan they were given (its power and dwell); the schedules are their own plan."""
+    action = opts.on_camera_loss or cfg.controller.on_camera_loss
+    plan = None
+    if opts.mode in ("closed-loop", "heating-only") and action == "plan":
+        if getattr(policy, "plan_dwell_s", None) is None:
+            raise PlannerError("--on-camera-loss plan: there is no plan.csv to build on when the camera is lost; run "
+                               "`planner optimize` first, or give --on-camera-loss stop")
+        plan = (policy.ff, policy.plan_dwell_s)
+    return CameraLoss(limit=cfg.controller.camera_loss_layers, action=action, plan=plan)
+
+
+def _resumed_loss(journal: Journal, meta: dict, given: dict, last: int) -> str | None:
+    """--on-camera-loss given with --resume: the operator's call on a camera lost in the stop that
+    came before (journaled), not a setting the build's result depends on; else the run's own."""
+    now = given.get("--on-camera-loss")
+    then = meta.get("on_camera_loss")
+    if now is None or now == then:
+        return then
+    journal.event(last, None, "info", f"--on-camera-loss {now} from here on (was {then})")
+    journal.set_meta(on_camera_loss=now)
+    return now
+
+
 def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, first: int, pending, opts: RunOptions,
-           progress, notify) -> dict:
+           progress, notify, loss: CameraLoss | None = None) -> dict:
     stop_after = None if opts.max_layers is None else opts.max_layers
     with GracefulStop() as stop:
         def should_stop():
             return stop() or (stop_after is not None and journal.last_layer() >= stop_after)
 
         try:
-            run_layers(machine, policy, journal, ctx, reader, first, pending, progress, should_stop, interrupt=stop)
+            run_layers(machine, policy, journal, ctx, reader, first, pending, progress, should_stop, interrupt=stop,
+                       loss=loss)
             finished = True
+        except CameraLost as exc:
+            machine.stop()
+            rid = journal.meta()["run"]
+            journal.set_meta(finished=False, metrics=run_metrics(journal))
+            raise PlannerError(f"run {rid}: {exc.message}: stopped after layer {journal.last_layer()}, laser off, "
+                               f"journal intact; resume with `planner run --resume {rid}` once the camera reads (or "
+                               "with --on-camera-loss plan to build on the plan)", exit_code=4) from None
         except StopRequested as exc:
             finished = False
             redo = f" (layer {exc.redo_layer} was stopped in its dwell: resuming builds it again)" if exc.redo_layer else ""

@@ -32,6 +32,7 @@ EXIT_GRACE_S = 5.0  # after stdin closes, before SIGTERM
 KILL_GRACE_S = 2.0  # after SIGTERM, before SIGKILL
 STOP_AFTER_FAULT_S = 2.0  # a machine that just failed gets this long to acknowledge stop
 INTERRUPT_POLL_S = 0.1  # how often a hold in progress looks for a stop request
+CLOCK_SLACK_S = 1e-6  # a machine's time_s may repeat (a simulated clock), never go back by more
 
 
 class _Interrupted(Exception):
@@ -189,7 +190,14 @@ class ExternalMachine:
                 self._failed = True
                 raise MachineError(f"{self._who}: {exc.message}") from None
             if "time_s" in res:
-                self._t = float(res["time_s"])
+                t = float(res["time_s"])
+                if t < self._t - CLOCK_SLACK_S and op not in ("hello", "start"):
+                    # Layer times, dwells and the build time are differences of the machine's
+                    # clock: one that goes back journals impossible layers (issue 18).
+                    self._failed = True
+                    raise MachineError(f"{self._who}: {where}: time_s {t:g} s is {self._t - t:g} s before the last "
+                                       f"reply's {self._t:g} s: the machine's clock must not go backwards")
+                self._t = t
                 self._t_mono = time.monotonic()
             return res
 
@@ -255,8 +263,14 @@ class ExternalMachine:
         if res["layer"] != k:
             self._failed = True
             raise MachineError(f"{self._who}: ran layer {res['layer']}, asked for layer {k}")
+        times = [float(res[f]) for f in ("t_start_s", "t_exposed_s", "t_recoated_s")]
+        if not times[0] <= times[1] <= times[2] <= self._t + CLOCK_SLACK_S:
+            self._failed = True
+            raise MachineError(f"{self._who}: run_layer (layer {k}): t_start_s {times[0]:g}, t_exposed_s {times[1]:g}, "
+                               f"t_recoated_s {times[2]:g} and time_s {self._t:g} s are not in order: the machine's "
+                               "clock must not go backwards")
         self._next = k + 1
-        return LayerDone(k, float(res["t_start_s"]), float(res["t_exposed_s"]), float(res["t_recoated_s"]))
+        return LayerDone(k, *times)
 
     def hold(self, seconds: float, interrupt=None) -> bool:
         if interrupt is not None and interrupt():

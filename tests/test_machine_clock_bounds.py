@@ -1,0 +1,84 @@
+"""A machine whose clock goes backwards is a protocol error (issue 18, row 16); one whose handshake
+bounds are narrower than the powers the run may ask is refused before the first layer (row 21)."""
+
+import shlex
+import sys
+import textwrap
+
+import pytest
+from typer.testing import CliRunner
+
+from planner.cli import app
+from planner.config import Config
+from planner.errors import PlannerError
+from planner.runtime.journal import Journal
+from planner.runtime.stage import RunOptions, start_run
+from planner.workspace import Workspace
+
+runner = CliRunner()
+
+# Between the planner and the served virtual machine: from run_layer BACK on, every time the
+# machine reports is SHIFT seconds earlier (a clock set back by a time server, a restarted PLC).
+PROXY = textwrap.dedent("""
+    import json, subprocess, sys
+    back, shift = int(sys.argv[1]), float(sys.argv[2])
+    child = subprocess.Popen(sys.argv[3:], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    late = False
+    for line in sys.stdin:
+        child.stdin.write(line); child.stdin.flush()
+        m = json.loads(line)
+        late = late or (m.get("op") == "run_layer" and m.get("layer") == back)
+        while True:
+            r = json.loads(child.stdout.readline())
+            if late:
+                for f in ("time_s", "t_start_s", "t_exposed_s", "t_recoated_s", "frame_time_s"):
+                    if isinstance(r.get(f), (int, float)):
+                        r[f] -= shift
+            print(json.dumps(r), flush=True)
+            if "ok" in r:
+                break
+""")
+
+
+@pytest.fixture(scope="module")
+def ws(tmp_path_factory, examples_dir):
+    w = tmp_path_factory.mktemp("clock")
+    res = runner.invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(w)])
+    assert res.exit_code == 0, res.output
+    (w / "proxy.py").write_text(PROXY)
+    return Workspace(w)
+
+
+def served(ws, *extra) -> list[str]:
+    return [sys.executable, "-m", "planner.cli", "machine", "virtual", "--stdio", "--work", str(ws.root),
+            *map(str, extra)]
+
+
+def test_a_machine_clock_that_goes_back_stops_the_run_as_a_protocol_error(ws):
+    proxy = [sys.executable, str(ws.root / "proxy.py"), "5", "1000", *served(ws)]
+    with pytest.raises(PlannerError) as err:
+        start_run(ws, Config(), "defaults", RunOptions("static-idt", static_idt_s=2.0, run_id="back",
+                                                       machine="exec:" + shlex.join(proxy)))
+    msg = err.value.message
+    assert "\n" not in msg and err.value.exit_code == 4, msg
+    assert msg.startswith("run back: machine virtual: run_layer (layer 5): time_s ") and \
+        "s before the last reply's" in msg and "the machine's clock must not go backwards" in msg, msg
+    assert msg.endswith("stopped after layer 4, laser off, journal intact")
+    with Journal(ws.root / "runs" / "back" / "journal.sqlite") as j:
+        layers, last = j.layers(), j.last_layer()
+    assert last == 4 and all(b >= a for a, b in zip(layers["t_end_s"], layers["t_end_s"][1:]))
+
+
+def test_a_machine_narrower_than_the_controllers_window_is_refused_before_layer_1(ws):
+    with pytest.raises(PlannerError) as err:
+        start_run(ws, Config(), "defaults", RunOptions("closed-loop", t_ref_k={"": 893.15}, run_id="narrow",
+                                                       machine="exec:" + shlex.join(served(ws, "--power-max", 190))))
+    msg = err.value.message
+    assert msg == ("machine virtual takes powers 140..190 W, narrower than the process window 140..200 W the "
+                   "controller may ask, refused before layer 1; set process.power_min_w and process.power_max_w "
+                   "inside the machine's bounds"), msg
+    assert not (ws.root / "runs" / "narrow").exists()
+    # A schedule inside the bounds runs: nominal power (150 W) fits 140..190 W.
+    s = start_run(ws, Config(), "defaults", RunOptions("static-idt", static_idt_s=1.0, run_id="fits", max_layers=2,
+                                                       machine="exec:" + shlex.join(served(ws, "--power-max", 190))))
+    assert s["last_layer"] == 2
