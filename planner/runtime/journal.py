@@ -222,7 +222,14 @@ class Journal:
 
     @_reads
     def meta(self) -> dict:
-        return {k: json.loads(v) for k, v in self.db.execute("SELECT key, value FROM meta")}
+        meta = {k: json.loads(v) for k, v in self.db.execute("SELECT key, value FROM meta")}
+        if "run" not in meta:  # every journal's meta names its run: without it, mode and config are gone too
+            rid = self.path.parent.name
+            raise PlannerError(f"{self.path}: the run's journal has no meta (its mode, settings and config are "
+                               "gone: killed while an older planner created it, or damaged), so it cannot be resumed "
+                               f"or reported; start the run again (`planner run ... --id {rid}` keeps this file as "
+                               f"{WITHOUT_META})")
+        return meta
 
     @_reads
     def last_layer(self) -> int:
@@ -292,6 +299,31 @@ def is_stub(path: Path) -> bool:
             con.close()
     except sqlite3.Error:
         return False
+
+
+WITHOUT_META = "journal-without-meta.sqlite"  # where a new start with the same id keeps such a journal
+
+
+def lacks_meta(path: Path) -> bool:
+    """Whether the journal at ``path`` has layers but no meta (see Journal.meta); read-only."""
+    try:
+        con = sqlite3.connect(f"{Path(path).resolve().as_uri()}?mode=ro", uri=True)
+        try:
+            return con.execute("SELECT COUNT(*) FROM meta WHERE key = 'run'").fetchone()[0] == 0
+        finally:
+            con.close()
+    except sqlite3.Error:
+        return False
+
+
+def set_aside(path: Path) -> Path:
+    """Move a journal without meta (and its WAL) out of the way of a new start; returns where."""
+    target = Path(path).with_name(WITHOUT_META)
+    for suffix in ("", "-wal", "-shm"):
+        src = Path(f"{path}{suffix}")
+        if src.exists():
+            os.replace(src, Path(f"{target}{suffix}"))
+    return target
 
 
 def remove(path: Path) -> None:

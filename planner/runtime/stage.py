@@ -398,10 +398,15 @@ def _claim_run(held: contextlib.ExitStack, workspace: Workspace, opts: RunOption
             if path.exists():
                 if not opts.run_id:
                     continue
-                if not journal_file.is_stub(path):
+                if journal_file.lacks_meta(path) and not journal_file.is_stub(path):
+                    kept = journal_file.set_aside(path)
+                    notify(f"run {run_id}: its journal had no meta (nothing can resume it): kept as {kept}, starting "
+                           "again")
+                elif not journal_file.is_stub(path):
                     raise PlannerError(f"{path}: run {run_id} exists; use --resume {run_id}")
-                notify(f"run {run_id}: replacing its empty journal (the run was killed while it created it)")
-                journal_file.remove(path)
+                else:
+                    notify(f"run {run_id}: replacing its empty journal (the run was killed while it created it)")
+                    journal_file.remove(path)
             held.enter_context(attempt.pop_all())
             held.callback(_remove_unstarted, path)  # runs before the lock's release
             return run_id, path
