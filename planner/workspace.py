@@ -70,6 +70,16 @@ def sha256_bytes(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+def why_not_written(exc: OSError) -> str:
+    """An OSError of a write in words a user acts on (disk full, read-only, a file size limit)."""
+    import errno
+
+    words = {errno.ENOSPC: "the disk is full", errno.EROFS: "the file system is read-only",
+             errno.EACCES: "permission denied (a read-only folder?)", errno.EPERM: "not permitted",
+             errno.EFBIG: "file too large (a file size limit: ulimit -f?)", errno.EDQUOT: "disk quota exceeded"}
+    return words.get(exc.errno, exc.strerror or exc.__class__.__name__)
+
+
 @contextlib.contextmanager
 def atomic_files(*paths: Path) -> Iterator[list[Path]]:
     """Yield temporary paths to write; on success rename all of them into place.
@@ -88,11 +98,16 @@ def atomic_files(*paths: Path) -> Iterator[list[Path]]:
                 p.parent.mkdir(parents=True, exist_ok=True)
                 fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
             except OSError as exc:
-                raise PlannerError(f"{p}: cannot write: {exc.strerror or exc.__class__.__name__}") from None
+                raise PlannerError(f"{p}: cannot write: {why_not_written(exc)}") from None
             os.close(fd)
             os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; artefacts are ordinary files
             temps.append(Path(tmp))
-        yield temps
+        try:
+            yield temps
+        except OSError as exc:  # writing a temporary file: the disk is full, read-only, a size limit...
+            named = {str(t): p for t, p in zip(temps, paths)}
+            raise PlannerError(f"{named.get(str(exc.filename), paths[0])}: cannot write: {why_not_written(exc)}; "
+                               "the previous file is kept") from None
         # The sidecar (last path) is renamed last: a table without its sidecar is incomplete. In a
         # workspace the renames hold its lock, so that two commands writing the same artefact
         # leave one's pair, never a table of one with the sidecar of the other, and a run reading
@@ -105,7 +120,7 @@ def atomic_files(*paths: Path) -> Iterator[list[Path]]:
                 try:
                     os.replace(tmp, p)
                 except OSError as exc:
-                    raise PlannerError(f"{p}: cannot write: {exc.strerror or exc.__class__.__name__}") from None
+                    raise PlannerError(f"{p}: cannot write: {why_not_written(exc)}") from None
         temps = []
     finally:
         for tmp in temps:

@@ -103,7 +103,7 @@ def load_run(journal_path: Path, table_cache: dict | None = None) -> Run:
     from planner.workspace import sha256_file
 
     table_cache = {} if table_cache is None else table_cache
-    with Journal(journal_path) as journal:
+    with Journal(journal_path, readonly=True) as journal:
         meta = journal.meta()
         metrics = run_metrics(journal)
         plate = journal.layers()

@@ -218,7 +218,7 @@ def _closed_loop_run(workspace: Workspace, loaded: list[Run], part: str) -> Part
 
     for rid in reversed(by_start(runs_dir(workspace))):
         path = runs_dir(workspace) / rid / "journal.sqlite"
-        with Journal(path) as j:
+        with Journal(path, readonly=True) as j:
             meta = j.meta()
         if meta.get("mode") == "closed-loop" and part in meta.get("parts", []):
             run = load_run(path)

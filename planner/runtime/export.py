@@ -62,7 +62,7 @@ def _created(path: Path) -> str:
     the one started last, whatever its id (``--run-id`` names need not sort by time). A run with
     no journal, or a journal without meta, was started when its folder or file was last changed."""
     try:
-        with Journal(path) as j:
+        with Journal(path, readonly=True) as j:
             created = j.meta().get("created")
         if created:
             return str(created)
@@ -114,7 +114,7 @@ def build_log_text(journal: Journal) -> str:
 
 def export_run(workspace: Workspace, run: str | None, out: Path | None) -> dict:
     path = resolve_run(workspace, run)
-    with Journal(path) as journal:
+    with Journal(path, readonly=True) as journal:
         text = build_log_text(journal)
         meta = journal.meta()
     target = out or path.parent / "build_log.csv"

@@ -23,6 +23,7 @@ Tables (times in s since the run's start, temperatures in K, powers in W):
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
@@ -97,10 +98,15 @@ def _reads(method):
 class Journal:
     """A run's journal, open for writing (or reading)."""
 
-    def __init__(self, path: Path, create: bool = False):
+    def __init__(self, path: Path, create: bool = False, readonly: bool = False):
+        """``readonly``: for readers (export, report): never writes, so a journal in a read-only
+        folder or on a read-only medium is read all the same."""
         self.path = Path(path)
         if not create and not self.path.exists():
             raise PlannerError(f"{self.path}: no such run journal")
+        if readonly:
+            self.db = _open_readonly(self.path)
+            return
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
             self.db = sqlite3.connect(self.path, isolation_level=None)  # explicit transactions
@@ -205,18 +211,38 @@ class Journal:
             self.db.execute("INSERT INTO events VALUES (?, ?, ?, ?)", (layer, time_s, level, message))
 
     class _Tx:
-        def __init__(self, db):
-            self.db = db
+        """One transaction; a write the disk refuses (full, read-only, a file size limit) is one line
+        naming the journal, the transaction rolled back (the layers before it stay intact)."""
+
+        def __init__(self, journal: "Journal"):
+            self.j = journal
 
         def __enter__(self):
-            self.db.execute("BEGIN IMMEDIATE")
+            try:
+                self.j.db.execute("BEGIN IMMEDIATE")
+            except sqlite3.DatabaseError as exc:
+                raise self.j._cannot_write(exc) from None
 
-        def __exit__(self, exc_type, *rest):
-            self.db.execute("COMMIT" if exc_type is None else "ROLLBACK")
+        def __exit__(self, exc_type, exc, tb):
+            if exc_type is None:
+                try:
+                    self.j.db.execute("COMMIT")
+                    return False
+                except sqlite3.DatabaseError as failed:
+                    exc = failed
+            with contextlib.suppress(sqlite3.Error):
+                self.j.db.execute("ROLLBACK")
+            if isinstance(exc, sqlite3.DatabaseError):
+                raise self.j._cannot_write(exc) from None
             return False
 
     def _tx(self):
-        return Journal._Tx(self.db)
+        return Journal._Tx(self)
+
+    def _cannot_write(self, exc: Exception) -> PlannerError:
+        return PlannerError(f"{self.path}: cannot write the run journal ({exc}: a full disk or a read-only folder?); "
+                            f"what it holds is intact: resume with `planner run --resume {self.path.parent.name}` "
+                            "once it can be written", exit_code=4)
 
     # -- reading (a damaged file, e.g. cut short by a full disk, is a PlannerError: _reads) ----
 
@@ -283,6 +309,24 @@ class Journal:
             "events": [tuple(r) for r in self.db.execute(
                 "SELECT layer, time_s, level, message FROM events WHERE level != 'info' ORDER BY layer, time_s, message")],
         }
+
+
+def _open_readonly(path: Path) -> sqlite3.Connection:
+    """A connection that never writes (a read-only folder or medium reads all the same). A closed
+    journal has no write-ahead log beside it: opened as immutable, SQLite needs no -shm file either,
+    which it could not create in a read-only folder. A journal with a log (a run going on, or killed)
+    is opened read-only; that needs its -shm file, or a folder where SQLite can make one."""
+    uri = path.resolve().as_uri()
+    wal = Path(f"{path}-wal")
+    live = wal.exists() and wal.stat().st_size > 0
+    try:
+        db = sqlite3.connect(f"{uri}?{'mode=ro' if live else 'immutable=1'}", uri=True, isolation_level=None)
+        db.execute("SELECT 1 FROM layers LIMIT 1")
+        return db
+    except sqlite3.DatabaseError as exc:
+        hint = ("" if not live or os.access(path.parent, os.W_OK) else
+                ": the write-ahead log a killed run left needs its folder writable (copy the run folder elsewhere)")
+        raise PlannerError(f"{path}: not a readable run journal ({exc}){hint}") from None
 
 
 def is_stub(path: Path) -> bool:
