@@ -246,7 +246,18 @@ def _warm_start(workspace: Workspace, plate: Plate, data: PlateData, cfg: Config
 
 def run_optimize(workspace: Workspace, cfg: Config, config_source: str, model: ModelFile, opts: OptimizeOptions,
                  notify=lambda msg: None) -> dict:
-    """Plan the plate in the workspace's layer table; write plan.csv + plan.json; return the summary."""
+    """Plan the plate in the workspace's layer table; write plan.csv + plan.json; return the summary.
+    A Ctrl-C (or SIGTERM) during it, even one IPOPT turned into a failed solve, is one line, exit
+    130, and nothing written."""
+    from planner.interrupts import Watch
+
+    with Watch("optimize", kept="no plan written; plan.csv as it was") as watch:
+        return _optimize(workspace, cfg, config_source, model, opts, notify, watch)
+
+
+def _optimize(workspace: Workspace, cfg: Config, config_source: str, model: ModelFile, opts: OptimizeOptions,
+              notify, watch) -> dict:
+    """run_optimize's work; ``watch`` is asked before anything is written."""
     import time
 
     t_start = time.perf_counter()
@@ -335,7 +346,9 @@ def run_optimize(workspace: Workspace, cfg: Config, config_source: str, model: M
     )
     summary["total_s"] = time.perf_counter() - t_start
     meta["summary"]["total_s"] = summary["total_s"]
+    watch.check(watch.kept)
     write_artefact(workspace.path(PLAN_CSV), rows.to_csv_text(), meta)
+    watch.check("plan.csv and plan.json written whole before it")
     return summary
 
 

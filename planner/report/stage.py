@@ -9,9 +9,14 @@ left out with a note in the summary and on the page, never silently.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import re
+import shutil
+import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -58,7 +63,56 @@ def run_report(workspace: Workspace, cfg: Config, runs: list[str] | None = None,
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise PlannerError(f"{out_dir}: cannot create the report folder ({exc.strerror})") from None
+    final_dir = out_dir
+    with _staged(final_dir) as out_dir:
+        summary = _write_report(workspace, cfg, loaded, out_dir, notes)
+        figs = _commit(out_dir, final_dir, summary)
+    return {"report": str(final_dir), "html": str(final_dir / "report.html"),
+            "metrics_md": str(final_dir / "metrics.md"), "metrics_json": str(final_dir / "metrics.json"),
+            "runs": summary["runs"], "figures": [f.to_json_dict() for f in figs], "columns": summary["columns"],
+            "fit": summary["fit"], "notes": summary["notes"], "seconds": time.perf_counter() - t0}
 
+
+@contextlib.contextmanager
+def _staged(final_dir: Path):
+    """A folder beside the report's files (same file system) that the report is written into first;
+    removed with whatever is left in it."""
+    try:
+        stage = Path(tempfile.mkdtemp(prefix=".staging-", dir=final_dir))
+    except OSError as exc:
+        from planner.workspace import why_not_written
+
+        raise PlannerError(f"{final_dir}: cannot write the report: {why_not_written(exc)}") from None
+    try:
+        yield stage
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
+def _commit(stage: Path, final_dir: Path, summary: dict) -> list:
+    """Rename the staged files into the report folder with Ctrl-C and SIGTERM held off, so that a
+    stop never leaves metrics.md of the new report beside report.html of the old (issue 18): the
+    signal acts once they are all in place. report.html, which shows the rest, goes last."""
+    import signal
+
+    from planner.workspace import why_not_written
+
+    names = sorted((p.name for p in stage.iterdir()), key=lambda n: (n == "report.html", n))
+    held = {signal.SIGINT, signal.SIGTERM}
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        for name in names:
+            try:
+                os.replace(stage / name, final_dir / name)
+            except OSError as exc:
+                raise PlannerError(f"{final_dir / name}: cannot write: {why_not_written(exc)}") from None
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+    return [replace(f, path=final_dir / f.path.name) for f in summary["figs"]]
+
+
+def _write_report(workspace: Workspace, cfg: Config, loaded: list, out_dir: Path, notes: list[str]) -> dict:
+    """Every file of the report into ``out_dir``; the summary's parts that do not name files."""
     cols = metrics_columns(loaded)
     write_text_atomic(out_dir / "metrics.md", markdown(cols))
     write_text_atomic(out_dir / "metrics.json", json.dumps(json_table(cols), indent=2) + "\n")
@@ -92,16 +146,11 @@ def run_report(workspace: Workspace, cfg: Config, runs: list[str] | None = None,
                      "(run_metrics); metrics.json holds them unrounded, in kelvin.")], figs, notes)
     write_text_atomic(out_dir / "report.html", html_text)
     return {
-        "report": str(out_dir),
-        "html": str(out_dir / "report.html"),
-        "metrics_md": str(out_dir / "metrics.md"),
-        "metrics_json": str(out_dir / "metrics.json"),
         "runs": [r.run for r in loaded],
-        "figures": [f.to_json_dict() for f in figs],
+        "figs": figs,
         "columns": cols,
         "fit": fit_summary,
         "notes": notes,
-        "seconds": time.perf_counter() - t0,
     }
 
 
