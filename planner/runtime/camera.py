@@ -92,6 +92,8 @@ class CameraParams:
     max_frame_age_s: float = _key(
         0.4, "a frame older than this before its request is late (half the 0.8 s cycle)", 0.0, None
     )
+    # A frame file is read in ~1 ms; one that takes seconds is on a hung network share.
+    frame_read_timeout_s: float = _key(2.0, "a frame file not read within this is dropped (a hung share)", 0.01, 60.0)
     nonfinite_fraction_max: float = _key(0.05, "NaN/inf ROI pixels ignored up to this share", 0.0, 1.0)
     dead_fraction_max: float = _key(0.05, "dead ROI pixels ignored up to this share", 0.0, 1.0)
     saturated_fraction_max: float = _key(0.01, "ROI pixels at the range top ignored up to this share", 0.0, 1.0)
@@ -806,25 +808,71 @@ def save_frame(path, frame: np.ndarray) -> Path:
     return path
 
 
+def _read_frame_bytes(path: Path, timeout_s: float) -> bytes:
+    """The bytes of a frame file, or a PlannerError: not a regular file (a FIFO, a device, a folder:
+    opened without blocking and refused at once), or not read within ``timeout_s`` [s]."""
+    import stat
+    import threading
+
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except FileNotFoundError:
+        raise PlannerError(f"{path}: frame file not found") from None
+    except OSError as exc:
+        raise PlannerError(f"{path}: cannot open the frame ({exc.strerror or exc.__class__.__name__})") from None
+    try:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            kind = "a folder" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else "not a regular file"
+            raise PlannerError(f"{path}: is {kind}, not a frame file")
+        os.set_blocking(fd, True)
+    except BaseException:
+        os.close(fd)
+        raise
+    got: list = []
+    # The read runs in a thread (which closes the file) so that a hung one costs the timeout, not the run.
+    reader = threading.Thread(target=_read_all, args=(fd, got), daemon=True)
+    reader.start()
+    reader.join(timeout_s)
+    if reader.is_alive() or not got:
+        raise PlannerError(f"{path}: frame not read within camera.frame_read_timeout_s = {timeout_s:g} s")
+    if isinstance(got[0], OSError):
+        raise PlannerError(f"{path}: cannot read the frame ({got[0].strerror or got[0].__class__.__name__})")
+    return got[0]
+
+
+def _read_all(fd: int, out: list) -> None:
+    try:
+        chunks = []
+        while chunk := os.read(fd, 1 << 20):
+            chunks.append(chunk)
+        out.append(b"".join(chunks))
+    except OSError as exc:
+        out.append(exc)
+    finally:
+        os.close(fd)
+
+
 def load_frame(path, params: CameraParams = CameraParams()) -> np.ndarray:
     """A frame file (.npy; .tif/.tiff with tifffile) -> (H, W) float32 radiant temperature [K]."""
+    import io
+
     path = Path(path)
     suffix = path.suffix.lower()
+    if suffix not in (".npy", ".tif", ".tiff"):
+        raise PlannerError(f"{path}: unsupported frame format {suffix or '(none)'}; expected .npy or .tiff")
+    data = _read_frame_bytes(path, params.frame_read_timeout_s)
     try:
         if suffix == ".npy":
-            arr = np.load(path, allow_pickle=False)
-        elif suffix in (".tif", ".tiff"):
+            arr = np.load(io.BytesIO(data), allow_pickle=False)
+        else:
             try:
                 import tifffile
             except ImportError:
                 raise PlannerError(f"{path}: reading .tiff frames needs the tifffile package") from None
-            arr = tifffile.imread(path)
-        else:
-            raise PlannerError(f"{path}: unsupported frame format {suffix or '(none)'}; expected .npy or .tiff")
+            arr = tifffile.imread(io.BytesIO(data))
     except PlannerError:
         raise
-    except FileNotFoundError:
-        raise PlannerError(f"{path}: frame file not found") from None
     except Exception as exc:  # corrupt or truncated file, pickled object, unreadable
         raise PlannerError(f"{path}: not a readable {suffix} frame ({exc.__class__.__name__}: {exc})") from None
     if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiu":
