@@ -78,7 +78,10 @@ class Process:
                                    why="LPBF hatches are 0.02..0.5 mm apart (a spacing near 0 fills a layer with vectors)")
     hatch_angle_deg: float = _key(0.0, "hatch angle of layer 1", -360.0, 360.0)
     hatch_rotation_deg: float = _key(90.0, "hatch angle added each layer", -360.0, 360.0)
-    scan_speed_mm_per_s: float = _key(800.0, "scan speed v (hatch and contour)", 0.0, None, lo_open=True)
+    # Every exposure time is a length over this speed: 1e-300 made a layer of 1e300 s (a run at full
+    # CPU for an hour), 1e300 one of no time and no energy (issue 18).
+    scan_speed_mm_per_s: float = _key(800.0, "scan speed v (hatch and contour)", 1.0, 20000.0,
+                                      why="LPBF scanners move the spot at 10..15000 mm/s")
     contour_passes: int = _key(1, "contour scans around each loop per layer", 0, 10)
     vector_delay_s: float = _key(0.0, "extra time per vector (jump, skywriting)", 0.0, 1.0)
     power_nominal_w: float = _key(150.0, "nominal laser power", 0.0, MAX_POWER_W, lo_open=True, why=_POWER_WHY)

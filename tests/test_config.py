@@ -21,7 +21,7 @@ def test_defaults_are_the_papers():
     "data, words",
     [
         ({"process": {"power_min_w": 210.0}}, ["process.power_min_w = 210", "process.power_max_w = 200"]),
-        ({"process": {"scan_speed_mm_per_s": 0}}, ["process.scan_speed_mm_per_s = 0", "> 0"]),
+        ({"process": {"scan_speed_mm_per_s": 0}}, ["process.scan_speed_mm_per_s = 0", "[1.0, 20000.0]"]),
         ({"process": {"layer_thickness_mm": -0.03}}, ["process.layer_thickness_mm = -0.03", "(0.0, 1.0]"]),
         ({"process": {"hatch_spacing": 0.1}}, ["unknown key process.hatch_spacing"]),
         ({"lasers": {}}, ["unknown section [lasers]"]),

@@ -48,6 +48,9 @@ IMPLAUSIBLE = "implausible"  # a calibrated ILT no powder bed over a heated plat
 FAULTS = (DROPPED, BAD_FRAME, LATE, NONFINITE, SATURATED, DEAD, FEW_PIXELS, CONSTANT, IMPLAUSIBLE)
 
 
+MAX_FRAME_PIXELS = 2**24  # 16.8 Mpx: 64 MiB a float32 frame, 13x the largest thermal camera
+
+
 class RoiError(PlannerError):
     """A part's region of interest cannot be read (empty, too small, outside the frame)."""
 
@@ -58,8 +61,10 @@ class CameraParams:
     calibration, fault thresholds, and the synthetic camera of the virtual machine."""
 
     # --- geometry (Kavas et al.: 74 deg to the plate, lens 42 cm from the plate centre) ------
-    width_px: int = _key(512, "frame width (HD800 quarter frame)", 1, 100000)
-    height_px: int = _key(384, "frame height (HD800 quarter frame)", 1, 100000)
+    width_px: int = _key(512, "frame width (HD800 quarter frame)", 1, 16384,
+                         why="thermal cameras have at most a few thousand pixels a side")
+    height_px: int = _key(384, "frame height (HD800 quarter frame)", 1, 16384,
+                          why="thermal cameras have at most a few thousand pixels a side")
     inclination_deg: float = _key(
         74.0, "angle between the optical axis and the working plane", 0.0, 90.0, lo_open=True, hi_open=True
     )
@@ -127,6 +132,14 @@ class CameraParams:
                 f"camera.homography = {self.homography!r}: expected 9 finite numbers (row-major 3 x 3) or []"
             )
         object.__setattr__(self, "homography", tuple(float(x) for x in h))
+        if self.width_px * self.height_px > MAX_FRAME_PIXELS:
+            # Every frame is held as float32 and rendered with float64 scratch arrays: a 100000 px
+            # square asked for 149 GiB (issue 18).
+            raise PlannerError(
+                f"camera.width_px x camera.height_px = {self.width_px} x {self.height_px}: "
+                f"{self.width_px * self.height_px * 4 / 2**20:.0f} MiB a frame; at most {MAX_FRAME_PIXELS} pixels "
+                "(thermal cameras have at most ~1.3 million)"
+            )
         if self.range_min_k >= self.range_max_k:
             raise PlannerError(
                 f"camera.range_min_k = {self.range_min_k:g} is not below camera.range_max_k = {self.range_max_k:g}"

@@ -131,6 +131,18 @@ class VirtualParams:
             raise PlannerError(f"virtual.fine_layers = {self.fine_layers!r}: expected a whole number >= 1")
         if self.step_growth < 1.0:
             raise PlannerError(f"virtual.step_growth = {self.step_growth!r} must be >= 1")
+        # The virtual machine steps through every layer: a step of 1e-9 s is 1e10 steps a layer
+        # (an hour at full CPU for one layer, issue 18); a temperature far outside a build's is a
+        # typo that overflows the radiation term.
+        if not 1e-4 <= self.first_step_s <= 60.0 or not 1e-3 <= self.max_step_s <= 600.0:
+            raise PlannerError(f"virtual.first_step_s = {self.first_step_s!r}, virtual.max_step_s = {self.max_step_s!r}: "
+                               "expected 1e-4..60 s and 1e-3..600 s (a layer takes seconds to minutes)")
+        for name in ("plate_temperature_k", "ambient_temperature_k", "powder_far_temperature_k",
+                     "recoat_powder_temperature_k"):
+            value = getattr(self, name)
+            if not 273.15 <= value <= 2000.0:
+                raise PlannerError(f"virtual.{name} = {value!r} is outside [273.15, 2000] K: a build's temperatures "
+                                   "lie between 0 C and 2000 K")
         if self.first_step_s > self.max_step_s:
             raise PlannerError(
                 f"virtual.first_step_s = {self.first_step_s!r} is above virtual.max_step_s = {self.max_step_s!r}"
