@@ -220,6 +220,26 @@ def _check_plate(parts, cfg: Config) -> None:
                 f"outside the {cfg.machine.plate_size_mm:g} mm plate centred on 0 (machine.plate_size_mm); "
                 "use --offset X,Y"
             )
+    _check_overlaps(parts)
+
+
+def _check_overlaps(parts) -> None:
+    """Two parts in one place (the same file twice without --offset, offsets that collide) would be
+    built and heated as two: refused, naming both and where they meet (issue 18: a plate of one
+    pyramid sliced twice ran at twice the energy)."""
+    for i, a in enumerate(parts):
+        for b in parts[i + 1:]:
+            (alo, ahi), (blo, bhi) = a.bounds_mm, b.bounds_mm
+            lo, hi = np.maximum(alo, blo), np.minimum(ahi, bhi)
+            if np.any(hi <= lo):
+                continue  # boxes apart: the solids are too
+            common = (a.solid ^ b.solid).volume()
+            if common > 1e-6 * min(a.solid.volume(), b.solid.volume()):
+                raise PlannerError(
+                    f"{a.source} and {b.source}: parts {a.part_id} and {b.part_id} overlap ({common:.4g} mm^3 in "
+                    f"common, within x {lo[0]:.1f}..{hi[0]:.1f}, y {lo[1]:.1f}..{hi[1]:.1f} mm): two parts in one "
+                    "place; give each its place with --offset X,Y"
+                )
 
 
 def _write_supports(workspace: Workspace, part, solid) -> dict:
