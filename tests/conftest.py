@@ -1,4 +1,5 @@
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -28,3 +29,23 @@ def meshes_dir() -> Path:
     if not MESHES.exists():
         pytest.skip("shared/meshes not beside the checkout")
     return MESHES
+
+
+@pytest.fixture(scope="session")
+def sliced_pyramid(tmp_path_factory, examples_dir):
+    """A factory of fresh workspaces, each holding the inverted pyramid sliced with the defaults
+    (sliced once, copied): ``sliced_pyramid("name") -> Path``."""
+    from typer.testing import CliRunner
+
+    from planner.cli import app
+
+    base = tmp_path_factory.mktemp("pyramid-sliced")
+    res = CliRunner().invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(base)])
+    assert res.exit_code == 0, res.output
+
+    def make(name: str) -> Path:
+        w = tmp_path_factory.mktemp(name)
+        shutil.copytree(base, w, dirs_exist_ok=True)
+        return w
+
+    return make

@@ -22,10 +22,8 @@ T_REF = {"": 893.15}  # 620 C
 
 
 @pytest.fixture(scope="module")
-def ws(tmp_path_factory, examples_dir):
-    w = tmp_path_factory.mktemp("blind")
-    res = runner.invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(w)])
-    assert res.exit_code == 0, res.output
+def ws(sliced_pyramid):
+    w = sliced_pyramid("blind")
     return Workspace(w)
 
 

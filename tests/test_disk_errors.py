@@ -15,9 +15,8 @@ runner = CliRunner()
 
 
 @pytest.fixture(scope="module")
-def w(tmp_path_factory, examples_dir):
-    w = tmp_path_factory.mktemp("disk")
-    assert runner.invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(w)]).exit_code == 0
+def w(sliced_pyramid):
+    w = sliced_pyramid("disk")
     res = runner.invoke(app, ["run", "--static-idt", "2", "--id", "r", "--work", str(w)])
     assert res.exit_code == 0, res.output
     return w

@@ -80,3 +80,34 @@ def test_a_fifo_frame_through_the_protocol_does_not_hang_the_run(tmp_path, examp
                                                                  machine="exec:" + shlex.join(proxy)))
     assert "the camera read no ILT of inverted_pyramid in 5 layers in a row (3..7: dropped)" in err.value.message
     assert time.monotonic() - t0 < 120
+
+
+def test_a_stop_request_ends_the_camera_retries_at_once():
+    """Ctrl-C while the camera faults: no more tries (each may take camera.frame_read_timeout_s)."""
+    from planner.runtime.journal import LayerRecord
+    from planner.runtime.machines.base import Snapshot
+    from planner.runtime.run import Reader, _snap_and_read
+
+    class Blind:
+        snapshots = 0
+
+        def now_s(self):
+            return 0.0
+
+        def hold(self, seconds, interrupt=None):
+            return not (interrupt is not None and interrupt())
+
+        def snapshot(self):
+            Blind.snapshots += 1
+            return Snapshot(None, 0.0, 0)
+
+    class Ctx:
+        parts = ["p"]
+        loops = {"p": [[np.array([[-5.0, -5.0], [5.0, -5.0], [5.0, 5.0], [-5.0, 5.0]])]]}
+
+    reader = Reader(Ctx(), P)
+    values, _ = _snap_and_read(Blind(), reader, 1, LayerRecord(1, "", 0.0), 0, 0.8, interrupt=lambda: True)
+    assert values == {"p": None} and Blind.snapshots == 1
+    Blind.snapshots = 0
+    _snap_and_read(Blind(), reader, 1, LayerRecord(1, "", 0.0), 0, 0.8)
+    assert Blind.snapshots == 4  # without one: the try and its three retries

@@ -13,9 +13,8 @@ runner = CliRunner()
 
 
 @pytest.fixture(scope="module")
-def w(tmp_path_factory, examples_dir):
-    w = tmp_path_factory.mktemp("intr")
-    assert runner.invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(w)]).exit_code == 0
+def w(sliced_pyramid):
+    w = sliced_pyramid("intr")
     assert runner.invoke(app, ["optimize", "--t-ref", "620C", "--work", str(w)]).exit_code == 0
     return w
 

@@ -17,9 +17,8 @@ def said(res) -> str:
 
 
 @pytest.fixture(scope="module")
-def w(tmp_path_factory, examples_dir):
-    w = tmp_path_factory.mktemp("nometa")
-    assert runner.invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(w)]).exit_code == 0
+def w(sliced_pyramid):
+    w = sliced_pyramid("nometa")
     res = runner.invoke(app, ["run", "--static-idt", "2", "--id", "good", "--work", str(w)])
     assert res.exit_code == 0, res.output
     # A run whose meta is gone but whose layers are there (its meta rows deleted)

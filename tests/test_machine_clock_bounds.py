@@ -41,10 +41,8 @@ PROXY = textwrap.dedent("""
 
 
 @pytest.fixture(scope="module")
-def ws(tmp_path_factory, examples_dir):
-    w = tmp_path_factory.mktemp("clock")
-    res = runner.invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(w)])
-    assert res.exit_code == 0, res.output
+def ws(sliced_pyramid):
+    w = sliced_pyramid("clock")
     (w / "proxy.py").write_text(PROXY)
     return Workspace(w)
 

@@ -24,10 +24,9 @@ def said(res) -> str:
 
 
 @pytest.fixture(scope="module")
-def w(tmp_path_factory, examples_dir):
+def w(sliced_pyramid):
     """A pyramid workspace and the build log of a static-dwell run on the virtual machine."""
-    w = tmp_path_factory.mktemp("ranges")
-    assert run("slice", examples_dir / "inverted_pyramid.stl", "--work", w).exit_code == 0
+    w = sliced_pyramid("ranges")
     assert run("run", "--static-idt", "15", "--id", "s", "--work", w).exit_code == 0
     res = run("export", "s", "--out", w / "log.csv", "--work", w)
     assert res.exit_code == 0, res.output

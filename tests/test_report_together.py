@@ -14,9 +14,8 @@ runner = CliRunner()
 
 
 @pytest.fixture(scope="module")
-def w(tmp_path_factory, examples_dir):
-    w = tmp_path_factory.mktemp("rep")
-    assert runner.invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(w)]).exit_code == 0
+def w(sliced_pyramid):
+    w = sliced_pyramid("rep")
     for rid in ("a", "b"):
         assert runner.invoke(app, ["run", "--static-idt", "2", "--id", rid, "--work", str(w)]).exit_code == 0
     assert runner.invoke(app, ["report", "a", "--work", str(w)]).exit_code == 0

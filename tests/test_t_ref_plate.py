@@ -15,10 +15,8 @@ runner = CliRunner()
 
 
 @pytest.fixture(scope="module")
-def w(tmp_path_factory, examples_dir):
-    w = tmp_path_factory.mktemp("tref")
-    res = runner.invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(w)])
-    assert res.exit_code == 0, res.output
+def w(sliced_pyramid):
+    w = sliced_pyramid("tref")
     return w
 
 

@@ -240,7 +240,8 @@ class Journal:
         return Journal._Tx(self)
 
     def _cannot_write(self, exc: Exception) -> PlannerError:
-        return PlannerError(f"{self.path}: cannot write the run journal ({exc}: a full disk or a read-only folder?); "
+        hint = ": a full disk or a read-only folder?" if isinstance(exc, sqlite3.OperationalError) else ""
+        return PlannerError(f"{self.path}: cannot write the run journal ({exc}{hint}); "
                             f"what it holds is intact: resume with `planner run --resume {self.path.parent.name}` "
                             "once it can be written", exit_code=4)
 

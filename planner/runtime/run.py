@@ -114,16 +114,17 @@ class StopRequested(Exception):
 
 
 def _snap_and_read(machine, reader: Reader, layer: int, rec: LayerRecord, seq0: int,
-                   cycle_s: float) -> tuple[dict[str, float | None], int]:
-    """One snapshot; on a fault, retry after a camera cycle, up to MAX_READ_RETRIES times.
+                   cycle_s: float, interrupt: Callable[[], bool] = lambda: False) -> tuple[dict[str, float | None], int]:
+    """One snapshot; on a fault, retry after a camera cycle, up to MAX_READ_RETRIES times (none
+    after a stop request: ``interrupt``, so that a camera that times out does not hold a stop up).
 
     Returns the reading per part (None where every try failed) and the next sequence number.
     """
     values: dict[str, float | None] = {p: None for p in reader.ctx.parts}
     seq = seq0
     for attempt in range(1 + MAX_READ_RETRIES):
-        if attempt:
-            machine.hold(cycle_s)
+        if attempt and (interrupt() or not machine.hold(cycle_s, interrupt)):
+            break
         request = machine.now_s()
         snap = machine.snapshot()
         readings = reader.read(snap, layer, request)
@@ -189,7 +190,7 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
         done = machine.run_layer()
         rec.t_start_s, rec.t_exposed_s, rec.t_recoated_s = done.t_start_s, done.t_exposed_s, done.t_recoated_s
         # Right after the recoat: the pre-dwell temperature.
-        pre, seq = _snap_and_read(machine, reader, k, rec, 0, cycle)
+        pre, seq = _snap_and_read(machine, reader, k, rec, 0, cycle, interrupt)
         last = dict(pre)
         snapshots = 1
         # N_l per part: the snapshots until that part was at or below its T_ref (on a plate the
@@ -217,14 +218,14 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
                     if not machine.hold(rest, interrupt):
                         cut = True
                         break
-                    got, seq = _snap_and_read(machine, reader, k, rec, seq, cycle)
+                    got, seq = _snap_and_read(machine, reader, k, rec, seq, cycle, interrupt)
                     last.update(got)
                     snapshots += 1
                     break
                 if not machine.hold(cycle, interrupt):
                     cut = True
                     break
-                got, seq = _snap_and_read(machine, reader, k, rec, seq, cycle)
+                got, seq = _snap_and_read(machine, reader, k, rec, seq, cycle, interrupt)
                 last.update(got)
                 snapshots += 1
                 for p in active:
@@ -233,7 +234,7 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
         elif decision.idt_s > 0 and not final:
             # A fixed dwell: hold it, then the frame at its end is the next layer's ILT.
             if machine.hold(decision.idt_s, interrupt):
-                got, seq = _snap_and_read(machine, reader, k, rec, seq, cycle)
+                got, seq = _snap_and_read(machine, reader, k, rec, seq, cycle, interrupt)
                 last.update({p: v for p, v in got.items() if v is not None})
                 snapshots += 1
             else:
