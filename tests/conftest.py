@@ -3,6 +3,7 @@ import shutil
 import sys
 from pathlib import Path
 
+import planner  # noqa: F401  (first: it sets the BLAS threads before numpy loads, as the CLI does)
 import pytest
 from hypothesis import settings
 
@@ -27,7 +28,8 @@ def examples_dir() -> Path:
 @pytest.fixture(scope="session")
 def meshes_dir() -> Path:
     if not MESHES.exists():
-        pytest.skip("shared/meshes not beside the checkout")
+        pytest.skip(f"needs the real-world test meshes in {MESHES} (../shared/meshes beside the checkout); "
+                    "not there, so this test did not run")
     return MESHES
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -12,12 +12,13 @@ from planner.ocp.plan import COLUMNS, Plan
 from planner.ocp.problem import Bounds, PlateData, Solution, Weights, cached_problem
 from planner.ocp.rule import switched_rule
 from planner.slicing.table import LayerTable
+from planner.thermal import scan_order
 from planner.thermal.affine import next_ilt
 from planner.thermal.model import ThermalConstants, effective_g
 from planner.thermal.modelfile import ModelFile
 from planner.thermal.stack import power_change_pauses
 from planner.tracking import relative_error, within_band
-from planner.workspace import Workspace, read_sidecar, sidecar, write_artefact
+from planner.workspace import Workspace, read_sidecar, shown_path, sidecar, write_artefact
 
 PLAN_CSV = "plan.csv"
 WINDOW_TOL_W = 1e-3  # a power within this of a bound counts as at the bound
@@ -79,21 +80,9 @@ def arrange(table: LayerTable, order: tuple[str, ...] | None = None) -> Plate:
 
 
 def other_laser_s(plate: Plate) -> np.ndarray:
-    """Laser time between a part's exposure and its next one, less recoat and dwell [s].
-
-    Layer k is scanned part by part in plate order, each part followed by its supports. After
-    part p's scan come its supports and the later parts of layer k, then (after recoat and
-    dwell) the earlier parts of layer k+1.
-    """
-    scan = np.where(plate.active, plate.exposure_s, 0.0) + plate.support_exposure_s  # (P, N)
-    n_p, n_l = plate.shape
-    out = np.zeros((n_p, n_l))
-    for p in range(n_p):
-        after = plate.support_exposure_s[p] + scan[p + 1:].sum(axis=0)
-        before_next = np.zeros(n_l)
-        before_next[:-1] = scan[:p, 1:].sum(axis=0)
-        out[p] = after + before_next
-    return out
+    """Laser time between a part's exposure and its next one, less recoat and dwell [s], (P, N):
+    :func:`planner.thermal.scan_order.other_laser_s` of the plate's grids."""
+    return scan_order.other_laser_s(plate.exposure_s, plate.support_exposure_s, plate.active)
 
 
 def plate_data(plate: Plate, model: ModelFile, cfg: Config, opts: OptimizeOptions) -> PlateData:
@@ -337,12 +326,13 @@ def _optimize(workspace: Workspace, cfg: Config, config_source: str, model: Mode
         "plan", Plan.units(),
         columns={name: meaning for name, (_, meaning) in COLUMNS.items()},
         inputs={"layers_csv": layers_path.name, "layers_sha256": layers_meta.get("table_sha256"),
-                "model": model.source},
+                "model": shown_path(model.source, workspace.root)},
         config_source=config_source, config=cfg.to_dict(),
         options={"t_ref_k": opts.t_ref_k, "buffer_layers": opts.buffer_layers, "max_idt_s": opts.max_idt_s,
                  "weights": opts.weights.__dict__, "idt_only": opts.idt_only, "power_only": opts.power_only,
                  "order": plate.parts},
-        summary=summary,
+        summary={**summary, "plan_csv": PLAN_CSV,
+                 "model": {**summary["model"], "source": shown_path(model.source, workspace.root)}},
     )
     summary["total_s"] = time.perf_counter() - t_start
     meta["summary"]["total_s"] = summary["total_s"]
@@ -434,15 +424,21 @@ def _sequential(table: LayerTable, plate: Plate, model: ModelFile, cfg: Config, 
                 summary: dict) -> dict:
     """Each part planned alone (the plate built one part after another), for comparison."""
     total_h, idt_min = 0.0, []
+    planned = {}  # parts with the same layers and T_ref have the same plan alone: planned once
     for name in plate.parts:
-        alone = arrange(table.of_part(name))
-        data = plate_data(alone, model, cfg, opts)
-        if model.family == "stack":
-            sol, ilt, *_ = _solve_stack(None, table.of_part(name), alone, data, model, cfg, replace(opts, order=None, warm_start=False))
-        else:
-            sol = _solve(alone, data, model, cfg, replace(opts, order=None))
-            ilt, _ = resimulate(data, model.constants, sol.power_w, sol.idt_s)
-        m = _metrics(alone, data, cfg, sol.power_w, sol.idt_s, ilt)
+        own = table.of_part(name)
+        key = (opts.t_ref_k.get(name, opts.t_ref_k.get("")),
+               *(getattr(own, f.name).tobytes() for f in fields(own) if f.name != "part"))
+        if key not in planned:
+            alone = arrange(own)
+            data = plate_data(alone, model, cfg, opts)
+            if model.family == "stack":
+                sol, ilt, *_ = _solve_stack(None, own, alone, data, model, cfg, replace(opts, order=None, warm_start=False))
+            else:
+                sol = _solve(alone, data, model, cfg, replace(opts, order=None))
+                ilt, _ = resimulate(data, model.constants, sol.power_w, sol.idt_s)
+            planned[key] = _metrics(alone, data, cfg, sol.power_w, sol.idt_s, ilt)
+        m = planned[key]
         total_h += m["build_time_h"]
         idt_min.append(m["total_idt_min"])
     return {

@@ -85,8 +85,16 @@ def _figure(rows: list[str], cols: int = 1, sharey_rows: bool = False, row_in: f
     return fig, axs
 
 
+# A title longer than this (a long run id) runs into the two-column key at the top right (seen at
+# 88 characters in tests/test_report_browser.py's figure): it is cut,
+# and the full id stays in the subtitle's journal path.
+TITLE_CHARS = 56
+
+
 def _title(fig, title: str, subtitle: str = "") -> None:
     w, h = fig.get_size_inches()
+    if len(title) > TITLE_CHARS:
+        title = title[: TITLE_CHARS - 1] + "…"
     fig.text(LEFT_IN / w, 1 - 0.22 / h, title, ha="left", va="top", fontsize=11.5, weight="bold")
     if subtitle:
         fig.text(LEFT_IN / w, 1 - 0.50 / h, subtitle, ha="left", va="top", fontsize=8.5, color="0.3")
@@ -213,7 +221,10 @@ def _celsius(k):
 
 def _t_ref(ax, t_ref_k: float, label: bool = True) -> None:
     lo, hi = (t_ref_k * 0.99 - C0, t_ref_k * 1.01 - C0)
-    ax.axhspan(lo, hi, color="0.5", alpha=0.13, linewidth=0, zorder=0.5)
+    # ±1 % is ±9 K on a 500 K axis: a faint fill alone vanished, so its edges are drawn too
+    ax.axhspan(lo, hi, facecolor="#2ca02c", alpha=0.22, linewidth=0, zorder=0.5)
+    for edge in (lo, hi):
+        ax.axhline(edge, color="#2ca02c", linewidth=0.6, alpha=0.8, zorder=0.6)
     ax.axhline(t_ref_k - C0, color="black", linestyle=":", linewidth=0.9,
                label=f"T_ref {t_ref_k - C0:.0f} °C, band ±1 % (±{0.01 * t_ref_k:.1f} K)" if label else None)
 
@@ -242,8 +253,12 @@ def _save(fig, path: Path, name: str, title: str, caption: str) -> FigureInfo:
     panels = tuple(ax.get_label() for ax in fig.axes)
     w, h = fig.get_size_inches()
     with atomic_files(Path(path)) as (tmp,):
-        fig.savefig(tmp, format="png", dpi=DPI)
-    return FigureInfo(name, Path(path), title, caption, panels, int(round(w * DPI)), int(round(h * DPI)))
+        # tight: a long tick or axis label grows the image instead of being cut at its edge
+        fig.savefig(tmp, format="png", dpi=DPI, bbox_inches="tight", pad_inches=0.08)
+    with open(path, "rb") as fh:  # the PNG's own size (IHDR), which tight cropping sets
+        head = fh.read(24)
+    width, height = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    return FigureInfo(name, Path(path), title, caption, panels, width, height)
 
 
 def run_colors(runs: list[PartRun]) -> list[str]:
@@ -295,6 +310,11 @@ def run_figure(pr: PartRun, secs: Sections | None, path: Path) -> FigureInfo:
     if np.any(pr.idt_s > 0):  # else the two are the same reading
         a.plot(xp, pre, color="#9467bd", linewidth=0.9, zorder=2, label="after the recoat, before the dwell")
     _t_ref(a, pr.t_ref_k)
+    unread = _unread_spans(pr)
+    for lo, hi in unread:  # layers without an ILT: the camera could not read the part
+        a.axvspan(lo - 0.5, hi + 0.5, facecolor="0.85", hatch="//", edgecolor="0.6", linewidth=0, zorder=0)
+    if unread:
+        a.fill_between([], [], facecolor="0.85", hatch="//", edgecolor="0.6", label=f"no camera reading: {_spans_text(unread)}")
     m = _within_text(pr)
     a.plot([], [], " ", label=m)
     _ylabel(a, "temperature [°C]")
@@ -329,7 +349,24 @@ def run_figure(pr: PartRun, secs: Sections | None, path: Path) -> FigureInfo:
     caption = ("Per layer: laser power, dwell, ILT (red: just before the exposure; purple: after the previous "
                "layer's recoat, before its dwell), cross-section area and laser energy. Shading: controller mode; "
                "dashed lines: diverging/converging transitions of the area profile.")
+    if unread:
+        caption += (f" Hatched: layers {_spans_text(unread)} have no ILT: the camera could not read the part there "
+                    "(its region of interest too small, or a camera fault; the run's journal warnings say which).")
     return _save(fig, path, path.stem, title, caption)
+
+
+def _unread_spans(pr: PartRun) -> list[tuple[int, int]]:
+    """(first, last) layer of each stretch without a measured ILT."""
+    ks = pr.layer[~np.isfinite(pr.ilt_k)].astype(int)
+    if ks.size == 0:
+        return []
+    breaks = np.flatnonzero(np.diff(ks) != 1)
+    return list(zip(np.r_[ks[0], ks[breaks + 1]].tolist(), np.r_[ks[breaks], ks[-1]].tolist()))
+
+
+def _spans_text(spans: list[tuple[int, int]], most: int = 4) -> str:
+    text = [f"{a}" if a == b else f"{a}..{b}" for a, b in spans[:most]]
+    return ", ".join(text) + (" ..." if len(spans) > most else "")
 
 
 def _within_short(pr: PartRun) -> str:
@@ -661,22 +698,28 @@ def model_figure(run: str, records: dict[int, dict], path: Path) -> FigureInfo |
     if not (has_model or has_bias or solved):
         return None
     params = list(dict.fromkeys(p for r in recs for p in r.get("model", {})))
-    units = {"alpha": "W m²/K", "beta": "W/K", "gamma": "W/K", "kappa": "W/(m² K)", "absorptivity": "1"}
+    stack = any("ilt_model_k" in r for r in recs)  # the stack model's window (planner.runtime.stackmpc)
+    units = {"alpha": "W m²/K", "beta": "W/K", "gamma": "W/K", "kappa": "W/(m² K)", "absorptivity": "1",
+             "powder_effusivity_w_s05_per_m2_k": "W s^0.5/(m² K)", "top_loss_w_per_m2_k": "W/(m² K)",
+             "plate_conductivity_w_per_m_k": "W/(m K)"}
+    names = {"powder_effusivity_w_s05_per_m2_k": "powder effusivity", "top_loss_w_per_m2_k": "top loss",
+             "plate_conductivity_w_per_m_k": "plate conductivity"}
     rows = [f"model:{p}" for p in params] + (["bias"] if has_bias else []) + (["solve"] if solved else [])
     fig, axs = _figure(rows)
     ax = {k: axs[i, 0] for i, k in enumerate(rows)}
     for p in params:
         v = np.array([r.get("model", {}).get(p, np.nan) for r in recs], float)
         a = ax[f"model:{p}"]
-        a.plot(layers, v, color="#1b7837", linewidth=1.0, label=f"online estimate of {p}\n"
+        a.plot(layers, v, color="#1b7837", linewidth=1.0, label=f"online estimate of {names.get(p, p)}\n"
                f"start {v[np.isfinite(v)][0]:.3g}, end {v[np.isfinite(v)][-1]:.3g} {units.get(p, '')}")
-        _ylabel(a, f"{p} [{units.get(p, '')}]")
+        _ylabel(a, f"{names.get(p, p)} [{units.get(p, '')}]")
     if has_bias:
         a = ax["bias"]
         parts = sorted({p for r in recs for p in r.get("bias_k", {})})
         for part, color in zip(parts, SPARE_COLORS):
             v = np.array([r.get("bias_k", {}).get(part, np.nan) for r in recs], float)
-            a.plot(layers, v, color=color, linewidth=0.9, label=f"one-step model error, filtered: {part}")
+            what = "measured ILT - model state" if stack else "one-step model error"
+            a.plot(layers, v, color=color, linewidth=0.9, label=f"{what}, filtered:\n{part}")
         a.axhline(0.0, color="0.4", linewidth=0.7)
         _ylabel(a, "model bias [K]")
     if solved:
@@ -685,8 +728,10 @@ def model_figure(run: str, records: dict[int, dict], path: Path) -> FigureInfo |
         ms = np.array([s[1]["total_ms"] for s in solved], float)
         fb = np.array([bool(s[1]["fallback"]) for s in solved])
         # Which solver solved the layer (journals before the Newton method have no "solver": IPOPT)
-        newton = np.array([s[1].get("solver", "ipopt") == "newton" for s in solved])
-        for sel, color, what in ((newton, "#2166ac", "Newton"), (~newton, "#e08214", "IPOPT")):
+        used = np.array([s[1].get("solver", "ipopt") for s in solved])
+        kinds = (("newton", "#2166ac", "Newton"), ("ipopt", "#e08214", "IPOPT"),
+                 ("projected-newton", "#2166ac", "projected Newton (QP)"))
+        for sel, color, what in ((used == key, color, what) for key, color, what in kinds):
             if sel.any():
                 a.plot(k[sel], ms[sel], ".", color=color, markersize=2.5,
                        label=f"{what}: {sel.sum()} layers, median\n{np.median(ms[sel]):.1f} ms, "
@@ -703,10 +748,16 @@ def model_figure(run: str, records: dict[int, dict], path: Path) -> FigureInfo |
     _xlim(axs, layers[0], layers[-1])
     title = f"Run {run}: the MPC's model during the build"
     _title(fig, title, "from the journal's policy_layers")
-    caption = ("Per layer: the online model's conductance parameters (RLS with forgetting on every measured ILT "
-               "pair), the filtered one-step error the MPC adds to its model, and the wall-clock time of each "
-               "heating layer's solve and overhead, by the solver that solved it (crosses: fallback to the "
-               "feedback law).")
+    if stack:
+        caption = ("Per layer: the layer-stack model's parameters (refitted on the build's own readings every few "
+                   "dozen layers, when the online model is on), the filtered difference between the measured ILT "
+                   "and the model's state that the MPC adds to its window, and the wall-clock time of each heating "
+                   "layer's step (crosses: fallback to the feedback law).")
+    else:
+        caption = ("Per layer: the online model's conductance parameters (RLS with forgetting on every measured "
+                   "ILT pair), the filtered one-step error the MPC adds to its model, and the wall-clock time of "
+                   "each heating layer's solve and overhead, by the solver that solved it (crosses: fallback to "
+                   "the feedback law).")
     return _save(fig, path, path.stem, title, caption)
 
 

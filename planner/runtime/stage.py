@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
+import signal
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -45,6 +46,7 @@ class RunOptions:
     mpc_model_gain: bool = False  # --mpc-model-gain: no gain correction / keep-heating with the online model
     mpc_solver: str = "newton"  # --mpc-solver: "newton" (active-set Newton from warm starts, IPOPT if it fails) or "ipopt"
     mpc_max_offset_k: float | None = 50.0  # --mpc-max-offset: above this model offset [K] the law heats; None: never
+    mpc_model: str = "auto"  # --mpc-model: the window's model, "stack", "lumped" or "auto" (model.json's family)
     on_camera_loss: str | None = None  # --on-camera-loss: "stop" or "plan"; None: controller.on_camera_loss
 
 
@@ -214,7 +216,8 @@ def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOp
                 mpc={"mpc": opts.mpc, "mpc_horizon": opts.mpc_horizon, "online_model": opts.online_model,
                      "mpc_budget_s": opts.mpc_budget_s, "mpc_replan_dwell": opts.mpc_replan_dwell,
                      "mpc_model_gain": opts.mpc_model_gain, "mpc_solver": opts.mpc_solver,
-                     "mpc_max_offset_k": opts.mpc_max_offset_k},
+                     "mpc_max_offset_k": opts.mpc_max_offset_k,
+                     "mpc_model": getattr(policy, "window", opts.mpc_model)},
                 inputs=_inputs(workspace, opts), on_camera_loss=_camera_loss(opts, cfg, policy).action,
                 created=dt.datetime.now().isoformat(timespec="seconds"), finished=False,
             )
@@ -330,7 +333,8 @@ def _conflicts(meta: dict, cfg: Config, given: dict) -> list[tuple[str, str]]:
                "--mpc": mpc.get("mpc", False), "--mpc-horizon": mpc.get("mpc_horizon", 200),
                "--mpc-budget": mpc.get("mpc_budget_s", 0.5), "--mpc-replan-dwell": mpc.get("mpc_replan_dwell", False),
                "--online-model": mpc.get("online_model", False), "--mpc-model-gain": mpc.get("mpc_model_gain", False),
-               "--mpc-solver": mpc.get("mpc_solver", "newton"), "--mpc-max-offset": mpc.get("mpc_max_offset_k", 50.0)}
+               "--mpc-solver": mpc.get("mpc_solver", "newton"), "--mpc-max-offset": mpc.get("mpc_max_offset_k", 50.0),
+               "--mpc-model": mpc.get("mpc_model", "lumped")}
     shown = {"--mpc-horizon": lambda v: "0" if v is None else str(v), "--mpc-max-offset": lambda v: "inf" if v is None else f"{v:g}"}
     out = []
     for opt, value in given.items():
@@ -472,7 +476,7 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
             opts = RunOptions(mode=meta["mode"], seed=int(meta["seed"]), static_idt_s=float(meta["static_idt_s"]),
                               t_ref_k=meta["t_ref_k"], buffer_layers=meta.get("buffer_layers"), machine=meta["machine"],
                               run_id=meta["run"], faults=meta.get("faults"), max_layers=max_layers,
-                              **(meta.get("mpc") or {}))
+                              **{"mpc_model": "lumped", **(meta.get("mpc") or {})})
             ctx = _context(table, cfg, {p: float(v) for p, v in meta["t_ref_k"].items()}, loops)
             policy = _policy(opts, cfg, workspace, table, ctx)
         machine = make_machine(opts, cfg, table, loops)
@@ -556,6 +560,29 @@ def _resumed_loss(journal: Journal, meta: dict, given: dict, last: int) -> str |
     return now
 
 
+def _say_unreadable(journal: Journal, reader: Reader, first: int, notify) -> None:
+    """One journal warning per stretch of this session's layers whose part the camera could not
+    read at all (its region of interest too small: the totem's first 41 layers), with why; those
+    layers ran without a measured ILT (issue 17 item 11). Camera faults warn as they happen."""
+    for part in journal.meta()["parts"]:
+        pl = journal.part_layers(part)
+        layers = pl["layer"].astype(int)
+        # Layer k's ILT is the frame after layer k - 1, read through that layer's region.
+        region = {int(k): max(int(k) - 1, 1) for k in layers[(layers >= first) & ~np.isfinite(pl["ilt_k"].astype(float))]}
+        ks = np.array([k for k, r in region.items() if part in reader.rois(r)[1]], dtype=int)
+        if ks.size == 0:
+            continue
+        breaks = np.flatnonzero(np.diff(ks) != 1)
+        starts, ends = np.r_[ks[0], ks[breaks + 1]], np.r_[ks[breaks], ks[-1]]
+        for a, b in zip(starts.tolist(), ends.tolist()):
+            why = reader.rois(region[a])[1][part]
+            span = f"layer {a}" if a == b else f"layers {a}..{b}"
+            msg = (f"camera: part {part} could not be read in {span} ({why}); no ILT was measured there, the "
+                   "controller acted on the plan or the model")
+            journal.event(b, None, "warning", msg)
+            notify(f"warning: {msg}")
+
+
 def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, first: int, pending, opts: RunOptions,
            progress, notify, loss: CameraLoss | None = None) -> dict:
     stop_after = None if opts.max_layers is None else opts.max_layers
@@ -586,6 +613,7 @@ def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, f
                                "laser off, journal intact", exit_code=4) from None
         finally:
             machine.stop()
+    _say_unreadable(journal, reader, first, notify)
     metrics = run_metrics(journal)
     for part, pm in metrics["parts"].items():
         if pm.get("max_ilt_k") is None and journal.last_layer() > 0:
@@ -602,6 +630,8 @@ def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, f
             notify(f"note: MPC: the feedback law heated {n} of the {heating} heating layers of part {part}: the "
                    f"model's one-step error was above --mpc-max-offset {meta['mpc'].get('mpc_max_offset_k')} K there")
     extra = {"mpc_law_layers": {p: n for p, (n, _) in law.items()}} if law else {}
+    if not finished and stop.signum is not None:
+        extra["stopped_by"] = signal.Signals(stop.signum).name
     return {"run": meta["run"], "journal": str(journal.path), "mode": meta["mode"], "finished": finished,
             "last_layer": journal.last_layer(), **metrics, **extra}
 
