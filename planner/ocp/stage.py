@@ -123,7 +123,7 @@ def _solve(plate: Plate, data: PlateData, model: ModelFile, cfg: Config, opts: O
     if not sol.success and sol.status != "Solved_To_Acceptable_Level":
         raise PlannerError(
             f"optimize: IPOPT did not solve the plan ({sol.status} after {sol.iterations} iterations); "
-            "no plan written (try --time-limit, other --weights or --max-idt)",
+            f"no plan written ({_retry_hint(x0 is not None)})",
             exit_code=3,
         )
     return sol
@@ -187,6 +187,13 @@ def _metrics(plate: Plate, data: PlateData, cfg: Config, power: np.ndarray, idt:
     }
 
 
+def _retry_hint(warm: bool) -> str:
+    """The flags that may get a failed solve past its failure; --cold first when it started from the
+    workspace's previous plan (a plan for another T_ref can be a start IPOPT does not leave)."""
+    rest = "--time-limit, other --weights or --max-idt"
+    return f"it started from the previous plan.csv: try --cold, or {rest}" if warm else f"try {rest}"
+
+
 def _previous_plan(workspace: Workspace, plate: Plate, cfg: Config):
     """The power (P, N) [W], dwell (N,) [s] and predicted ILT (P, N) [K] of the workspace's
     plan.csv, if it is a plan of this plate's parts and layers; else None."""
@@ -228,7 +235,18 @@ def _warm_start(workspace: Workspace, plate: Plate, data: PlateData, cfg: Config
 
 def run_optimize(workspace: Workspace, cfg: Config, config_source: str, model: ModelFile, opts: OptimizeOptions,
                  notify=lambda msg: None) -> dict:
-    """Plan the plate in the workspace's layer table; write plan.csv + plan.json; return the summary."""
+    """Plan the plate in the workspace's layer table; write plan.csv + plan.json; return the summary.
+    A Ctrl-C (or SIGTERM) during it, even one IPOPT turned into a failed solve, is one line, exit
+    130, and nothing written."""
+    from planner.interrupts import Watch
+
+    with Watch("optimize", kept="no plan written; plan.csv as it was") as watch:
+        return _optimize(workspace, cfg, config_source, model, opts, notify, watch)
+
+
+def _optimize(workspace: Workspace, cfg: Config, config_source: str, model: ModelFile, opts: OptimizeOptions,
+              notify, watch) -> dict:
+    """run_optimize's work; ``watch`` is asked before anything is written."""
     import time
 
     t_start = time.perf_counter()
@@ -252,6 +270,10 @@ def run_optimize(workspace: Workspace, cfg: Config, config_source: str, model: M
     if unknown:
         raise PlannerError(f"--t-ref {unknown[0]}=...: no part {unknown[0]!r} in layers.csv "
                            f"(parts: {', '.join(plate.parts)})")
+    from planner.units import check_t_ref_above_plate
+
+    check_t_ref_above_plate(opts.t_ref_k, model.constants.plate_temperature_k,
+                            f"material.plate_temperature_k of the model, {model.source}")
     data = plate_data(plate, model, cfg, opts)
     if model.family == "stack":
         sol, ilt, pre, rule_ilt, rule_power, rule_idt, x0 = _solve_stack(workspace, table, plate, data, model, cfg, opts)
@@ -314,7 +336,9 @@ def run_optimize(workspace: Workspace, cfg: Config, config_source: str, model: M
     )
     summary["total_s"] = time.perf_counter() - t_start
     meta["summary"]["total_s"] = summary["total_s"]
+    watch.check(watch.kept)
     write_artefact(workspace.path(PLAN_CSV), rows.to_csv_text(), meta)
+    watch.check("plan.csv and plan.json written whole before it")
     return summary
 
 
@@ -357,7 +381,7 @@ def _solve_stack(workspace: Workspace, table: LayerTable, plate: Plate, data: Pl
     if not res["success"] and res["status"] != "Solved_To_Acceptable_Level":
         raise PlannerError(
             f"optimize: IPOPT did not solve the plan ({res['status']} after {res['iterations']} iterations); "
-            "no plan written (try --time-limit, other --weights or --max-idt)",
+            f"no plan written ({_retry_hint(start is not None)})",
             exit_code=3,
         )
     traj = res["traj"]

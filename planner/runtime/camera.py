@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -43,7 +43,12 @@ NONFINITE = "nonfinite"  # too many NaN / inf pixels in the ROI
 SATURATED = "saturated"  # too many ROI pixels at the top of the range: true value unknown
 DEAD = "dead_pixels"  # too many ROI pixels stuck at the floor or far off the ROI's median
 FEW_PIXELS = "few_pixels"  # too few usable pixels left after the exclusions
-FAULTS = (DROPPED, BAD_FRAME, LATE, NONFINITE, SATURATED, DEAD, FEW_PIXELS)
+CONSTANT = "constant"  # every pixel of the frame the same value: a placeholder or frozen image, no scene
+IMPLAUSIBLE = "implausible"  # a calibrated ILT no powder bed over a heated plate has
+FAULTS = (DROPPED, BAD_FRAME, LATE, NONFINITE, SATURATED, DEAD, FEW_PIXELS, CONSTANT, IMPLAUSIBLE)
+
+
+MAX_FRAME_PIXELS = 2**24  # 16.8 Mpx: 64 MiB a float32 frame, 13x the largest thermal camera
 
 
 class RoiError(PlannerError):
@@ -56,8 +61,10 @@ class CameraParams:
     calibration, fault thresholds, and the synthetic camera of the virtual machine."""
 
     # --- geometry (Kavas et al.: 74 deg to the plate, lens 42 cm from the plate centre) ------
-    width_px: int = _key(512, "frame width (HD800 quarter frame)", 1, 100000)
-    height_px: int = _key(384, "frame height (HD800 quarter frame)", 1, 100000)
+    width_px: int = _key(512, "frame width (HD800 quarter frame)", 1, 16384,
+                         why="thermal cameras have at most a few thousand pixels a side")
+    height_px: int = _key(384, "frame height (HD800 quarter frame)", 1, 16384,
+                          why="thermal cameras have at most a few thousand pixels a side")
     inclination_deg: float = _key(
         74.0, "angle between the optical axis and the working plane", 0.0, 90.0, lo_open=True, hi_open=True
     )
@@ -90,6 +97,8 @@ class CameraParams:
     max_frame_age_s: float = _key(
         0.4, "a frame older than this before its request is late (half the 0.8 s cycle)", 0.0, None
     )
+    # A frame file is read in ~1 ms; one that takes seconds is on a hung network share.
+    frame_read_timeout_s: float = _key(2.0, "a frame file not read within this is dropped (a hung share)", 0.01, 60.0)
     nonfinite_fraction_max: float = _key(0.05, "NaN/inf ROI pixels ignored up to this share", 0.0, 1.0)
     dead_fraction_max: float = _key(0.05, "dead ROI pixels ignored up to this share", 0.0, 1.0)
     saturated_fraction_max: float = _key(0.01, "ROI pixels at the range top ignored up to this share", 0.0, 1.0)
@@ -97,6 +106,9 @@ class CameraParams:
         8.0, "a pixel this many robust sigmas off the ROI median is dead", 0.0, None, lo_open=True
     )
     dead_sigma_floor_k: float = _key(0.25, "lower bound on the robust sigma (radiant)", 0.0, None, lo_open=True)
+    # The bed lies over a heated plate in a chamber above 0 C: a colder reading is a wrong
+    # calibration or a frame in other units, not a temperature.
+    plausible_min_k: float = _key(273.15, "an ILT reading below this (true) is implausible, a fault", 0.0, None)
     # --- synthetic camera (virtual machine only) -------------------------------------------------
     noise_k: float = _key(0.75, "per-pixel Gaussian noise, radiant (half the +-1.5 K accuracy)", 0.0, None)
     powder_gradient_k_per_mm: float = _key(0.05, "powder temperature gradient along +x (true)")
@@ -120,6 +132,14 @@ class CameraParams:
                 f"camera.homography = {self.homography!r}: expected 9 finite numbers (row-major 3 x 3) or []"
             )
         object.__setattr__(self, "homography", tuple(float(x) for x in h))
+        if self.width_px * self.height_px > MAX_FRAME_PIXELS:
+            # Every frame is held as float32 and rendered with float64 scratch arrays: a 100000 px
+            # square asked for 149 GiB (issue 18).
+            raise PlannerError(
+                f"camera.width_px x camera.height_px = {self.width_px} x {self.height_px}: "
+                f"{self.width_px * self.height_px * 4 / 2**20:.0f} MiB a frame; at most {MAX_FRAME_PIXELS} pixels "
+                "(thermal cameras have at most ~1.3 million)"
+            )
         if self.range_min_k >= self.range_max_k:
             raise PlannerError(
                 f"camera.range_min_k = {self.range_min_k:g} is not below camera.range_max_k = {self.range_max_k:g}"
@@ -706,7 +726,20 @@ def read_ilt(frame, rois: Sequence[Roi], calib: Calibration, *, params: CameraPa
             return _all_fault(rois, LATE, f"frame is {age:.2f} s older than its request "
                                           f"(camera.max_frame_age_s = {params.max_frame_age_s:g})")
     flat = frame.reshape(-1)
-    return {roi.part: read_roi(flat, roi, calib, params) for roi in rois}
+    lo, hi = flat.min(), flat.max()
+    tol = params.range_tolerance_k
+    # A camera's noise alone makes two pixels differ (a NaN makes both NaN; a frame at a range limit
+    # is saturated or dead: read_roi says so).
+    if lo == hi and params.range_min_k + tol < lo < params.range_max_k - tol:
+        return _all_fault(rois, CONSTANT, f"every pixel of the frame is {float(lo):g} K: a placeholder or frozen "
+                                          "image, not a view of the plate")
+    out = {roi.part: read_roi(flat, roi, calib, params) for roi in rois}
+    for part, r in out.items():
+        if r.ok and r.ilt_k < params.plausible_min_k:
+            out[part] = replace(r, ilt_k=None, fault=IMPLAUSIBLE,
+                                reason=f"ILT {r.ilt_k:.1f} K is below camera.plausible_min_k = "
+                                       f"{params.plausible_min_k:g} K: a wrong calibration or a frame in other units")
+    return out
 
 
 # ================================================================================================
@@ -793,28 +826,74 @@ def save_frame(path, frame: np.ndarray) -> Path:
     return path
 
 
+def _read_frame_bytes(path: Path, timeout_s: float) -> bytes:
+    """The bytes of a frame file, or a PlannerError: not a regular file (a FIFO, a device, a folder:
+    opened without blocking and refused at once), or not read within ``timeout_s`` [s]."""
+    import stat
+    import threading
+
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except FileNotFoundError:
+        raise PlannerError(f"{path}: frame file not found") from None
+    except OSError as exc:
+        raise PlannerError(f"{path}: cannot open the frame ({exc.strerror or exc.__class__.__name__})") from None
+    try:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            kind = "a folder" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else "not a regular file"
+            raise PlannerError(f"{path}: is {kind}, not a frame file")
+        os.set_blocking(fd, True)
+    except BaseException:
+        os.close(fd)
+        raise
+    got: list = []
+    # The read runs in a thread (which closes the file) so that a hung one costs the timeout, not the run.
+    reader = threading.Thread(target=_read_all, args=(fd, got), daemon=True)
+    reader.start()
+    reader.join(timeout_s)
+    if reader.is_alive() or not got:
+        raise PlannerError(f"{path}: frame not read within camera.frame_read_timeout_s = {timeout_s:g} s")
+    if isinstance(got[0], OSError):
+        raise PlannerError(f"{path}: cannot read the frame ({got[0].strerror or got[0].__class__.__name__})")
+    return got[0]
+
+
+def _read_all(fd: int, out: list) -> None:
+    try:
+        chunks = []
+        while chunk := os.read(fd, 1 << 20):
+            chunks.append(chunk)
+        out.append(b"".join(chunks))
+    except OSError as exc:
+        out.append(exc)
+    finally:
+        os.close(fd)
+
+
 def load_frame(path, params: CameraParams = CameraParams(), dtype: str | None = None) -> np.ndarray:
     """A frame file (.npy; .tif/.tiff with tifffile) -> (H, W) float32 radiant temperature [K].
 
     ``dtype``: what the file must hold (the machine's handshake says it, float32 by default): an
     int16 or uint8 frame is counts or a colour map, not kelvin, and was read as kelvin."""
+    import io
+
     path = Path(path)
     suffix = path.suffix.lower()
+    if suffix not in (".npy", ".tif", ".tiff"):
+        raise PlannerError(f"{path}: unsupported frame format {suffix or '(none)'}; expected .npy or .tiff")
+    data = _read_frame_bytes(path, params.frame_read_timeout_s)
     try:
         if suffix == ".npy":
-            arr = np.load(path, allow_pickle=False)
-        elif suffix in (".tif", ".tiff"):
+            arr = np.load(io.BytesIO(data), allow_pickle=False)
+        else:
             try:
                 import tifffile
             except ImportError:
                 raise PlannerError(f"{path}: reading .tiff frames needs the tifffile package") from None
-            arr = tifffile.imread(path)
-        else:
-            raise PlannerError(f"{path}: unsupported frame format {suffix or '(none)'}; expected .npy or .tiff")
+            arr = tifffile.imread(io.BytesIO(data))
     except PlannerError:
         raise
-    except FileNotFoundError:
-        raise PlannerError(f"{path}: frame file not found") from None
     except Exception as exc:  # corrupt or truncated file, pickled object, unreadable
         raise PlannerError(f"{path}: not a readable {suffix} frame ({exc.__class__.__name__}: {exc})") from None
     if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiu":

@@ -23,6 +23,7 @@ Tables (times in s since the run's start, temperatures in K, powers in W):
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
@@ -97,10 +98,15 @@ def _reads(method):
 class Journal:
     """A run's journal, open for writing (or reading)."""
 
-    def __init__(self, path: Path, create: bool = False):
+    def __init__(self, path: Path, create: bool = False, readonly: bool = False):
+        """``readonly``: for readers (export, report): never writes, so a journal in a read-only
+        folder or on a read-only medium is read all the same."""
         self.path = Path(path)
         if not create and not self.path.exists():
             raise PlannerError(f"{self.path}: no such run journal")
+        if readonly:
+            self.db = _open_readonly(self.path)
+            return
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
             self.db = sqlite3.connect(self.path, isolation_level=None)  # explicit transactions
@@ -205,24 +211,52 @@ class Journal:
             self.db.execute("INSERT INTO events VALUES (?, ?, ?, ?)", (layer, time_s, level, message))
 
     class _Tx:
-        def __init__(self, db):
-            self.db = db
+        """One transaction; a write the disk refuses (full, read-only, a file size limit) is one line
+        naming the journal, the transaction rolled back (the layers before it stay intact)."""
+
+        def __init__(self, journal: "Journal"):
+            self.j = journal
 
         def __enter__(self):
-            self.db.execute("BEGIN IMMEDIATE")
+            try:
+                self.j.db.execute("BEGIN IMMEDIATE")
+            except sqlite3.DatabaseError as exc:
+                raise self.j._cannot_write(exc) from None
 
-        def __exit__(self, exc_type, *rest):
-            self.db.execute("COMMIT" if exc_type is None else "ROLLBACK")
+        def __exit__(self, exc_type, exc, tb):
+            if exc_type is None:
+                try:
+                    self.j.db.execute("COMMIT")
+                    return False
+                except sqlite3.DatabaseError as failed:
+                    exc = failed
+            with contextlib.suppress(sqlite3.Error):
+                self.j.db.execute("ROLLBACK")
+            if isinstance(exc, sqlite3.DatabaseError):
+                raise self.j._cannot_write(exc) from None
             return False
 
     def _tx(self):
-        return Journal._Tx(self.db)
+        return Journal._Tx(self)
+
+    def _cannot_write(self, exc: Exception) -> PlannerError:
+        hint = ": a full disk or a read-only folder?" if isinstance(exc, sqlite3.OperationalError) else ""
+        return PlannerError(f"{self.path}: cannot write the run journal ({exc}{hint}); "
+                            f"what it holds is intact: resume with `planner run --resume {self.path.parent.name}` "
+                            "once it can be written", exit_code=4)
 
     # -- reading (a damaged file, e.g. cut short by a full disk, is a PlannerError: _reads) ----
 
     @_reads
     def meta(self) -> dict:
-        return {k: json.loads(v) for k, v in self.db.execute("SELECT key, value FROM meta")}
+        meta = {k: json.loads(v) for k, v in self.db.execute("SELECT key, value FROM meta")}
+        if "run" not in meta:  # every journal's meta names its run: without it, mode and config are gone too
+            rid = self.path.parent.name
+            raise PlannerError(f"{self.path}: the run's journal has no meta (its mode, settings and config are "
+                               "gone: killed while an older planner created it, or damaged), so it cannot be resumed "
+                               f"or reported; start the run again (`planner run ... --id {rid}` keeps this file as "
+                               f"{WITHOUT_META})")
+        return meta
 
     @_reads
     def last_layer(self) -> int:
@@ -278,6 +312,24 @@ class Journal:
         }
 
 
+def _open_readonly(path: Path) -> sqlite3.Connection:
+    """A connection that never writes (a read-only folder or medium reads all the same). A closed
+    journal has no write-ahead log beside it: opened as immutable, SQLite needs no -shm file either,
+    which it could not create in a read-only folder. A journal with a log (a run going on, or killed)
+    is opened read-only; that needs its -shm file, or a folder where SQLite can make one."""
+    uri = path.resolve().as_uri()
+    wal = Path(f"{path}-wal")
+    live = wal.exists() and wal.stat().st_size > 0
+    try:
+        db = sqlite3.connect(f"{uri}?{'mode=ro' if live else 'immutable=1'}", uri=True, isolation_level=None)
+        db.execute("SELECT 1 FROM layers LIMIT 1")
+        return db
+    except sqlite3.DatabaseError as exc:
+        hint = ("" if not live or os.access(path.parent, os.W_OK) else
+                ": the write-ahead log a killed run left needs its folder writable (copy the run folder elsewhere)")
+        raise PlannerError(f"{path}: not a readable run journal ({exc}){hint}") from None
+
+
 def is_stub(path: Path) -> bool:
     """Whether ``path`` is the journal of a run killed while it created it, by a planner from before
     journals were created whole (an empty file, or tables without meta or layers): nothing was built
@@ -292,6 +344,31 @@ def is_stub(path: Path) -> bool:
             con.close()
     except sqlite3.Error:
         return False
+
+
+WITHOUT_META = "journal-without-meta.sqlite"  # where a new start with the same id keeps such a journal
+
+
+def lacks_meta(path: Path) -> bool:
+    """Whether the journal at ``path`` has layers but no meta (see Journal.meta); read-only."""
+    try:
+        con = sqlite3.connect(f"{Path(path).resolve().as_uri()}?mode=ro", uri=True)
+        try:
+            return con.execute("SELECT COUNT(*) FROM meta WHERE key = 'run'").fetchone()[0] == 0
+        finally:
+            con.close()
+    except sqlite3.Error:
+        return False
+
+
+def set_aside(path: Path) -> Path:
+    """Move a journal without meta (and its WAL) out of the way of a new start; returns where."""
+    target = Path(path).with_name(WITHOUT_META)
+    for suffix in ("", "-wal", "-shm"):
+        src = Path(f"{path}{suffix}")
+        if src.exists():
+            os.replace(src, Path(f"{target}{suffix}"))
+    return target
 
 
 def remove(path: Path) -> None:

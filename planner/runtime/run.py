@@ -23,6 +23,7 @@ import numpy as np
 
 from planner.errors import PlannerError
 from planner.runtime import camera as cam
+from planner.runtime.blind import CameraLoss, CameraLost
 from planner.runtime.journal import Journal, LayerRecord
 from planner.runtime.machines.base import Snapshot
 
@@ -113,16 +114,17 @@ class StopRequested(Exception):
 
 
 def _snap_and_read(machine, reader: Reader, layer: int, rec: LayerRecord, seq0: int,
-                   cycle_s: float) -> tuple[dict[str, float | None], int]:
-    """One snapshot; on a fault, retry after a camera cycle, up to MAX_READ_RETRIES times.
+                   cycle_s: float, interrupt: Callable[[], bool] = lambda: False) -> tuple[dict[str, float | None], int]:
+    """One snapshot; on a fault, retry after a camera cycle, up to MAX_READ_RETRIES times (none
+    after a stop request: ``interrupt``, so that a camera that times out does not hold a stop up).
 
     Returns the reading per part (None where every try failed) and the next sequence number.
     """
     values: dict[str, float | None] = {p: None for p in reader.ctx.parts}
     seq = seq0
     for attempt in range(1 + MAX_READ_RETRIES):
-        if attempt:
-            machine.hold(cycle_s)
+        if attempt and (interrupt() or not machine.hold(cycle_s, interrupt)):
+            break
         request = machine.now_s()
         snap = machine.snapshot()
         readings = reader.read(snap, layer, request)
@@ -153,7 +155,8 @@ def _readings(rec: LayerRecord, parts: list[str]) -> dict[str, tuple[list[float]
 def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reader: Reader, first_layer: int,
                pending_ilt: dict[str, float | None], progress: Callable[[dict], None] = lambda info: None,
                stop_flag: Callable[[], bool] = lambda: False,
-               interrupt: Callable[[], bool] = lambda: False) -> dict[str, float | None]:
+               interrupt: Callable[[], bool] = lambda: False,
+               loss: CameraLoss | None = None) -> dict[str, float | None]:
     """Run plate layers first_layer..end; returns the ILT after the last layer.
 
     ``stop_flag`` is asked before every layer. ``interrupt`` (a stop request: Ctrl-C, SIGTERM) is
@@ -163,7 +166,11 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
     restores (the virtual one) the layer in progress is dropped and built again on resume, as
     after a kill, so that the resumed build equals an uninterrupted one; a machine that resumes
     by layer number (a real one) has built the layer, which is committed with the dwell it had.
+
+    ``loss`` counts the layers in a row the camera read nothing and acts on it (planner.runtime.blind):
+    the plan's decisions while the camera is lost, or CameraLost after the layer is committed.
     """
+    loss = loss if loss is not None else CameraLoss(limit=10**9)
     n_plate = max(ctx.n_layers.values())
     cycle = ctx.snapshot_s
     ilt = dict(pending_ilt)
@@ -173,7 +180,7 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
             raise StopRequested()
         active = [p for p in ctx.parts if k <= ctx.n_layers[p]]
         rec = LayerRecord(layer=k, mode="", t_start_s=machine.now_s())
-        decision = policy.decide(k, {p: ilt.get(p) for p in active})
+        decision = loss.decide(k, policy.decide(k, {p: ilt.get(p) for p in active}))
         power = {p: float(decision.power_w[p]) for p in ctx.parts}
         for p, v in power.items():
             if not math.isfinite(v) or not (ctx.power_min_w - 1e-9 <= v <= ctx.power_max_w + 1e-9):
@@ -183,7 +190,7 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
         done = machine.run_layer()
         rec.t_start_s, rec.t_exposed_s, rec.t_recoated_s = done.t_start_s, done.t_exposed_s, done.t_recoated_s
         # Right after the recoat: the pre-dwell temperature.
-        pre, seq = _snap_and_read(machine, reader, k, rec, 0, cycle)
+        pre, seq = _snap_and_read(machine, reader, k, rec, 0, cycle, interrupt)
         last = dict(pre)
         snapshots = 1
         # N_l per part: the snapshots until that part was at or below its T_ref (on a plate the
@@ -211,14 +218,14 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
                     if not machine.hold(rest, interrupt):
                         cut = True
                         break
-                    got, seq = _snap_and_read(machine, reader, k, rec, seq, cycle)
+                    got, seq = _snap_and_read(machine, reader, k, rec, seq, cycle, interrupt)
                     last.update(got)
                     snapshots += 1
                     break
                 if not machine.hold(cycle, interrupt):
                     cut = True
                     break
-                got, seq = _snap_and_read(machine, reader, k, rec, seq, cycle)
+                got, seq = _snap_and_read(machine, reader, k, rec, seq, cycle, interrupt)
                 last.update(got)
                 snapshots += 1
                 for p in active:
@@ -227,7 +234,7 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
         elif decision.idt_s > 0 and not final:
             # A fixed dwell: hold it, then the frame at its end is the next layer's ILT.
             if machine.hold(decision.idt_s, interrupt):
-                got, seq = _snap_and_read(machine, reader, k, rec, seq, cycle)
+                got, seq = _snap_and_read(machine, reader, k, rec, seq, cycle, interrupt)
                 last.update({p: v for p, v in got.items() if v is not None})
                 snapshots += 1
             else:
@@ -259,9 +266,12 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
         policy.observe(k, decision, {p: needed.get(p, snapshots) for p in active})
         rec.policy = decision.record
         ilt = {p: last.get(p) for p in ctx.parts}
-        journal.commit_layer(rec, machine.state(), {"policy": policy.state(), "pending_ilt": ilt})
+        lost = loss.after_layer(k, rec, [p for p in active if p not in reader.rois(k)[1]])
+        journal.commit_layer(rec, machine.state(), {"policy": policy.state(), "pending_ilt": ilt, **loss.state()})
         progress({"layer": k, "layers": n_plate, "parts": rec.parts, "idt_s": rec.idt_s, "time_s": rec.t_end_s,
                   "mode": rec.mode, "warnings": [m for _, lvl, m in rec.events if lvl == "warning"]})
+        if lost:
+            raise CameraLost(lost)
         if cut:
             raise StopRequested()
     return ilt
