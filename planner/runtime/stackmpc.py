@@ -239,6 +239,13 @@ class StackMpcController(MpcController):
         p = w[1][1:]
         return np.concatenate([p, np.repeat(p[-1:], h - len(p))])[:h] if h > len(p) else p[:h]
 
+    def observe(self, layer: int, decision, snapshots) -> None:
+        # The build's state follows what was built: the run may have replaced this policy's
+        # powers (the plan's, while the camera was lost: planner.runtime.blind).
+        if self._prev is not None and self._prev[0] == layer:
+            self._prev = (layer, self._prev[1], {p: float(decision.power_w[p]) for p in self.parts})
+        super().observe(layer, decision, snapshots)
+
     # -- resume ------------------------------------------------------------------------------
 
     def state(self) -> dict:
