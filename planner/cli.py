@@ -876,7 +876,7 @@ def machine_virtual_cmd(
     stdio: Annotated[bool, typer.Option("--stdio", help="Speak the protocol on stdin/stdout (the only transport).")] = False,
     work: WorkOpt = DEFAULT_WORK,
     config: ConfigOpt = None,
-    seed: Annotated[int, typer.Option(help="Seed of the virtual machine and camera (as `planner run --seed`).")] = 0,
+    seed: Annotated[Optional[int], typer.Option(help="Seed of the virtual machine and camera; default: the run's (`planner run --seed`, sent with the job's start), 0 if it sends none.")] = None,
     latency_pause: Annotated[float, typer.Option("--latency-pause", help="Pause -> resume round trip in seconds: a floor under every dwell.")] = 0.0,
     latency_call: Annotated[float, typer.Option("--latency-call", help="Real seconds slept before each reply.")] = 0.0,
     heartbeat: Annotated[float, typer.Option(help="Heartbeat interval in seconds while a request is in progress; 0: none.")] = 1.0,
@@ -895,7 +895,8 @@ def machine_virtual_cmd(
 
     if not stdio:
         raise PlannerError("machine virtual: give --stdio (the protocol runs over stdin/stdout)")
-    _check_seed(seed)
+    if seed is not None:
+        _check_seed(seed)
     for name, v in (("--latency-pause", latency_pause), ("--latency-call", latency_call), ("--heartbeat", heartbeat)):
         if not v >= 0:
             raise PlannerError(f"{name} {v}: must be >= 0 seconds")

@@ -90,6 +90,25 @@ def test_closed_loop_through_the_subprocess_equals_in_process_and_resumes(ws):
     assert dump(ws, "cl-ex") == ref
 
 
+@pytest.mark.parametrize("stl, t_ref, plan", [("inverted_pyramid.stl", "620C", True), ("totem.stl", "650C", False)],
+                         ids=["pyramid with its plan", "totem"])
+def test_the_served_machine_takes_the_runs_seed(tmp_path, examples_dir, stl, t_ref, plan):
+    """The transport changes nothing: `planner run --seed 2` through `planner machine virtual`
+    given no --seed of its own (the seed travels with the job's start) journals the build in
+    process, layer for layer (issue 17 item 2: 27.31 against 27.25 min before)."""
+    w = str(tmp_path)
+    assert runner.invoke(app, ["slice", str(examples_dir / stl), "--work", w]).exit_code == 0
+    if plan:
+        assert runner.invoke(app, ["optimize", "--t-ref", t_ref, "--work", w]).exit_code == 0
+    ws = Workspace(tmp_path)
+    t = {"": 893.15 if t_ref == "620C" else 923.15}
+    start_run(ws, Config(), "defaults", RunOptions("closed-loop", seed=2, t_ref_k=t, run_id="in"))
+    start_run(ws, Config(), "defaults", RunOptions("closed-loop", seed=2, t_ref_k=t, run_id="ex", machine=served(ws)))
+    a, b = dump(ws, "in"), dump(ws, "ex")
+    for key in ("layers", "part_layers", "snapshots"):
+        assert a[key] == b[key], key
+
+
 def test_dropped_frame_through_the_protocol_is_retried_as_in_process(ws):
     cfg = Config()
     # Snapshot 11 is layer 6's first (one before the job, then two per layer with a dwell).

@@ -163,7 +163,7 @@ def make_machine(opts: RunOptions, cfg: Config, table: LayerTable, loops, order=
     if opts.machine.startswith("exec:"):
         from planner.runtime.machines.external import ExternalMachine
 
-        return ExternalMachine(opts.machine[5:], cfg, table)
+        return ExternalMachine(opts.machine[5:], cfg, table, seed=opts.seed)
     raise PlannerError(f"--machine {opts.machine!r}: expected 'virtual' or 'exec:COMMAND'")
 
 

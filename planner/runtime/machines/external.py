@@ -41,7 +41,7 @@ class _Interrupted(Exception):
 
 
 class ExternalMachine:
-    def __init__(self, command: str, cfg, table):
+    def __init__(self, command: str, cfg, table, seed: int | None = None):
         try:
             argv = shlex.split(command)
         except ValueError as exc:
@@ -49,6 +49,7 @@ class ExternalMachine:
         if not argv:
             raise PlannerError("--machine exec:: no command given")
         self.command = command
+        self.seed = seed  # the run's --seed, sent with start (a simulated machine's noise; a real one ignores it)
         self.cfg = cfg
         self.table = table
         self.parts = list(table.parts)
@@ -237,7 +238,8 @@ class ExternalMachine:
                             version=i.protocol, resumes_from_state=bool(i.state))
 
     def _start(self, resume_from_layer: int | None) -> None:
-        res = self._call("start", parts=self.parts, layers=[1, self.n_plate], resume_from_layer=resume_from_layer)
+        res = self._call("start", parts=self.parts, layers=[1, self.n_plate], resume_from_layer=resume_from_layer,
+                         seed=self.seed)
         expected = resume_from_layer or 1
         if res["layer"] != expected:
             self._failed = True

@@ -25,7 +25,7 @@ STATUSES = ("idle", "paused", "running", "finished", "stopped")
 # A field name in REQUESTS / REPLIES is required; unknown fields are ignored (forward compatible).
 REQUESTS: dict[str, dict[str, str]] = {
     "hello": {"protocol": "string", "client": "string"},
-    "start": {"parts": "array", "layers": "array", "resume_from_layer": "int?"},
+    "start": {"parts": "array", "layers": "array", "resume_from_layer": "int?", "seed": "int?"},
     "set_power": {"layer": "int", "power_w": "object"},
     "run_layer": {"layer": "int"},
     "hold": {"seconds": "number"},

@@ -16,7 +16,7 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +32,7 @@ FRAME_RING = 8  # frame files kept; the planner reads each before its next reque
 class ServerOptions:
     work: Path
     config: Path | None = None
-    seed: int = 0
+    seed: int | None = None  # None: the planner's, from start (0 if it sends none)
     latency_pause_s: float = 0.0  # pause -> resume round trip: floor under every hold [machine s]
     latency_call_s: float = 0.0  # real sleep before each reply [s]
     heartbeat_s: float = 1.0
@@ -58,7 +58,8 @@ def build_virtual(opts: ServerOptions):
     ws = Workspace(opts.work)
     table = LayerTable.from_csv(ws.require("layers.csv", "planner slice PART.stl"))
     loops = _loops(ws, cfg)
-    run_opts = RunOptions(mode="uncontrolled", seed=opts.seed, faults=dict(opts.camera_faults) or None)
+    run_opts = RunOptions(mode="uncontrolled", seed=0 if opts.seed is None else opts.seed,
+                          faults=dict(opts.camera_faults) or None)
     machine = make_machine(run_opts, cfg, table, loops)
     if opts.power_min_w is not None:
         machine.power_min_w = float(opts.power_min_w)
@@ -235,6 +236,10 @@ class VirtualServer:
         if first != 1 or last != self.last_layer:
             raise pm.ProtocolError(f"virtual machine: job layers {first}..{last}, the plate has 1..{self.last_layer}",
                                    "bad_request")
+        seed = msg.get("seed")
+        if self.opts.seed is None and seed is not None and seed != self.machine.seed:
+            # The run's seed (planner run --seed): the same noise as the run's own virtual machine.
+            self.machine, self.cfg, self.table = build_virtual(replace(self.opts, seed=int(seed)))
         resume = msg["resume_from_layer"]
         self.next_layer = first if resume is None else int(resume)
         self.pending_restore = resume is not None and resume > first
