@@ -16,7 +16,7 @@ from planner.cli import app
 from planner.config import Config
 from planner.ocp.problem import DPOWER_UNIT_W, ENERGY_UNIT_J, TRACK_UNIT, Weights
 from planner.ocp.stackproblem import StackPlate
-from planner.ocp.stackwindow import box_qp, solve_window, window_maps, window_response
+from planner.ocp.stackwindow import box_qp, solve_window, solve_window_pair, window_maps, window_response
 from planner.runtime.journal import Journal
 from planner.runtime.stackrefit import RefitParams, StackRefit
 from planner.runtime.stage import RunOptions, resume_run, start_run
@@ -124,6 +124,14 @@ def test_the_window_minimises_the_plans_objective():
     big_h, m_h = window_response(maps, first, h, x0, hold=True)
     assert held.success and held.power_w[0] == last
     np.testing.assert_allclose(held.ilt_k, big_h @ held.power_w + m_h + bias)
+    # built together (one gather, the later powers' Hessian block shared): the same two optima
+    for band in (None, 0.01):
+        pair = solve_window_pair(maps, first, h, x0, t_ref, bias, last, te, 100.0, 200.0, w, band_rel=band)
+        alone = (solve_window(maps, first, h, x0, t_ref, bias, last, te, 100.0, 200.0, w, band_rel=band),
+                 solve_window(maps, first, h, x0, t_ref, bias, last, te, 100.0, 200.0, w, hold=True, band_rel=band))
+        for a, b in zip(pair, alone):
+            assert a.objective == pytest.approx(b.objective, rel=1e-9)
+            np.testing.assert_allclose(a.power_w, b.power_w, atol=1e-6)
 
 
 def test_a_parameter_held_on_its_range_is_warned_once():

@@ -153,42 +153,98 @@ def solve_window(maps: WindowMaps, first: int, h: int, x0, t_ref_k: float, bias_
 
     t0 = time.perf_counter()
     big_m, m = window_response(maps, first, h, x0, hold)
-    m = m + bias_k
-    tracked = np.ones(h, bool) if tracked is None else np.asarray(tracked, bool)
-    if band_rel is not None:
-        hottest = big_m @ np.full(h, float(power_max_w)) + m
+    problem = _WindowQP(t_ref_k, last_power_w, exposure_s, power_min_w, power_max_w, weights, tracked, band_rel)
+    return problem.solve(big_m, m + bias_k, hold, warm_power_w, t0)
+
+
+def solve_window_pair(maps: WindowMaps, first: int, h: int, x0, t_ref_k: float, bias_k: float, last_power_w: float,
+                      exposure_s, power_min_w: float, power_max_w: float, weights: Weights, tracked=None,
+                      warm_power_w=None, band_rel: float | None = None) -> tuple[WindowSolution, WindowSolution]:
+    """:func:`solve_window` with the first layer's power changed and held, (change, hold), the
+    two built together: they differ only in the first column of M and in m, so the gather and
+    the Hessian's block of the later powers are made once. The hold solve starts from the
+    change's solution."""
+    import time
+
+    t0 = time.perf_counter()
+    big_m, m = window_response(maps, first, h, x0)
+    k = np.arange(h)
+    to_first = maps.rows[first + k, k]
+    x = np.asarray(x0, float)
+    x1_change = maps.a_now[first] @ x + maps.c_now[first]
+    x1_hold = maps.a_hold[first] @ x + maps.c_hold[first]
+    problem = _WindowQP(t_ref_k, last_power_w, exposure_s, power_min_w, power_max_w, weights, tracked, band_rel)
+    change = problem.solve(big_m, m + bias_k, False, warm_power_w, t0)
+    t1 = time.perf_counter()
+    big_h = big_m.copy()
+    big_h[:, 0] = to_first @ maps.g_hold[first]
+    m_h = m + to_first @ (x1_hold - x1_change) + bias_k
+    hold = problem.solve(big_h, m_h, True, change.power_w, t1)
+    return change, hold
+
+
+class _WindowQP:
+    """The plan's objective on a window's ILTs ``M P + m`` as a box QP (see :func:`solve_window`);
+    the Hessian's block of the later powers is kept between solves with the same tracked ILTs."""
+
+    def __init__(self, t_ref_k, last_power_w, exposure_s, power_min_w, power_max_w, weights: Weights, tracked, band_rel):
+        self.t_ref, self.last = float(t_ref_k), float(last_power_w)
+        self.exposure = np.asarray(exposure_s, float)
+        self.lo, self.hi = float(power_min_w), float(power_max_w)
+        self.w = weights
+        self.tracked = None if tracked is None else np.asarray(tracked, bool)
+        self.band_rel = band_rel
+        self._rest = None  # (tracked, W[:, 1:], W[:, 1:]' W[:, 1:])
+
+    def solve(self, big_m, m, hold: bool, warm_power_w, t0: float) -> WindowSolution:
+        import time
+
+        h = len(m)
+        t_ref, last, w = self.t_ref, self.last, self.w
+        tracked = np.ones(h, bool) if self.tracked is None else self.tracked
+        if self.band_rel is not None:
+            hottest = big_m @ np.full(h, self.hi) + m
+            if hold:
+                hottest += big_m[:, 0] * (last - self.hi)
+            reachable = hottest >= t_ref * (1.0 - self.band_rel)
+            # Only after the first reachable layer: before it (the rise to T_ref) every layer asks
+            # for all the heat there is, which is what reaches the band soonest.
+            past = np.cumsum(reachable) > 0
+            tracked = tracked & (reachable | ~past)
+        s_track = np.where(tracked, np.sqrt(w.track) / (t_ref * TRACK_UNIT), 0.0)
+        s_step = np.sqrt(max(w.dpower, _MIN_DPOWER_WEIGHT)) / DPOWER_UNIT_W
+        # 0.5 P'HP + g'P, the objective's sum of squares expanded: tracking (M P + m - T_ref), the
+        # power steps (P_k - P_k-1, the first from last_power_w) and the energy, linear in P.
+        if self._rest is None or not np.array_equal(self._rest[0], tracked):
+            w_rest = s_track[:, None] * big_m[:, 1:]
+            self._rest = (tracked, w_rest, w_rest.T @ w_rest)
+        _, w_rest, h_rest = self._rest
+        w0 = s_track * big_m[:, 0]
+        hess = np.empty((h, h))
+        hess[1:, 1:] = h_rest
+        hess[0, 1:] = hess[1:, 0] = w0 @ w_rest
+        hess[0, 0] = w0 @ w0
+        idx = np.arange(h)
+        hess[idx, idx] += 2 * s_step**2
+        hess[idx[1:], idx[:-1]] -= s_step**2
+        hess[idx[:-1], idx[1:]] -= s_step**2
+        hess[h - 1, h - 1] -= s_step**2  # the last power has one step, into it
+        r = s_track * (m - t_ref)
+        grad = np.empty(h)
+        grad[0] = w0 @ r
+        grad[1:] = w_rest.T @ r
+        grad[0] -= s_step**2 * last
+        energy = w.energy * self.exposure[:h] / ENERGY_UNIT_J
+        grad += 0.5 * energy
+        lo, hi = np.full(h, self.lo), np.full(h, self.hi)
         if hold:
-            hottest += big_m[:, 0] * (last_power_w - power_max_w)
-        reachable = hottest >= t_ref_k * (1.0 - band_rel)
-        # Only after the first reachable layer: before it (the rise to T_ref) every layer asks
-        # for all the heat there is, which is what reaches the band soonest.
-        past = np.cumsum(reachable) > 0
-        tracked = tracked & (reachable | ~past)
-    s_track = np.where(tracked, np.sqrt(weights.track) / (t_ref_k * TRACK_UNIT), 0.0)
-    s_step = np.sqrt(max(weights.dpower, _MIN_DPOWER_WEIGHT)) / DPOWER_UNIT_W
-    # 0.5 P'HP + g'P, the objective's sum of squares expanded: tracking (M P + m - T_ref), the
-    # power steps (P_k - P_k-1, the first from last_power_w) and the energy, linear in P.
-    wm = s_track[:, None] * big_m
-    hess = wm.T @ wm
-    idx = np.arange(h)
-    hess[idx, idx] += 2 * s_step**2
-    hess[idx[1:], idx[:-1]] -= s_step**2
-    hess[idx[:-1], idx[1:]] -= s_step**2
-    hess[h - 1, h - 1] -= s_step**2  # the last power has one step, into it
-    grad = wm.T @ (s_track * (m - t_ref_k))
-    grad[0] -= s_step**2 * last_power_w
-    energy = weights.energy * np.asarray(exposure_s, float)[:h] / ENERGY_UNIT_J
-    grad += 0.5 * energy
-    lo, hi = np.full(h, float(power_min_w)), np.full(h, float(power_max_w))
-    if hold:
-        lo[0] = hi[0] = last_power_w
-    p, iters, ok = box_qp(2 * hess, 2 * grad, lo, hi,
-                          x0=np.full(h, last_power_w) if warm_power_w is None else warm_power_w)
-    ilt = big_m @ p + m
-    steps = np.diff(np.concatenate([[last_power_w], p]))
-    objective = float(np.sum((s_track * (ilt - t_ref_k)) ** 2) + s_step**2 * np.sum(steps**2) + energy @ p)
-    status = "Solve_Succeeded" if ok else "box_qp: iteration limit"
-    return WindowSolution(p, ilt, status, ok, time.perf_counter() - t0, iters, objective)
+            lo[0] = hi[0] = last
+        p, iters, ok = box_qp(2 * hess, 2 * grad, lo, hi, x0=np.full(h, last) if warm_power_w is None else warm_power_w)
+        ilt = big_m @ p + m
+        steps = np.diff(np.concatenate([[last], p]))
+        objective = float(np.sum((s_track * (ilt - t_ref)) ** 2) + s_step**2 * np.sum(steps**2) + energy @ p)
+        status = "Solve_Succeeded" if ok else "box_qp: iteration limit"
+        return WindowSolution(p, ilt, status, ok, time.perf_counter() - t0, iters, objective)
 
 
 def box_qp(hess, grad0, lo, hi, x0=None, max_iter: int = 100, tol: float = 1e-9) -> tuple[np.ndarray, int, bool]:

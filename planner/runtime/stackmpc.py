@@ -34,7 +34,7 @@ import time
 import numpy as np
 
 from planner.ocp.stackproblem import StackPlate
-from planner.ocp.stackwindow import WindowMaps, solve_window, window_maps
+from planner.ocp.stackwindow import WindowMaps, solve_window_pair, window_maps
 from planner.runtime.controller import SwitchedController
 from planner.runtime.mpc import _PLAN_DWELL_S, MpcController, MpcParams
 from planner.runtime.stackrefit import PlateHistory, StackRefit
@@ -205,7 +205,7 @@ class StackMpcController(MpcController):
                         self._warm_start(part, layer, h), False, WITHIN_REL)
                 # A changed power costs the machine's pause before the exposure, a held one does not:
                 # both are solved, the better taken.
-                change, hold = solve_window(*args), solve_window(*args[:-2], hold=True, band_rel=WITHIN_REL)
+                change, hold = solve_window_pair(*args[:-2], band_rel=WITHIN_REL)
                 sol = hold if hold.success and not hold.objective > change.objective else change
                 held[part] = sol is hold
                 self._warm[part] = (layer, sol.power_w)
