@@ -48,12 +48,13 @@ import importlib.metadata as md
 import math
 import platform
 import statistics
-import subprocess
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from measure import cpu_model, median_time  # noqa: E402  (benchmarks/measure.py)
 
 ROOT = Path(__file__).resolve().parents[1]
 STL = ROOT / "examples" / "stl"
@@ -64,19 +65,6 @@ TOTEM_E2E_GOAL_S = 0.150
 TOTEM_SOLVE_GOAL_S = 0.040
 PLATE_E2E_GOAL_S = 0.400
 SCIPY_RATIO_GOAL = 20.0
-
-
-def median_time(fn, reps: int, warmup: int = 1):
-    """(median seconds over reps calls, the last result), after warmup untimed calls."""
-    out = None
-    for _ in range(warmup):
-        out = fn()
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
 
 
 # --- the cases ---------------------------------------------------------------------------
@@ -321,11 +309,7 @@ def scipy_solve(ss: SingleShooting, z0: np.ndarray, method: str, target: float, 
 
 
 def machine() -> str:
-    try:
-        model = next(line.split(":", 1)[1].strip() for line in subprocess.run(
-            ["lscpu"], capture_output=True, text=True).stdout.splitlines() if line.startswith("Model name"))
-    except (OSError, StopIteration):
-        model = platform.processor() or "?"
+    model = cpu_model()
     versions = ", ".join(f"{p} {md.version(p)}" for p in ("numpy", "scipy", "casadi"))
     load = " ".join(f"{v:.2f}" for v in os.getloadavg())
     return (f"{os.cpu_count()} CPUs ({model}), Python {platform.python_version()}, {versions}; "

@@ -31,6 +31,8 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+from measure import cpu_model, timings  # benchmarks/measure.py
+
 ROOT = Path(__file__).resolve().parents[1]
 STL = ROOT / "examples" / "stl"
 GOALS_S = {"totem": 0.150, "4 totems": 0.600}
@@ -40,12 +42,7 @@ CASES = {"totem": ([("totem", 0.0)], 923.15), "pyramid": ([("inverted_pyramid", 
 
 def median_time(fn, reps: int) -> tuple[float, float, object]:
     """Median and minimum wall time [s] of ``reps`` calls after one warm-up, and the last result."""
-    out = fn()
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
+    times, out = timings(fn, reps)
     return statistics.median(times), min(times), out
 
 
@@ -92,15 +89,7 @@ class StageClock:
 
 
 def machine() -> str:
-    model = "?"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{os.cpu_count()} cores, {model}, {platform.system()} {platform.machine()}, Python {platform.python_version()}"
+    return f"{os.cpu_count()} cores, {cpu_model()}, {platform.system()} {platform.machine()}, Python {platform.python_version()}"
 
 
 def load() -> str:

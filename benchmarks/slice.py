@@ -37,6 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from measure import cpu_model, median_time  # benchmarks/measure.py
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "meshes"
 
@@ -61,19 +63,6 @@ class Row:
     hatch_diff_pct: float | None = None
     hatch_planner_m: float | None = None
     hatch_pyslm_m: float | None = None
-
-
-def median_time(fn, reps: int, warmup: int = 1):
-    """(median seconds over reps calls, the last result), after warmup untimed calls."""
-    out = None
-    for _ in range(warmup):
-        out = fn()
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
 
 
 def reps_for(seconds: float, cap: int) -> int:
@@ -259,16 +248,6 @@ def versions() -> dict[str, str]:
         except md.PackageNotFoundError:
             out[dist] = "not installed"
     return out
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def fmt(x: float | None, spec: str) -> str:

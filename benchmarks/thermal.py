@@ -13,10 +13,10 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import statistics
-import time
 
 import numpy as np
+
+from measure import median_time  # benchmarks/measure.py
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
@@ -25,15 +25,6 @@ from planner.thermal.log import log_geometry
 from planner.thermal.model import ConductanceModel, ThermalConstants, g_from_ilt_pair, layer_map, off_time_s
 from planner.thermal.predict import predict, simulated_log
 from planner.thermal.synthetic import totem_table
-
-
-def median_time(fn, repeat):
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
 
 
 def brentq_per_layer(t0, t1, a, p, te, off, mat):
@@ -74,10 +65,10 @@ def main() -> None:
     n = len(log)
     print(f"1000-layer synthetic totem log, static 15 s dwell, sigma 0.75 K; {os.cpu_count()} CPUs; median of {args.repeat}")
 
-    t_fit, fit = median_time(lambda: fit_log(log, table, mat, (100, 300)), args.repeat)
+    t_fit, fit = median_time(lambda: fit_log(log, table, mat, (100, 300)), args.repeat, warmup=0)
     model = fit.model("area")
-    t_pred, pred = median_time(lambda: predict(table, model, mat, t_ref_k=923.15), args.repeat)
-    t_csv, _ = median_time(pred.to_csv_text, args.repeat)
+    t_pred, pred = median_time(lambda: predict(table, model, mat, t_ref_k=923.15), args.repeat, warmup=0)
+    t_csv, _ = median_time(pred.to_csv_text, args.repeat, warmup=0)
     print(f"fit_log (identify 999 pairs, 2 LM fits, 2 forward predictions) {t_fit * 1e3:8.1f} ms")
     print(f"predict (open loop + cooled trajectory to 650 C)               {t_pred * 1e3:8.1f} ms")
     print(f"fit + predict                                                  {(t_fit + t_pred) * 1e3:8.1f} ms")
@@ -92,8 +83,8 @@ def main() -> None:
     off = off_time_s(log.idt_s, mat, geo.other_laser_s)
     i = np.arange(n - 1)
     args_id = (log.ilt_k[i], log.ilt_k[i + 1], geo.area_m2[i], log.power_w[i], geo.exposure_s[i], off[i])
-    t_vec, ident = median_time(lambda: g_from_ilt_pair(*args_id, mat), args.repeat)
-    t_brq, g_brq = median_time(lambda: brentq_per_layer(*args_id, mat), max(1, args.repeat // 3))
+    t_vec, ident = median_time(lambda: g_from_ilt_pair(*args_id, mat), args.repeat, warmup=0)
+    t_brq, g_brq = median_time(lambda: brentq_per_layer(*args_id, mat), max(1, args.repeat // 3), warmup=0)
     both = np.isfinite(ident.g_w_per_k) & np.isfinite(g_brq)
     agree = np.max(np.abs(ident.g_w_per_k[both] / g_brq[both] - 1.0)) if both.any() else float("nan")
     print(

@@ -52,6 +52,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from measure import cpu_model  # benchmarks/measure.py
+
 ROOT = Path(__file__).resolve().parents[1]
 STL = ROOT / "examples" / "stl"
 DOC = ROOT / "docs" / "model-transfer.md"
@@ -336,16 +338,8 @@ def machine_info() -> dict:
         except OSError:
             return ""
 
-    model = ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     dirty = sh("git", "status", "--porcelain", "--", "planner")
-    return {"nproc": sh("nproc") or str(os.cpu_count()), "cpu": model or platform.processor(),
+    return {"nproc": sh("nproc") or str(os.cpu_count()), "cpu": cpu_model(),
             "python": platform.python_version(), "system": f"{platform.system()} {platform.machine()}",
             "commit": sh("git", "rev-parse", "--short", "HEAD"), "planner_dirty": bool(dirty),
             "load_start": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}

@@ -33,6 +33,17 @@ def meshes_dir() -> Path:
     return MESHES
 
 
+def _copies(base: Path, tmp_path_factory):
+    """``make(name) -> Path``: a fresh workspace holding a copy of ``base``."""
+
+    def make(name: str) -> Path:
+        w = tmp_path_factory.mktemp(name)
+        shutil.copytree(base, w, dirs_exist_ok=True)
+        return w
+
+    return make
+
+
 @pytest.fixture(scope="session")
 def sliced_pyramid(tmp_path_factory, examples_dir):
     """A factory of fresh workspaces, each holding the inverted pyramid sliced with the defaults
@@ -45,9 +56,20 @@ def sliced_pyramid(tmp_path_factory, examples_dir):
     res = CliRunner().invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(base)])
     assert res.exit_code == 0, res.output
 
-    def make(name: str) -> Path:
-        w = tmp_path_factory.mktemp(name)
-        shutil.copytree(base, w, dirs_exist_ok=True)
-        return w
+    return _copies(base, tmp_path_factory)
 
-    return make
+
+@pytest.fixture(scope="session")
+def switched_pyramid(sliced_pyramid, tmp_path_factory):
+    """A factory of fresh workspaces, each holding the sliced pyramid and its switched-controller
+    run ``switched`` (620 C, seed 3, built once, copied): the MPC tests' reference."""
+    from typer.testing import CliRunner
+
+    from planner.cli import app
+
+    base = sliced_pyramid("pyramid-switched")
+    res = CliRunner().invoke(app, ["run", "--closed-loop", "--t-ref", "620C", "--work", str(base), "--id", "switched",
+                                   "--seed", "3", "--json"])
+    assert res.exit_code == 0, res.output
+
+    return _copies(base, tmp_path_factory)

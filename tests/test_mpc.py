@@ -34,12 +34,8 @@ def run(*args):
 
 
 @pytest.fixture(scope="module")
-def pyramid(tmp_path_factory, examples_dir):
-    w = tmp_path_factory.mktemp("mpc")
-    assert run("slice", examples_dir / "inverted_pyramid.stl", "--work", w).exit_code == 0
-    res = run("run", "--closed-loop", "--t-ref", T_REF, "--work", w, "--id", "switched", "--seed", "3", "--json")
-    assert res.exit_code == 0, res.output
-    return w
+def pyramid(switched_pyramid):
+    return switched_pyramid("mpc")  # T_REF, seed 3: the run "switched"
 
 
 def _journal(w, rid):

@@ -121,6 +121,13 @@ class MpcParams:
     newton: bool = True
 
 
+def window_layers(horizon: int | None, after_buffer: int, least: int) -> int:
+    """The window's length [layers]: ``horizon`` (None: the whole build after the buffer,
+    ``after_buffer`` layers), never more than that and never fewer than ``least``."""
+    remaining = max(after_buffer, least)
+    return max(min(horizon, remaining) if horizon else remaining, least)
+
+
 @dataclass(frozen=True)
 class PlateGrid:
     """The plate's per-layer numbers, (n_parts, n_layers), in the controller's part order:
@@ -148,8 +155,7 @@ class MpcController(SwitchedController):
         self.mp = mpc
         self.estimator = estimator
         n_p, n_l = plate.area_m2.shape
-        remaining = max(n_l - self.p.buffer_layers, 2)
-        self.h = max(min(mpc.horizon, remaining) if mpc.horizon else remaining, 2)
+        self.h = window_layers(mpc.horizon, n_l - self.p.buffer_layers, least=2)
         self.problem = cached_problem(n_p, self.h, mat, self.lo, self.hi, mpc.max_iter)
         self.bounds = Bounds(self.lo, self.hi, power_nominal_w, max_idt_s, no_dwell=not mpc.plan_dwell,
                              no_first_dwell=True)
@@ -162,6 +168,10 @@ class MpcController(SwitchedController):
         self._padded = None  # the padded plate data (_geometry)
         self._coef = None  # (model key, first, stop, G, coefficients) of padded layers [first, stop) (_block)
         self._pad_coef = None  # G and coefficients of a padding column (_padding)
+        self._init_decision_state()
+
+    def _init_decision_state(self) -> None:
+        """What heating_power and decide carry from layer to layer, whatever the window's model."""
         self._solved_layer = -1
         self._power: dict[str, float] = {}
         self._stays_low: dict[str, bool] = {}
@@ -170,10 +180,23 @@ class MpcController(SwitchedController):
         self._prev = None  # (layer, {part: ilt [K]}, {part: power [W]}) of the last decision
         self._curve = None  # (layer, {part: (times [s], ILT [K])}) of the camera after the recoat
         self._idt = 0.0  # dwell of the last layer [s]
-        self.bias = {p: 0.0 for p in self.parts}  # filtered one-step model error per part [K]
+        self.bias = {p: 0.0 for p in self.parts}  # filtered model error per part [K]
         self._record: dict = {}
         self.last_timing: dict = {}
-        self.name = "closed-loop-mpc" + ("-online" if estimator is not None else "")
+        self.name = "closed-loop-mpc" + ("-online" if self.estimator is not None else "")
+
+    def _decision_state(self) -> dict:
+        """:meth:`_init_decision_state`'s state for the journal (plain JSON)."""
+        return {"horizon": self.h, "prev": self._prev, "curve": self._curve, "idt_s": self._idt, "bias_k": self.bias,
+                "stays_low": self._stays_low}
+
+    def _restore_decision_state(self, m: dict) -> None:
+        self._prev = None if m["prev"] is None else (int(m["prev"][0]), m["prev"][1], m["prev"][2])
+        self._idt = float(m["idt_s"])
+        c = m.get("curve")
+        self._curve = None if c is None else (int(c[0]), {p: (list(t), list(v)) for p, (t, v) in c[1].items()})
+        self.bias = {p: float(m["bias_k"].get(p, 0.0)) for p in self.parts}
+        self._stays_low = {p: bool(v) for p, v in m.get("stays_low", {}).items()}
 
     # -- the model -------------------------------------------------------------------------
 
@@ -479,8 +502,7 @@ class MpcController(SwitchedController):
 
     def state(self) -> dict:
         out = {"parts": super().state(),
-               "mpc": {"horizon": self.h, "prev": self._prev, "curve": self._curve, "idt_s": self._idt, "bias_k": self.bias,
-                       "stays_low": self._stays_low,
+               "mpc": {**self._decision_state(),
                        "warm": None if self._warm is None else [self._warm[0]] + [v.tolist() for v in self._warm[1:]],
                        "plan_idt_s": None if not self.mp.replan_dwell else self.plan_idt.tolist()}}
         if self.estimator is not None:
@@ -490,12 +512,7 @@ class MpcController(SwitchedController):
     def restore(self, state: dict) -> None:
         super().restore(state["parts"])
         m = state["mpc"]
-        self._prev = None if m["prev"] is None else (int(m["prev"][0]), m["prev"][1], m["prev"][2])
-        self._idt = float(m["idt_s"])
-        c = m.get("curve")
-        self._curve = None if c is None else (int(c[0]), {p: (list(t), list(v)) for p, (t, v) in c[1].items()})
-        self.bias = {p: float(m["bias_k"].get(p, 0.0)) for p in self.parts}
-        self._stays_low = {p: bool(v) for p, v in m.get("stays_low", {}).items()}
+        self._restore_decision_state(m)
         w = m["warm"]
         self._warm = None if w is None else (int(w[0]), *(np.asarray(v, float) for v in w[1:]))
         if self.mp.replan_dwell and m.get("plan_idt_s") is not None:

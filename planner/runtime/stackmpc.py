@@ -36,7 +36,7 @@ import numpy as np
 from planner.ocp.stackproblem import StackPlate
 from planner.ocp.stackwindow import WindowMaps, solve_window_pair, window_maps
 from planner.runtime.controller import SwitchedController
-from planner.runtime.mpc import _PLAN_DWELL_S, MpcController, MpcParams
+from planner.runtime.mpc import _PLAN_DWELL_S, MpcController, MpcParams, window_layers
 from planner.runtime.stackrefit import PlateHistory, StackRefit
 from planner.thermal import stack as st
 from planner.tracking import WITHIN_REL
@@ -59,27 +59,15 @@ class StackMpcController(MpcController):
         self.estimator = refit
         self.max_idt_s = max_idt_s
         n_p, n_l = plate.shape
-        remaining = max(n_l - self.p.buffer_layers, 1)
-        self.h = max(min(mpc.horizon, remaining) if mpc.horizon else remaining, 1)
+        self.h = window_layers(mpc.horizon, n_l - self.p.buffer_layers, least=1)
         self.stepper = st.PlateStepper(plate.systems, plate.recoat_s, n_l)
         self.history = PlateHistory.empty(plate.exposure_s.T.copy(), plate.other_laser_s.T.copy())
         self.pauses = np.zeros(n_l)  # the machine's pause before each plate layer [s] (applied)
         self._maps: list[WindowMaps] = []
         self._ahead_idt = np.zeros(n_l)
         self._build_maps()
-        self._solved_layer = -1
         self._warm: dict[str, tuple[int, np.ndarray]] = {}  # part -> (layer, the window's powers [W])
-        self._power: dict[str, float] = {}
-        self._stays_low: dict[str, bool] = {}
-        self._fell_back = False
-        self._fallback_parts: set[str] = set()
-        self._prev = None  # (layer, {part: ilt [K]}, {part: power [W]}) of the last decision
-        self._curve = None  # (layer, {part: (times [s], ILT [K])}) of the camera after the recoat
-        self._idt = 0.0  # dwell of the last layer [s]
-        self.bias = {p: 0.0 for p in self.parts}
-        self._record: dict = {}
-        self.last_timing: dict = {}
-        self.name = "closed-loop-mpc" + ("-online" if refit is not None else "")
+        self._init_decision_state()
 
     # -- the model -------------------------------------------------------------------------
 
@@ -250,8 +238,7 @@ class StackMpcController(MpcController):
 
     def state(self) -> dict:
         out = {"parts": SwitchedController.state(self),
-               "mpc": {"model": "stack", "horizon": self.h, "prev": self._prev, "curve": self._curve, "idt_s": self._idt,
-                       "bias_k": self.bias, "stays_low": self._stays_low, "stepper": self.stepper.to_json_dict(),
+               "mpc": {"model": "stack", **self._decision_state(), "stepper": self.stepper.to_json_dict(),
                        "history": self.history.to_json_dict(self.stepper.layer + 1),
                        "pauses_s": self.pauses[: self.stepper.layer].tolist(),
                        "warm": {p: [k, w.tolist()] for p, (k, w) in self._warm.items()}}}
@@ -262,12 +249,7 @@ class StackMpcController(MpcController):
     def restore(self, state: dict) -> None:
         SwitchedController.restore(self, state["parts"])
         m = state["mpc"]
-        self._prev = None if m["prev"] is None else (int(m["prev"][0]), m["prev"][1], m["prev"][2])
-        self._idt = float(m["idt_s"])
-        c = m.get("curve")
-        self._curve = None if c is None else (int(c[0]), {p: (list(t), list(v)) for p, (t, v) in c[1].items()})
-        self.bias = {p: float(m["bias_k"].get(p, 0.0)) for p in self.parts}
-        self._stays_low = {p: bool(v) for p, v in m.get("stays_low", {}).items()}
+        self._restore_decision_state(m)
         self.history.restore(m["history"])
         self.pauses[:] = 0.0
         self.pauses[: len(m["pauses_s"])] = m["pauses_s"]

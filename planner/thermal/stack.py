@@ -683,11 +683,6 @@ class PlateStepper:
         self._steps: list = []  # (parts, V, W, rates, x_inf) of the layer in progress (its dwell's)
         self._laser_s = 0.0
 
-    @property
-    def states(self) -> list[np.ndarray]:
-        """Each part's nodes [K], (nn,) per part."""
-        return list(self.states_k)
-
     def expose(self, power_w, exposure_s, other_laser_s, active, pause_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """Plate layer ``layer`` up to its dwell, from the parts' states at its start. power_w,
         exposure_s, other_laser_s, active: (n_parts,) [W, s, s, bool]; pause_s [s] before the
