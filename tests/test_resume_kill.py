@@ -202,16 +202,15 @@ def test_sigkill_at_any_instant_then_resume_latest_gives_the_uninterrupted_build
     start = [sys.executable, "-m", "planner.cli", "run", *mode, "--work", str(w), "--id", "cut", "--json"]
     resume = [sys.executable, "-m", "planner.cli", "run", "--resume", "latest", "--work", str(w), "--json"]
     rng = np.random.default_rng(17)
-    targets = ([("time", float(u)) for u in rng.uniform(0.0, 1.2, 4)]
-               + [("created", float(u)) for u in rng.uniform(0.0, 0.012, 5)]
-               + [("time", float(u)) for u in rng.uniform(0.0, 1.2, 3)]
+    targets = ([("created", float(u)) for u in rng.uniform(0.0, 0.012, 5)]
+               + [("time", float(u)) for u in rng.uniform(0.0, 1.2, 7)]
                + [("layer", int(k), float(u)) for k, u in zip(np.sort(rng.choice(np.arange(1, 333), 18, replace=False)),
                                                               rng.uniform(0.0, 0.008, 18))])
     err = tmp_path / "stderr.txt"
 
     def launch(cmd):
         with open(err, "wb") as fh:
-            return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=fh), time.monotonic()
+            return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=fh), time.monotonic(), committed_layers(journal)
 
     def after_kill():
         """`--resume latest`; without a complete journal it says so in one line and the run starts again."""
@@ -227,13 +226,14 @@ def test_sigkill_at_any_instant_then_resume_latest_gives_the_uninterrupted_build
         return set(os.listdir(journal.parent)) if journal.parent.is_dir() else set()
 
     kills, finished = 0, False
-    (proc, t0), before = launch(start), set()
+    (proc, t0, layers_at_launch), before = launch(start), set()
     for target in targets:
         kind = target[0]
         if kind == "created" and journal.exists():
             kind, target = "time", ("time", target[1] * 100)  # the journal is there: in a resume's start-up
-        if kind == "time":
-            while proc.poll() is None and time.monotonic() - t0 < target[1]:
+        if kind == "time":  # in a start-up, so at most a few layers in: a fast machine must not finish the build here
+            while (proc.poll() is None and time.monotonic() - t0 < target[1]
+                   and committed_layers(journal) < layers_at_launch + 3):
                 time.sleep(0.001)
         elif kind == "created":  # from the first new file in the run's folder: the journal being made
             while proc.poll() is None and not files() - before:
@@ -252,7 +252,7 @@ def test_sigkill_at_any_instant_then_resume_latest_gives_the_uninterrupted_build
             finished = True
             break
         before = files()
-        proc, t0 = after_kill()
+        proc, t0, layers_at_launch = after_kill()
     if not finished:
         assert proc.wait(timeout=120) == 0, err.read_text()
     assert kills >= 30
