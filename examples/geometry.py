@@ -109,6 +109,16 @@ BRACKET_HEIGHT_MM = 15.0
 BRACKET_DEPTH_MM = 30.0  # along y
 BRACKET_OVERHANG_DEG = 45.0
 
+# The support calibration coupon: square prisms, (z_bottom_mm, z_top_mm, side_mm) bottom to top.
+# A pillar carries a slab whose flat underside overhangs it on every side (supported by line
+# supports from the plate), and a column stands on the slab.
+COUPON_SECTIONS: tuple[tuple[float, float, float], ...] = (
+    (0.0, 3.0, 6.0),
+    (3.0, 5.0, 16.0),
+    (5.0, 9.0, 8.0),
+)
+COUPON_HEIGHT_MM = COUPON_SECTIONS[-1][1]
+
 LAYER_MM = 0.03
 
 
@@ -244,3 +254,13 @@ def bracket_profile_mm() -> np.ndarray:
         [web_x, 0.0], [half, 0.0], [half, BRACKET_HEIGHT_MM], [-half, BRACKET_HEIGHT_MM],
         [-half, tip_z], [web_x, BRACKET_CHAMFER_Z_MM],
     ])
+
+
+def coupon_side_mm(z_mm):
+    """The support coupon's side length [mm] at height z_mm [mm] (scalar or array); a section
+    exactly at a step belongs to the prism above it."""
+    z = np.asarray(z_mm, dtype=float)
+    side = np.zeros_like(z)
+    for z0, z1, s in COUPON_SECTIONS:
+        side = np.where((z >= z0) & (z < z1), s, side)
+    return _scalar(side)

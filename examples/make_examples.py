@@ -21,6 +21,11 @@ Writes, all centred on x = y = 0 and standing on z = 0 (domain.md, "Test geometr
   vertical axis: along x at z = 6.9 mm, along y at z = 12.9 mm (a "#" seen from above). 19.9 mm
   tall, 663 layers at 30 um; the area runs from 7.2 mm^2 (layer 1) to 314 mm^2 (the equator)
   and drops to 149 mm^2, in three pieces, at the bores' axes.
+- ``support_coupon.stl``: the support calibration coupon, 9 mm tall, square prisms: a 6 mm
+  pillar (z 0..3), a 16 mm slab (3..5) whose flat underside overhangs the pillar by 5 mm on
+  every side, and an 8 mm column (5..9). Sliced with ``--supports lines``, the slab stands on
+  line supports 3 mm tall. Built beside the totem's calibration build so that a log holds a
+  part resting on supports (docs/planning-model.md); not one of the test parts. 300 layers.
 - ``bracket.stl``: an angle bracket 15 mm (x) x 30 mm (y) x 15 mm (z): a 5 mm web standing on
   the plate and a 10 mm arm at its top whose underside is a 45 deg chamfer from z = 3 to
   13 mm. area(z) = 30 (5 + clip(z - 3, 0, 10)) mm^2, 150 to 450 mm^2; 500 layers at 30 um.
@@ -112,6 +117,11 @@ def sphere_bores() -> mf.Manifold:
     return ball - mf.Manifold.batch_boolean(bores, mf.OpType.Add)
 
 
+def support_coupon() -> mf.Manifold:
+    pieces = [frustum(z0, z1, side, side) for z0, z1, side in geometry.COUPON_SECTIONS]
+    return mf.Manifold.batch_boolean(pieces, mf.OpType.Add)
+
+
 def bracket() -> mf.Manifold:
     """The profile (x, z) extruded along y; rotate by 90 deg about x is exact in manifold3d."""
     depth_mm = geometry.BRACKET_DEPTH_MM
@@ -141,6 +151,7 @@ def build(out: Path) -> dict[str, Path]:
         "totem": totem(),
         "sphere_bores": sphere_bores(),
         "bracket": bracket(),
+        "support_coupon": support_coupon(),
     }
     paths = {}
     for name, part in parts.items():

@@ -78,8 +78,8 @@ def test_sigterm_in_a_runs_first_seconds_stops_in_one_line(tmp_path, examples_di
         time.sleep(delay)
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=120)
-        if proc.returncode == 0:
-            continue  # it finished first (a fast machine)
+        if proc.returncode == 0 or "total dwell" in out + err:
+            continue  # it finished first (a fast machine), or the signal came while it exited
         assert proc.returncode == 143, (delay, err[-2000:])
         assert "Traceback" not in err
         said = [line for line in err.replace("\r", "\n").splitlines() if "stopped safely" in line]

@@ -191,3 +191,34 @@ def test_fit_refuses_a_log_in_kilowatts(tmp_path, examples_dir):
     # the lumped element's fits are refused first (G <= 0 on the fitted layers), naming the units
     assert "a conductance must be > 0" in text and "a log in kW? (power_w is in W)" in text, text
     assert not (work / "model.json").exists()
+
+
+def test_a_supported_part_is_planned_with_the_support_path_or_says_it_has_none(tmp_path, examples_dir):
+    """The shipped model has a heat path through supports (fitted on the support coupon's log):
+    predict and optimize of the pyramid on line supports say nothing, and its supported layers
+    run cooler than with the path removed; a model.json without it (as fitted from logs of
+    unsupported parts only) makes both say which part rests on supports it cannot model."""
+    from planner.thermal.modelfile import DEFAULT_MODEL
+
+    w = tmp_path / "w"
+    assert run("slice", examples_dir / "inverted_pyramid.stl", "--supports", "lines", "--work", w).exit_code == 0
+    res = run("predict", "--idt", "15", "--work", w, "--json")
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.output)["supports_uncalibrated"] == []
+    with_path = np.loadtxt(w / "prediction.csv", delimiter=",", skiprows=1, usecols=2)
+
+    shipped = json.loads(DEFAULT_MODEL.read_text(encoding="utf-8"))
+    assert shipped["stack"]["params"]["support_joint_w_per_m2_k"] > 0
+    assert "support_joint_w_per_m2_k" in shipped["stack"]["fitted"]
+    shipped["stack"]["params"].pop("support_joint_w_per_m2_k")
+    shipped["stack"]["fitted"].remove("support_joint_w_per_m2_k")
+    (w / "model.json").write_text(json.dumps(shipped), encoding="utf-8")
+    res = run("predict", "--idt", "15", "--work", w)
+    assert res.exit_code == 0, res.output
+    said = " ".join(res.output.split())
+    assert "inverted_pyramid rest(s) on supports that the model has no heat path for" in said
+    without = np.loadtxt(w / "prediction.csv", delimiter=",", skiprows=1, usecols=2)
+    assert np.all(with_path[150:] < without[150:] - 5.0)  # tens of kelvin cooler over the supported layers
+    res = run("optimize", "--t-ref", "620C", "--work", w, "--json")
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.output)["supports_uncalibrated"] == ["inverted_pyramid"]

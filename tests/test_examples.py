@@ -25,7 +25,7 @@ import geometry  # noqa: E402
 import make_examples  # noqa: E402
 
 LAYER_MM = 0.03
-NAMES = ("inverted_pyramid", "inverted_pyramid_supports", "totem", "sphere_bores", "bracket")
+NAMES = ("inverted_pyramid", "inverted_pyramid_supports", "totem", "sphere_bores", "bracket", "support_coupon")
 
 
 def frustum_volume_mm3(z_mm, side_mm) -> float:
@@ -114,7 +114,8 @@ def test_side_faces_have_the_paper_overhang_angles(meshes, name, spec):
 
 @pytest.mark.parametrize(
     "build, side_mm", [(make_examples.inverted_pyramid, geometry.pyramid_side_mm),
-                       (make_examples.totem, geometry.totem_side_mm)],
+                       (make_examples.totem, geometry.totem_side_mm),
+                       (make_examples.support_coupon, geometry.coupon_side_mm)],
 )
 def test_sections_are_squares_of_the_closed_form_side(build, side_mm):
     part = build()
@@ -128,7 +129,8 @@ def test_sections_are_squares_of_the_closed_form_side(build, side_mm):
 
 
 @pytest.mark.parametrize(
-    "build, layers", [(make_examples.inverted_pyramid, 333), (make_examples.totem, 1000)]
+    "build, layers", [(make_examples.inverted_pyramid, 333), (make_examples.totem, 1000),
+                      (make_examples.support_coupon, 300)]
 )
 def test_layer_count_at_30_um_mid_planes(build, layers):
     part = build()
@@ -328,3 +330,24 @@ def test_committed_stl_files_are_up_to_date(meshes, name):
     mesh = trimesh.load(committed, force="mesh")
     assert mesh.volume == pytest.approx(meshes[name].volume, rel=1e-9)
     np.testing.assert_allclose(mesh.bounds, meshes[name].bounds, atol=1e-9)
+
+
+def test_the_coupon_rests_on_walls_under_its_slab_only(tmp_path, examples_dir):
+    """Sliced with line supports, the coupon's walls stand on the plate under the slab's
+    overhang, 3 mm tall (layers 1..100, the pillar's), and end where the slab begins: their
+    section, about a third of the overhang (0.4 mm walls at a 1.2 mm pitch), is what rests
+    under the slab's first layer."""
+    from typer.testing import CliRunner
+
+    from planner.cli import app
+    from planner.slicing.table import LayerTable
+
+    res = CliRunner().invoke(app, ["slice", str(examples_dir / "support_coupon.stl"), "--supports", "lines",
+                                   "--work", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    t = LayerTable.from_csv(tmp_path / "layers.csv")
+    z = np.asarray(t.z_mm)
+    s = np.asarray(t.support_area_mm2)
+    assert np.all(s[z < 3.0] > 0) and np.all(s[z > 3.0] == 0)
+    overhang = 16.0**2 - 6.0**2
+    assert 0.25 * overhang < s[0] < 0.4 * overhang

@@ -14,6 +14,7 @@ from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
 from planner.config import Config
+from planner.errors import PlannerError
 from planner.thermal import stack as st
 from planner.thermal import stackfit as sf
 from planner.thermal.log import BuildLog
@@ -241,3 +242,120 @@ def test_a_plates_parts_step_together_as_each_would_alone():
         np.testing.assert_allclose(plate.states_k[j], alone.states_k[0], rtol=1e-13, atol=1e-9)
         if j == 0:  # a part that runs to the last layer keeps the plate's clock
             np.testing.assert_array_equal(plate.fused_at_s, alone.fused_at_s)
+
+
+def supported_part(n=200, t_m=30e-6):
+    """A square slab on line supports: a 2 mm pillar for the first 60 layers, then a 6 mm slab
+    whose underside rests on walls covering a third of the overhang (the rest is powder)."""
+    side = np.where(np.arange(n) < 60, 2e-3, 6e-3)
+    support = np.where(np.arange(n) < 60, (6e-3**2 - 2e-3**2) / 3.0, 0.0)
+    return st.PartStack(side**2, 4 * side, np.full(n, t_m), st.support_joints_m2(support)), support
+
+
+def test_support_joints_are_the_walls_that_end_under_each_layer():
+    """The walls' section in each layer, given by hand: 0 under the pillar, the whole walls'
+    section under the slab's first layer, and a wall set that ends in two steps."""
+    assert st.support_joints_m2(np.zeros(5)) is None
+    s = np.array([0.0, 3.0, 3.0, 2.0, 0.5, 0.5, 0.0, 0.0])
+    np.testing.assert_allclose(st.support_joints_m2(s), [0.0, 0.0, 0.0, 1.0, 1.5, 0.0, 0.5, 0.0])
+    stk, support = supported_part()
+    assert stk.supported and stk.joints_m2.sum() == pytest.approx(support[0])
+    assert np.nonzero(stk.joints_m2)[0].tolist() == [60]
+
+
+def test_the_support_path_is_the_joint_in_series_with_the_walls_summed_by_node():
+    """Each node's conductance to the plate through the supports, summed layer by layer by hand
+    over the layers the node holds: the joint h per m^2 of wall section in series with the
+    walls' k / height; it enters K's diagonal and q (toward the plate) and nothing else."""
+    stk, _ = supported_part()
+    h = 80.0
+    with_path = st.StackParams(**{**PARAMS.to_json_dict(), "support_joint_w_per_m2_k": h})
+    base = st.stack_system(stk, PARAMS, MAT, LAYOUT)
+    sup = st.stack_system(stk, with_path, MAT, LAYOUT)
+    height = np.concatenate([[0.0], np.cumsum(stk.thickness_m)[:-1]])
+    per_layer = stk.joints_m2 / (1.0 / h + height / PARAMS.conductivity_w_per_m_k)
+    nn = LAYOUT.n_nodes
+    for i in (59, 60, 61, 75, 120, 199):
+        expected = np.zeros(nn)
+        for j in range(i + 1):  # layer j sits at depth i - j
+            depth = i - j
+            node = int(np.searchsorted(base.node_start, depth, side="right")) - 1
+            expected[node] += per_layer[j]
+        present = base.capacity[i] != 1.0
+        got = np.diag(sup.conductance[i] - base.conductance[i])
+        np.testing.assert_allclose(got[present], expected[present], rtol=1e-12, atol=1e-18)
+        np.testing.assert_allclose(sup.source[i] - base.source[i], got * MAT.plate_temperature_k, rtol=1e-12, atol=1e-12)
+        off = (sup.conductance[i] - base.conductance[i]) - np.diag(got)
+        assert not off.any()
+    assert not np.any(sup.conductance[:60] - base.conductance[:60])  # nothing rests on supports before the slab
+
+
+def test_the_support_path_cools_a_supported_part_and_nothing_else():
+    """h = 0 is the model without supports, bit for bit; h > 0 cools the slab, more for a larger h."""
+    stk, _ = supported_part()
+    plain = st.PartStack(stk.area_m2, stk.perimeter_m, stk.thickness_m)
+    n = len(stk)
+    p, te, oth, idt = schedule(n, stk=stk)
+
+    def ilt(params, s):
+        system = st.stack_system(s, params, MAT, LAYOUT)
+        return st.simulate_plate([system], p[:, None], te[:, None], oth[:, None], MAT.recoat_s, np.ones((n, 1), bool),
+                                 idt_s=idt).ilt_k[:, 0]
+
+    np.testing.assert_array_equal(ilt(PARAMS, stk), ilt(PARAMS, plain))
+    prev = ilt(PARAMS, stk)
+    for h in (30.0, 100.0, 300.0):
+        now = ilt(st.StackParams(**{**PARAMS.to_json_dict(), "support_joint_w_per_m2_k": h}), stk)
+        np.testing.assert_array_equal(now[:61], prev[:61])  # the joint's layer is fused at layer 61
+        assert np.all(now[62:] < prev[62:])
+        prev = now
+
+
+def test_fit_recovers_the_support_joint_from_a_supported_log():
+    """A log of a supported part made by the model (joint 80 W/(m^2 K)) gives the joint back with
+    the other four parameters, from the fit's own start (StackModel.for_logs: 300)."""
+    n = 200
+    stk, support = supported_part(n)
+    truth = st.StackParams(**{**PARAMS.to_json_dict(), "support_joint_w_per_m2_k": 80.0})
+    rng = np.random.default_rng(5)
+    power, idt = np.full(n, 150.0), np.where(rng.random(n) < 0.5, 5.0, 20.0)
+    table = _Table(stk, schedule(n, stk=stk)[1])
+    table.support_area_mm2 = support * 1e6
+    log = synthetic_log(stk, truth, power, idt)
+    runs = sf.part_runs(log, table, MAT)
+    assert runs[0].stack.supported
+    start = st.StackModel.for_logs(Config(), [r.stack for r in runs])
+    assert start.support_calibrated and start.params.support_joint_w_per_m2_k == st.SUPPORT_JOINT_START_W_PER_M2_K
+    start = st.StackModel(st.StackParams(**{**start.params.to_json_dict(), "conductivity_w_per_m_k": 22.0}), LAYOUT,
+                          start.fitted)
+    fit = sf.fit_stack(runs, MAT, start)
+    assert fit.converged
+    assert fit.model.params.support_joint_w_per_m2_k == pytest.approx(80.0, rel=1e-3)
+    assert not st.StackModel.for_logs(Config(), [st.PartStack(stk.area_m2, stk.perimeter_m, stk.thickness_m)]).support_calibrated
+
+
+def test_a_model_file_without_the_support_joint_loads_as_no_support_path():
+    """model.json files written before the support path existed load unchanged (joint 0, not fitted)."""
+    d = st.StackModel(PARAMS, LAYOUT).to_json_dict()
+    del d["params"]["support_joint_w_per_m2_k"]
+    m = st.StackModel.from_json_dict(d)
+    assert m.params.support_joint_w_per_m2_k == 0.0 and not m.support_calibrated
+    d["params"]["support_joint_w_per_m2_k"] = -1.0
+    with pytest.raises(PlannerError, match="support_joint_w_per_m2_k"):
+        st.StackModel.from_json_dict(d)
+
+
+def test_a_fit_to_logs_without_supports_keeps_the_support_joint_it_started_from():
+    """A model whose joint was calibrated (the shipped one), refitted on a log of an unsupported
+    part (the online model, `planner fit` from such a start): the joint is not fitted, keeps its
+    value, and has no standard error."""
+    n = 150
+    stk = part(n, side0_mm=2.0, slope=0.05)
+    log = synthetic_log(stk, PARAMS, np.full(n, 150.0), np.full(n, 10.0))
+    runs = sf.part_runs(log, _Table(stk, schedule(n, stk=stk)[1]), MAT)
+    start = st.StackModel(st.StackParams(**{**PARAMS.to_json_dict(), "support_joint_w_per_m2_k": 70.0}), LAYOUT,
+                          st.FITTED + st.SUPPORT_FITTED)
+    fit = sf.fit_stack(runs, MAT, start)
+    assert fit.model.params.support_joint_w_per_m2_k == 70.0 and fit.model.support_calibrated
+    assert "support_joint_w_per_m2_k" not in fit.se
+    assert fit.to_json_dict()["se"]["support_joint_w_per_m2_k"] is None

@@ -274,6 +274,13 @@ def _optimize(workspace: Workspace, cfg: Config, config_source: str, model: Mode
 
     check_t_ref_above_plate(opts.t_ref_k, model.constants.plate_temperature_k,
                             f"material.plate_temperature_k of the model, {model.source}")
+    from planner.thermal.stack import parts_on_uncalibrated_supports
+
+    on_supports = parts_on_uncalibrated_supports(model.planning, table)
+    if on_supports:
+        notify(f"model: {', '.join(on_supports)} rest(s) on supports, and {model.source} has no heat path through "
+               "them calibrated (support_joint_w_per_m2_k): the plan's ILT there is likely too hot; fit a log of a "
+               "supported build too (planner fit A.csv B.csv --table ... --table ...)")
     data = plate_data(plate, model, cfg, opts)
     if model.family == "stack":
         sol, ilt, pre, rule_ilt, rule_power, rule_idt, x0 = _solve_stack(workspace, table, plate, data, model, cfg, opts)
@@ -306,6 +313,7 @@ def _optimize(workspace: Workspace, cfg: Config, config_source: str, model: Mode
         "layers_outside_1pct_other": m["layers_outside_1pct_other"],
         "layers_dwell_without_p_low": m["layers_dwell_without_p_low"],
         "buffer_layers": opts.buffer_layers,
+        "supports_uncalibrated": on_supports,
         "solver": {
             "status": sol.status, "success": sol.success, "iterations": sol.iterations,
             "solve_s": sol.solve_s, "build_s": sol.build_s, "objective": sol.objective,

@@ -73,7 +73,7 @@ class StackRefit:
             sl = slice(0, own)
             runs.append(PartRun(
                 label=f"build:{part}", log="build", part=part,
-                stack=st.PartStack(s.area_m2[sl], s.perimeter_m[sl], s.thickness_m[sl]),
+                stack=s.head(own),
                 layer=np.arange(1, own + 1), power_w=history.power_w[sl, j], exposure_s=history.exposure_s[sl, j],
                 other_laser_s=history.other_laser_s[sl, j], idt_s=history.idt_s[sl], ilt_k=history.ilt_k[sl, j],
                 pre_idt_k=history.pre_idt_k[sl, j], rows=np.arange(own), pause_s=pause_s_each[sl],

@@ -7,14 +7,23 @@
 The default model is what the paper's reference build gives (issue 3 item 5, issue 5 item 6;
 docs/calibration.md): the converging/diverging totem (examples/stl/totem.stl) at the nominal
 150 W with a static 15 s dwell after every recoat, built on the virtual machine with the
-synthetic camera in the loop, and the conductance fitted on layers 100..300. It runs planner's
-own stage functions, exactly what these commands do, in a temporary workspace with the built-in
-config (``Config()``, the virtual machine's default parameters, seed 0)::
+synthetic camera in the loop, and the conductance fitted on layers 100..300. Beside it, in a
+build of its own, the support coupon (examples/stl/support_coupon.stl, a slab on line supports)
+under the same schedule: its log is what identifies the layer-stack model's heat path through
+supports, which the totem (no supports) cannot. It runs planner's own stage functions, exactly
+what these commands do, in a temporary workspace with the built-in config (``Config()``, the
+virtual machine's default parameters, seed 0)::
 
     planner slice examples/stl/totem.stl --work W
     planner run --static-idt 15 --seed 0 --work W --id calibration
     planner export calibration --work W
-    planner fit W/runs/calibration/build_log.csv --layers 100:300 --work W
+    planner slice examples/stl/support_coupon.stl --supports lines --work W/coupon
+    planner run --static-idt 15 --seed 0 --work W/coupon --id calibration
+    planner export calibration --work W/coupon
+    planner fit W/runs/calibration/build_log.csv W/coupon/runs/calibration/build_log.csv \
+        --table W/layers.csv --table W/coupon/layers.csv --layers 100:300 --work W
+
+The lumped fits use the first log (the totem's) only; the stack model is fitted on both.
 
 The file keeps the model ``planner fit`` selects (its default, "best": the fit whose forward
 prediction is closest inside the fit range), all three fits with their standard errors and MAPEs, the
@@ -38,6 +47,8 @@ from planner.config import Config
 
 OUT = Path(__file__).with_name("default_model.json")
 TOTEM_STL = Path(__file__).resolve().parents[2] / "examples" / "stl" / "totem.stl"
+COUPON_STL = TOTEM_STL.with_name("support_coupon.stl")
+COUPON_PART = "support_coupon"
 RUN_ID = "calibration"
 PART = "totem"
 SEED = 0
@@ -62,13 +73,21 @@ def calibration_build(work: Path, cfg: Config | None = None, notify=lambda msg: 
     cfg = cfg or Config()
     source = "built-in defaults"
     ws = Workspace(Path(work))
+    coupon_ws = Workspace(Path(work) / "coupon")
+    options = RunOptions(mode="static-idt", seed=SEED, static_idt_s=STATIC_IDT_S, run_id=RUN_ID)
     notify(f"slicing {TOTEM_STL} into {ws.root}")
     sliced = run_slice([PartSpec(TOTEM_STL, PART)], ws, cfg, source)
     notify(f"running the calibration build on the virtual machine (static {STATIC_IDT_S:g} s dwell, seed {SEED})")
-    run = start_run(ws, cfg, source, RunOptions(mode="static-idt", seed=SEED, static_idt_s=STATIC_IDT_S, run_id=RUN_ID))
+    run = start_run(ws, cfg, source, options)
     exported = export_run(ws, RUN_ID, None)
-    notify(f"fitting layers {FIT_LAYERS[0]}..{FIT_LAYERS[1]} of {exported['build_log']}")
-    fit = run_fit(Path(exported["build_log"]), ws, cfg, source, FIT_LAYERS)
+    notify(f"slicing {COUPON_STL} with line supports into {coupon_ws.root}")
+    coupon_sliced = run_slice([PartSpec(COUPON_STL, COUPON_PART)], coupon_ws, cfg, source, supports="lines")
+    notify("running the support coupon's build (the same schedule)")
+    coupon_run = start_run(coupon_ws, cfg, source, options)
+    coupon_exported = export_run(coupon_ws, RUN_ID, None)
+    logs = [Path(exported["build_log"]), Path(coupon_exported["build_log"])]
+    notify(f"fitting layers {FIT_LAYERS[0]}..{FIT_LAYERS[1]} of {logs[0]} (and the stack model on both logs)")
+    fit = run_fit(logs, ws, cfg, source, FIT_LAYERS, table_path=[ws.path("layers.csv"), coupon_ws.path("layers.csv")])
     model_file = json.loads(ws.path("model.json").read_text(encoding="utf-8"))
     return dict(
         cfg=cfg,
@@ -79,6 +98,8 @@ def calibration_build(work: Path, cfg: Config | None = None, notify=lambda msg: 
         layers_sha256=sha256_file(ws.path("layers.csv")),
         build_log_sha256=sha256_file(Path(exported["build_log"])),
         build_log_rows=exported["rows"],
+        coupon=dict(sliced=coupon_sliced, run=coupon_run, layers_sha256=sha256_file(coupon_ws.path("layers.csv")),
+                    build_log_sha256=sha256_file(logs[1]), build_log_rows=coupon_exported["rows"]),
     )
 
 
@@ -120,8 +141,10 @@ def document(raw: dict) -> dict:
                      for lg in stack["logs"]]
     how += (
         f" The layer-stack model (planner/thermal/stack.py), which plans, is fitted on every layer of the same log "
-        f"(simulated from layer 1): MAPE {pct(stack['mape_pct'])}, conductivity and emissivity from the config "
-        f"(docs/planning-model.md)."
+        f"and of a second build under the same schedule, the support coupon (`planner slice "
+        f"examples/stl/support_coupon.stl --supports lines`), whose log identifies the heat path through supports "
+        f"(simulated from layer 1): MAPE {pct(stack['mape_pct'])} (the worse of the two), conductivity and "
+        f"emissivity from the config (docs/planning-model.md)."
     )
     return {
         "provisional": False,
@@ -155,6 +178,20 @@ def document(raw: dict) -> dict:
             "no_solution_layers": len(raw["fit"]["no_solution_layers"]),
             "virtual_params": cfg.virtual.to_dict(),
             "camera_noise_k": cfg.camera.noise_k,
+        },
+        "support_coupon_build": {
+            "part": "examples/stl/support_coupon.stl",
+            "supports": "lines",
+            "layers": int(raw["coupon"]["sliced"]["layers_max"]),
+            "mode": "static-idt",
+            "static_idt_s": STATIC_IDT_S,
+            "power_w": cfg.process.power_nominal_w,
+            "seed": SEED,
+            "machine": "virtual",
+            "layers_sha256": raw["coupon"]["layers_sha256"],
+            "build_log_sha256": raw["coupon"]["build_log_sha256"],
+            "metrics": {k: raw["coupon"]["run"][k] for k in ("max_ilt_k", "build_time_h", "total_idt_min", "energy_kj")
+                        if k in raw["coupon"]["run"]},
         },
     }
 

@@ -64,6 +64,7 @@ class StackParams:
     top_loss_w_per_m2_k: float = 15.0
     plate_conductivity_w_per_m_k: float = 20.0
     emissivity: float = 0.3
+    support_joint_w_per_m2_k: float = 0.0
 
     def to_json_dict(self) -> dict[str, float]:
         return asdict(self)
@@ -85,7 +86,7 @@ class StackParams:
             raise PlannerError(f"{source}: expected a JSON object for the stack model's parameters")
         values = {}
         for name in cls.names():
-            v = data.get(name)
+            v = data.get(name, OPTIONAL_PARAMS.get(name))
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise PlannerError(f"{source}: stack.{name} = {v!r}: expected a finite number")
             lo, hi = PARAM_RANGES[name]
@@ -102,6 +103,7 @@ PARAM_UNITS = {
     "top_loss_w_per_m2_k": "W/(m^2 K)",
     "plate_conductivity_w_per_m_k": "W/(m K)",
     "emissivity": "1",
+    "support_joint_w_per_m2_k": "W/(m^2 K)",
 }
 # What each parameter can physically be: a fit that leaves these ranges has met data in other
 # units or a log that is not a build; model files are held to them too.
@@ -112,6 +114,7 @@ PARAM_RANGES = {
     "top_loss_w_per_m2_k": (0.0, 2000.0),
     "plate_conductivity_w_per_m_k": (0.01, 5000.0),
     "emissivity": (0.0, 1.0),
+    "support_joint_w_per_m2_k": (0.0, 1e6),
 }
 
 
@@ -140,8 +143,16 @@ class StackLayout:
         return cls(tuple(float(v) for v in depths))
 
 
+# Parameters a model file may leave out, with the value that leaves the model as it was before
+# they existed: no heat path through supports.
+OPTIONAL_PARAMS = {"support_joint_w_per_m2_k": 0.0}
 # The parameters a build log identifies; the others come from the datasheet (config.material).
 FITTED = ("absorptivity", "powder_effusivity_w_s05_per_m2_k", "top_loss_w_per_m2_k", "plate_conductivity_w_per_m_k")
+# Identified only by a log of a part standing on supports (support_area_mm2 > 0 under it).
+SUPPORT_FITTED = ("support_joint_w_per_m2_k",)
+# Where the fit starts it [W/(m^2 K)]: the order of a sintered contact's conductance, nothing
+# more (the fit works in its logarithm).
+SUPPORT_JOINT_START_W_PER_M2_K = 300.0
 FROM_CONFIG = {"conductivity_w_per_m_k": "material.conductivity_w_per_m_k", "emissivity": "material.emissivity"}
 
 
@@ -161,6 +172,23 @@ class StackModel:
         d["conductivity_w_per_m_k"] = cfg.material.conductivity_w_per_m_k
         d["emissivity"] = cfg.material.emissivity
         return cls(StackParams(**d))
+
+    @classmethod
+    def for_logs(cls, cfg, stacks: list["PartStack"]) -> "StackModel":
+        """The start of a fit to logs of parts with these stacks: :meth:`from_config`, and the
+        support joint fitted too when a part stands on supports (else it stays 0: no log
+        could tell it)."""
+        model = cls.from_config(cfg)
+        if not any(s.supported for s in stacks):
+            return model
+        d = model.params.to_json_dict()
+        d["support_joint_w_per_m2_k"] = SUPPORT_JOINT_START_W_PER_M2_K
+        return cls(StackParams(**d), model.layout, FITTED + SUPPORT_FITTED)
+
+    @property
+    def support_calibrated(self) -> bool:
+        """Whether the heat path through supports was fitted (from a log of a supported part)."""
+        return "support_joint_w_per_m2_k" in self.fitted
 
     def to_json_dict(self) -> dict:
         return {"family": "stack", "params": self.params.to_json_dict(), "units": dict(PARAM_UNITS),
@@ -188,15 +216,33 @@ class StackModel:
 class PartStack:
     """One part's layer geometry, arrays of shape (n_layers,), SI.
 
-    area_m2: fused cross-section; perimeter_m: its contour; thickness_m: layer thickness.
+    area_m2: fused cross-section; perimeter_m: its contour; thickness_m: layer thickness;
+    joint_area_m2: the cross-section of the support walls that end under this layer (the
+    support's section in the layer below less its own), where the part rests on them; None:
+    no supports.
     """
 
     area_m2: np.ndarray
     perimeter_m: np.ndarray
     thickness_m: np.ndarray
+    joint_area_m2: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.area_m2)
+
+    @property
+    def joints_m2(self) -> np.ndarray:
+        """joint_area_m2, zeros without supports, (n_layers,) [m^2]."""
+        return np.zeros(len(self)) if self.joint_area_m2 is None else np.asarray(self.joint_area_m2, dtype=float)
+
+    @property
+    def supported(self) -> bool:
+        return bool(np.any(self.joints_m2 > 0))
+
+    def head(self, n: int) -> "PartStack":
+        """The first n layers."""
+        j = None if self.joint_area_m2 is None else self.joint_area_m2[:n]
+        return PartStack(self.area_m2[:n], self.perimeter_m[:n], self.thickness_m[:n], j)
 
     @classmethod
     def from_table(cls, table, part: str) -> "PartStack":
@@ -206,7 +252,28 @@ class PartStack:
         z = np.asarray(t.z_mm, dtype=float)[order] * 1e-3
         area = np.asarray(t.area_mm2, dtype=float)[order] * 1e-6
         perim = np.asarray(t.contour_mm, dtype=float)[order] * 1e-3
-        return cls(area, perim, layer_thickness_m(z))
+        support = getattr(t, "support_area_mm2", None)  # tables built by hand may have no supports
+        joints = None if support is None else support_joints_m2(np.asarray(support, dtype=float)[order] * 1e-6)
+        return cls(area, perim, layer_thickness_m(z), joints)
+
+
+def support_joints_m2(support_area_m2: np.ndarray) -> np.ndarray | None:
+    """Per layer, the section [m^2] of the support walls that end below it, from the supports'
+    section in each layer (n,) [m^2]: walls stop where they meet the part, so what the layer
+    below had and this one has not rests under this layer. None when there are no supports."""
+    s = np.asarray(support_area_m2, dtype=float)
+    if not np.any(s > 0):
+        return None
+    return np.maximum(np.concatenate([[0.0], s[:-1] - s[1:]]), 0.0)
+
+
+def parts_on_uncalibrated_supports(planning, table) -> list[str]:
+    """The parts of a ``LayerTable`` that rest on supports which the planning model has no heat
+    path for (a lumped model, or a stack model whose support joint no log identified): their
+    ILT over the supported layers is predicted too hot (docs/model-transfer.md)."""
+    if isinstance(planning, StackModel) and planning.params.support_joint_w_per_m2_k > 0.0:
+        return []
+    return [p for p in table.parts if PartStack.from_table(table, p).supported]
 
 
 def layer_thickness_m(z_m: np.ndarray) -> np.ndarray:
@@ -380,6 +447,20 @@ def _with_losses(system: StackSystem, K, q, g_side, g_rad):
     return K, q
 
 
+def support_joint_w_per_k(stack: PartStack, params: StackParams) -> np.ndarray:
+    """Each layer's conductance [W/K] to the plate through the support walls it rests on, (n,):
+    the joint (support_joint_w_per_m2_k per area of wall section) in series with the walls'
+    own conduction down to the plate (the part's conductivity over the layer's height). The
+    walls' heat capacity and their loss to the powder are left out: thin walls that the joint
+    limits follow the plate closely."""
+    h = params.support_joint_w_per_m2_k
+    joints = stack.joints_m2
+    if h <= 0.0 or not np.any(joints > 0):
+        return np.zeros(len(stack))
+    height = np.cumsum(stack.thickness_m) - stack.thickness_m  # from the plate to the layer's underside
+    return joints * h / (1.0 + h * height / params.conductivity_w_per_m_k)
+
+
 def stack_system(stack: PartStack, params: StackParams, mat: ThermalConstants, layout: StackLayout = StackLayout()) -> StackSystem:
     """The per-layer linear system of one part for these parameters (numpy, vectorised over layers)."""
     n = len(stack)
@@ -410,10 +491,13 @@ def stack_system(stack: PartStack, params: StackParams, mat: ThermalConstants, l
     deepest = present.sum(axis=1) - 1
     g_plate = 1.0 / (half[i, deepest] + r_plate)
     g_top = params.top_loss_w_per_m2_k * a
+    u_cum = np.concatenate([zero, np.cumsum(support_joint_w_per_k(stack, params))])
+    g_support = u_cum[hi] - u_cum[lo]  # (n, nn): through the supports under each node's layers
 
     K = np.zeros((n, nn, nn))
     diag = np.zeros((n, nn))
     diag[:, 0] += g_top
+    diag += g_support
     diag[:, :-1] += g_link
     diag[:, 1:] += g_link
     diag[i, deepest] += g_plate
@@ -424,6 +508,7 @@ def stack_system(stack: PartStack, params: StackParams, mat: ThermalConstants, l
     q = np.zeros((n, nn))
     q[:, 0] += g_top * t_e
     q[i, deepest] += g_plate * t_s
+    q += g_support * t_s
     # A node without layers: decoupled, relaxing to T_s, holding nothing that matters.
     empty = ~present
     idx_n, idx_j = np.nonzero(empty)

@@ -78,7 +78,7 @@ def part_runs(log: BuildLog, table, mat: ThermalConstants, parts=None, pause_s: 
             )
         stk = st.PartStack.from_table(table, part)
         n = int(layers[-1])
-        stk = st.PartStack(stk.area_m2[:n], stk.perimeter_m[:n], stk.thickness_m[:n])
+        stk = stk.head(n)
         run = PartRun(
             label=f"{log.source}:{part}", log=str(log.source), part=str(part), stack=stk, layer=layers, power_w=log.power_w[idx],
             exposure_s=geo.exposure_s[idx], other_laser_s=geo.other_laser_s[idx], idt_s=log.idt_s[idx],
@@ -169,7 +169,7 @@ class StackFit:
     def to_json_dict(self) -> dict:
         out = self.model.to_json_dict()
         out.update(
-            se={k: self.se[k] for k in self.model.fitted},
+            se={k: self.se.get(k) for k in self.model.fitted},  # None: kept from the start, not fitted on these logs
             rms_residual_k=self.rms_k, n_residuals=self.n_residuals, converged=self.converged, message=self.message,
             nfev=self.nfev, fit_s=self.fit_s,
             fit_layers=None if self.layers is None else list(self.layers),
@@ -203,6 +203,8 @@ def fit_stack(runs: list[PartRun], mat: ThermalConstants, start: st.StackModel, 
     if not runs:
         raise PlannerError("no part to fit the stack model to")
     names = list(start.fitted)
+    if not any(r.stack.supported for r in runs):  # no log can tell the support joint: it keeps its value
+        names = [n for n in names if n not in st.SUPPORT_FITTED]
     base = start.params.to_json_dict()
     masks = [(r.in_range(layers) & np.isfinite(r.ilt_k), r.in_range(layers) & np.isfinite(r.pre_idt_k)) for r in runs]
     n_res = int(sum(a.sum() + b.sum() for a, b in masks))

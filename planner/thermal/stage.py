@@ -67,7 +67,8 @@ def run_fit(log_path: Path | list[Path], workspace: Workspace, cfg: Config, conf
     body = result.to_json_dict()
     runs = [r for log, (_, table) in zip(logs, tables)
             for r in part_runs(log, table, mat, parts, cfg.machine.controller_pause_s)]
-    stack_fit = fit_stack(runs, mat, st.StackModel.from_config(cfg), layers=None, report_layers=(layers[0] + 1, layers[1]))
+    stack_fit = fit_stack(runs, mat, st.StackModel.for_logs(cfg, [r.stack for r in runs]), layers=None,
+                          report_layers=(layers[0] + 1, layers[1]))
     stack_body = stack_fit.to_json_dict()
     stack_body["at_bound"] = stack_fit.at_bound
     chosen = _choose_family(family, body, stack_body)
@@ -127,6 +128,7 @@ def _choose_family(family: str, lumped: dict, stack: dict) -> str:
 
 def run_predict(workspace: Workspace, cfg: Config, config_source: str, model: ModelFile, t_ref_k: float | None,
                 power_w: float | None = None, idt_s: float | None = None, use_plan: bool = False) -> dict:
+    from planner.thermal import stack as st
     from planner.thermal.predict import predict
 
     layers_path = workspace.require("layers.csv", "planner slice PART.stl")
@@ -160,7 +162,7 @@ def run_predict(workspace: Workspace, cfg: Config, config_source: str, model: Mo
     write_artefact(workspace.path(PREDICTION_CSV), pred.to_csv_text(), meta)
     return {"prediction_csv": str(workspace.path(PREDICTION_CSV)), "schedule": schedule,
             "model": model.source, "family": model.family, "provisional_model": model.provisional, **totals,
-            **_unserved(model, pred)}
+            **_unserved(model, pred), "supports_uncalibrated": st.parts_on_uncalibrated_supports(model.planning, table)}
 
 
 def _unserved(model: ModelFile, pred) -> dict:
