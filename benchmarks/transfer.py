@@ -26,7 +26,8 @@ under ``--work`` (default: a temporary folder, removed at the end unless ``--kee
    ILT at most 3 % above T_ref.
 4. A machine the model does not share: ``[virtual] powder_diffusivity_m2_per_s`` x3 and
    ``absorptivity`` x0.8 (defaults read from ``planner config show``), recalibrated from its own
-   calibration build (totem, 150 W, static 15 s; ``planner fit build_log.csv``), then item 1 again
+   calibration builds (totem and support coupon, 150 W, static 15 s; ``planner fit`` of both, as
+   ``python -m planner.thermal.make_default_model`` does for the shipped model), then item 1 again
    with that model: MAPE <= 3 %. The shipped model's MAPE on that machine is shown beside it.
 5. ``--study``: ``planner study control PART --seeds 5`` on the totem and the pyramid; its table path.
 
@@ -69,7 +70,8 @@ PARTS = {
     "bracket": ("bracket.stl", "none", 620.0, "bracket"),
 }
 CASES = [(150.0, 5.0), (150.0, 15.0), (150.0, 30.0), (140.0, 15.0), (200.0, 15.0)]  # (power W, static dwell s)
-CALIBRATION_CASE = (150.0, 15.0)  # the shipped model's fit: totem, 150 W, 15 s, seed 0
+CALIBRATION_CASE = (150.0, 15.0)  # the shipped model's fit: totem and coupon, 150 W, 15 s, seed 0
+COUPON_STL = "support_coupon.stl"  # the second calibration build: it identifies the path through supports
 OPEN_LOOP_PARTS = ("totem", "pyramid", "sphere")
 STUDY_PARTS = ("totem", "pyramid")
 BUFFER_LAYERS = 100
@@ -219,13 +221,20 @@ def mismatch_predict(work: Path, key: str, power_w: float, idt_s: float, model: 
 
 
 def calibrate(work: Path, virtual: dict) -> dict:
-    """Item 4's calibration build: totem, 150 W, static 15 s, seed 0, then ``planner fit``."""
+    """Item 4's calibration builds, the shipped model's recipe on this machine: the totem and the
+    support coupon (on line supports), each 150 W, static 15 s, seed 0, then ``planner fit`` of both."""
     t0 = time.perf_counter()
+    coupon = work / "coupon"
     write_config(work, None, virtual)
+    write_config(coupon, None, virtual)
     slice_part(work, "totem")
-    planner(work, "run", "--static-idt", f"{CALIBRATION_CASE[1]:g}", "--seed", "0", "--id", "calibration")
-    log = planner(work, "export", "calibration")
-    fit = planner(work, "fit", log["build_log"])
+    planner(coupon, "slice", str(STL / COUPON_STL), "--supports", "lines")
+    logs = []
+    for w in (work, coupon):
+        planner(w, "run", "--static-idt", f"{CALIBRATION_CASE[1]:g}", "--seed", "0", "--id", "calibration")
+        logs.append(planner(w, "export", "calibration")["build_log"])
+    log = {"build_log": logs[0]}
+    fit = planner(work, "fit", *logs, "--table", str(work / "layers.csv"), "--table", str(coupon / "layers.csv"))
     sk = fit.get("stack", {})
     return {"model_json": fit["model_json"], "family": fit["family"], "build_log": log["build_log"],
             "params": {k: sk["params"][k] for k in sk.get("fitted", [])},
@@ -694,7 +703,7 @@ def render(res: dict) -> str:
     out.append(f"The virtual machine with `[virtual] powder_diffusivity_m2_per_s` = {vm['powder_diffusivity_m2_per_s']:.3g} "
                f"(x{DIFFUSIVITY_FACTOR:g} of {vd['powder_diffusivity_m2_per_s']:.3g}) and `absorptivity` = "
                f"{vm['absorptivity']:.4g} (x{ABSORPTIVITY_FACTOR:g} of {vd['absorptivity']:.4g}). Model: `planner fit` "
-               "of that machine's own calibration build (totem, 150 W, static 15 s, seed 0)"
+               "of that machine's own calibration builds (totem and support coupon, 150 W, static 15 s, seed 0)"
                + (f", {cal['family']} family: " + ", ".join(_param_text(k, v, cal, res.get("shipped_stack") or {})
                                                          for k, v in cal["params"].items())
                   + f"; MAPE on its calibration build {_fmt(cal['fit_mape_pct'][0] if cal.get('fit_mape_pct') else None)} %"
@@ -745,8 +754,10 @@ def _worst_text(worst: tuple, limit: float, unit: str, nd: int = 2) -> str:
 
 DOC_HEAD = """# Model transfer: does the planning model hold off its calibration build? (issue 14)
 
-The planning model (`planner/thermal/stack.py`, fitted by `planner fit`) is calibrated on one build:
-the totem at 150 W with a static 15 s dwell on the virtual machine. `benchmarks/transfer.py` checks it
+The planning model (`planner/thermal/stack.py`, fitted by `planner fit`) is calibrated on two builds
+at 150 W with a static 15 s dwell on the virtual machine: the totem, and the support coupon
+(`examples/stl/support_coupon.stl` on line supports), whose log identifies the heat path through
+supports that the totem has none of (docs/calibration.md). `benchmarks/transfer.py` checks it
 where it was not fitted: other parts, powers and dwells (forward prediction), the plan it makes run
 open and closed loop, and a machine with other physics recalibrated from its own calibration build.
 The acceptance figures are issue 14's. Rerun:
