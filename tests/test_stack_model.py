@@ -291,18 +291,23 @@ def test_the_support_path_is_the_joint_in_series_with_the_walls_summed_by_node()
 
 
 def test_the_support_path_cools_a_supported_part_and_nothing_else():
-    """h = 0 is the model without supports, bit for bit; h > 0 cools the slab, more for a larger h."""
-    stk, _ = supported_part()
+    """h = 0 is the model without supports, bit for bit, but for the walls' section, which is no
+    face to the powder (with the skin faces counted); h > 0 cools the slab, more for a larger h."""
+    stk, support = supported_part()
     plain = st.PartStack(stk.area_m2, stk.perimeter_m, stk.thickness_m)
     n = len(stk)
     p, te, oth, idt = schedule(n, stk=stk)
+    walls_only = st.StackLayout(LAYOUT.depths_m, skin_faces=False)
 
-    def ilt(params, s):
-        system = st.stack_system(s, params, MAT, LAYOUT)
+    def ilt(params, s, layout=LAYOUT):
+        system = st.stack_system(s, params, MAT, layout)
         return st.simulate_plate([system], p[:, None], te[:, None], oth[:, None], MAT.recoat_s, np.ones((n, 1), bool),
                                  idt_s=idt).ilt_k[:, 0]
 
-    np.testing.assert_array_equal(ilt(PARAMS, stk), ilt(PARAMS, plain))
+    np.testing.assert_array_equal(ilt(PARAMS, stk, walls_only), ilt(PARAMS, plain, walls_only))
+    faces = st.stack_system(stk, PARAMS, MAT, LAYOUT).side_area_m2 - st.stack_system(plain, PARAMS, MAT, LAYOUT).side_area_m2
+    np.testing.assert_allclose(faces, -stk.joints_m2, rtol=1e-12, atol=1e-18)
+    assert faces[60] == pytest.approx(-support[0])
     prev = ilt(PARAMS, stk)
     for h in (30.0, 100.0, 300.0):
         now = ilt(st.StackParams(**{**PARAMS.to_json_dict(), "support_joint_w_per_m2_k": h}), stk)
@@ -359,3 +364,23 @@ def test_a_fit_to_logs_without_supports_keeps_the_support_joint_it_started_from(
     assert fit.model.params.support_joint_w_per_m2_k == 70.0 and fit.model.support_calibrated
     assert "support_joint_w_per_m2_k" not in fit.se
     assert fit.to_json_dict()["se"]["support_joint_w_per_m2_k"] is None
+
+
+def test_skin_faces_are_the_overhang_over_powder_and_the_top_left_uncovered():
+    """A stepped column built by hand: 1 mm^2, then 4 mm^2 (its first layer overhangs 3 mm^2 of
+    powder), then 2 mm^2 (the 4 mm^2 layer's top is left uncovered by 2 mm^2); with 1.5 mm^2 of
+    the overhang on support walls only 1.5 mm^2 of it faces powder. The side face the model
+    uses is the wall plus these; a model file that does not say skin_faces keeps the wall only."""
+    mm2 = 1e-6
+    a = np.array([1.0, 1.0, 4.0, 4.0, 2.0, 2.0]) * mm2
+    t = np.full(6, 30e-6)
+    stk = st.PartStack(a, np.full(6, 4e-3), t)
+    np.testing.assert_allclose(st.skin_faces_m2(stk) / mm2, [0, 0, 3, 2, 0, 0], atol=1e-12)
+    on_walls = st.PartStack(a, np.full(6, 4e-3), t, np.array([0, 0, 1.5, 0, 0, 0]) * mm2)
+    np.testing.assert_allclose(st.skin_faces_m2(on_walls) / mm2, [0, 0, 1.5, 2, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(st.stack_system(stk, PARAMS, MAT, LAYOUT).side_area_m2,
+                               4e-3 * t + st.skin_faces_m2(stk), rtol=1e-15)
+    d = st.StackModel(PARAMS, LAYOUT).to_json_dict()
+    assert d["layout"]["skin_faces"] is True and st.StackModel.from_json_dict(d).layout.skin_faces
+    del d["layout"]["skin_faces"]
+    assert st.StackModel.from_json_dict(d).layout == st.StackLayout(LAYOUT.depths_m, skin_faces=False)

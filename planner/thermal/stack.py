@@ -122,16 +122,22 @@ PARAM_RANGES = {
 class StackLayout:
     """Depths of the nodes above the bulk [m], from the top down (the bulk holds the rest): fixed
     numerics, not fitted. Each node below the top is thicker than the one above, as the heat of
-    older layers has spread further."""
+    older layers has spread further.
+
+    skin_faces: whether a layer's faces to the powder include, besides its side wall, the part
+    of its underside that overhangs powder and the part of its top that the next layer leaves
+    under powder (:func:`skin_faces_m2`). Model files written before these faces were counted
+    say nothing and keep the side walls only."""
 
     depths_m: tuple[float, ...] = (0.5e-3, 1.5e-3, 4.0e-3, 10.0e-3)
+    skin_faces: bool = True
 
     @property
     def n_nodes(self) -> int:
         return len(self.depths_m) + 1
 
     def to_json_dict(self) -> dict:
-        return {"depths_m": list(self.depths_m)}
+        return {"depths_m": list(self.depths_m), "skin_faces": self.skin_faces}
 
     @classmethod
     def from_json_dict(cls, data: dict, source: str = "model.json") -> "StackLayout":
@@ -140,7 +146,10 @@ class StackLayout:
             isinstance(v, (int, float)) and not isinstance(v, bool) and 1e-6 <= v <= 1.0 for v in depths
         ):
             raise PlannerError(f"{source}: layout.depths_m = {depths!r}: expected a list of depths in [1e-06, 1] m")
-        return cls(tuple(float(v) for v in depths))
+        skins = data.get("skin_faces", False)
+        if not isinstance(skins, bool):
+            raise PlannerError(f"{source}: layout.skin_faces = {skins!r}: expected true or false")
+        return cls(tuple(float(v) for v in depths), skins)
 
 
 # Parameters a model file may leave out, with the value that leaves the model as it was before
@@ -257,6 +266,22 @@ class PartStack:
         return cls(area, perim, layer_thickness_m(z), joints)
 
 
+def skin_faces_m2(stack: "PartStack") -> np.ndarray:
+    """Each layer's horizontal faces to the powder [m^2], (n,): the part of its underside that
+    overhangs the layer below and does not rest on supports (the first layer stands on the
+    plate), and the part of its top that the next layer leaves uncovered, which the recoater
+    covers with powder (the last layer's top is the top face). From the sections' areas only,
+    as layers.csv holds them: exact where each section contains the one below or lies inside
+    it, a lower bound where they cross."""
+    a = stack.area_m2
+    if len(a) == 0:
+        return np.zeros(0)
+    grown = np.maximum(np.diff(a, prepend=a[0]), 0.0)
+    under = np.maximum(grown - stack.joints_m2, 0.0)
+    uncovered = np.maximum(-np.diff(a, append=a[-1]), 0.0)
+    return under + uncovered
+
+
 def support_joints_m2(support_area_m2: np.ndarray) -> np.ndarray | None:
     """Per layer, the section [m^2] of the support walls that end below it, from the supports'
     section in each layer (n,) [m^2]: walls stop where they meet the part, so what the layer
@@ -338,7 +363,8 @@ class StackSystem:
     with the laser off, through the part, into the plate and by convection from the top, but
     without the powder's loss (it depends on the layers' ages) and the top's radiation (on its
     temperature); capacity (n, nn) [J/K] (1 for a node without layers); top_area_m2 (n,);
-    side_area_m2 (n,): each layer's face to the powder; node_start (nn,): the depth in layers
+    side_area_m2 (n,): each layer's faces to the powder (side wall, and the skins with
+    ``layout.skin_faces``); node_start (nn,): the depth in layers
     at which each node starts; remap (n, nn, nn) and remap_offset_k (n, nn): the state when
     the layer joins the stack; absorbed (nn,): absorbed power per W of laser power [1].
     """
@@ -530,7 +556,8 @@ def stack_system(stack: PartStack, params: StackParams, mat: ThermalConstants, l
     m[:, 0] = cap * t_s / C_eff[:, 0]
     absorbed = np.zeros(nn)
     absorbed[0] = params.absorptivity
-    return StackSystem(K, q, C_eff, a, per * t, edges, M, m, absorbed, params, t_s, t_e, mat.initial_temperature_k)
+    side = per * t + (skin_faces_m2(stack) if layout.skin_faces else 0.0)
+    return StackSystem(K, q, C_eff, a, side, edges, M, m, absorbed, params, t_s, t_e, mat.initial_temperature_k)
 
 
 def _modes(K, q, capacity, absorbed):
