@@ -94,7 +94,7 @@ def bench(ctl, first: int, last: int, seed: int = 0) -> dict:
         t0 = time.perf_counter()
         ctl._innovate(layer, {part: ilt})
         t_inn = time.perf_counter() - t0
-        ctl.s[part].history = [ilt]
+        ctl.part_states[part].history = [ilt]
         ctl._record = {}
         ctl._solve(layer)
         t = ctl.last_timing
@@ -106,7 +106,7 @@ def bench(ctl, first: int, last: int, seed: int = 0) -> dict:
         rows["status"].append(t["status"])
         rows["solver"].append(t["solver"])
         rows["warm"].append(bool(t["warm"]))
-        power = ctl._power.get(part, ctl.hi) if not ctl._fell_back else 150.0
+        power = ctl._power.get(part, ctl.power_max_w) if not ctl._fell_back else 150.0
         ctl._prev = (layer, {part: ilt}, {part: power})
         ilt, ctl._idt = _machine_step(ctl, layer - 1, ilt, power, rng)
     return rows
@@ -140,8 +140,8 @@ def dompc_peer(ctl, first: int, last: int, seed: int = 0) -> dict | None:
                                      _scaled_coefficients)
     from planner.thermal.affine import next_ilt
 
-    h, w = ctl.h, ctl.mp.weights
-    span = ctl.hi - ctl.lo
+    h, w = ctl.horizon_layers, ctl.mpc.weights
+    span = ctl.power_max_w - ctl.power_min_w
     model = do_mpc.model.Model("discrete", "SX")
     x = model.set_variable("_x", "x")
     u = model.set_variable("_u", "u")
@@ -185,7 +185,7 @@ def dompc_peer(ctl, first: int, last: int, seed: int = 0) -> dict | None:
 
     def fill(layer, ilt):
         data, coef = ctl._window(layer, np.array([ilt]))
-        window["coef"] = [np.asarray(v)[0] for v in _scaled_coefficients(coef, ctl.lo, span)]
+        window["coef"] = [np.asarray(v)[0] for v in _scaled_coefficients(coef, ctl.power_min_w, span)]
         window["a"] = T_SCALE_K / (T_REF_K * TRACK_UNIT)
         window["energy"] = w.energy * span / ENERGY_UNIT_J * np.where(data.active[0], data.exposure_s[0], 0.0)
 
@@ -222,7 +222,7 @@ def dompc_peer(ctl, first: int, last: int, seed: int = 0) -> dict | None:
         rows["iterations"].append(mpc.solver_stats["iter_count"])
         rows["solver_ms"].append(1e3 * timed.last_s)
         rows["tvp_ms"].append(1e3 * window["tvp_s"])
-        power = ctl.lo + span * float(u0[0, 0])
+        power = ctl.power_min_w + span * float(u0[0, 0])
         ilt, _ = _machine_step(ctl, layer - 1, ilt, power, rng)
     return rows
 
@@ -246,14 +246,14 @@ def bench_stack(ctl, first: int, last: int, peers: int, seed: int = 0) -> dict:
             t0 = time.perf_counter()
             ctl._record = {}
             ctl._innovate(layer, {part: ilt})
-            ctl.s[part].power_w = last_power
+            ctl.part_states[part].power_w = last_power
             ctl._solve(layer)
             rows["step_ms"].append(1e3 * (time.perf_counter() - t0))
             t = ctl.last_timing
             rows["solver_ms"].append(1e3 * t["solve_s"])
             rows["iterations"].append(t["iterations"])
             rows["status"].append(t["status"])
-            power = ctl._power.get(part, ctl.hi) if not ctl._fell_back else 150.0
+            power = ctl._power.get(part, ctl.power_max_w) if not ctl._fell_back else 150.0
             if len(rows["qpoases_ms"]) < peers:
                 q, b = _peer_times(ctl, i, last_power)
                 rows["qpoases_ms"].append(q)
@@ -280,10 +280,10 @@ def _peer_times(ctl, i: int, last_power: float) -> tuple[float, float]:
 
     part = ctl.parts[0]
     n_own = len(ctl.sp.systems[0])
-    h = min(ctl.h, n_own - i)
+    h = min(ctl.horizon_layers, n_own - i)
     big_m, m = window_response(ctl._maps[0], i, h, ctl.stepper.states_k[0])
-    w = ctl.mp.weights
-    t_ref = float(ctl.t_ref[part])
+    w = ctl.mpc.weights
+    t_ref = float(ctl.t_ref_k[part])
     s_t = np.sqrt(w.track) / (t_ref * TRACK_UNIT)
     s_s = np.sqrt(max(w.dpower, 1e-9)) / DPOWER_UNIT_W
     rows = np.vstack([s_t * big_m, s_s * (np.eye(h) - np.eye(h, k=-1))])
@@ -294,9 +294,9 @@ def _peer_times(ctl, i: int, last_power: float) -> tuple[float, float]:
         _PEERS[key] = casadi.conic("window", "qpoases", {"h": casadi.Sparsity.dense(h, h), "a": casadi.Sparsity(0, h)},
                                    {"printLevel": "none"})
     t0 = time.perf_counter()
-    _PEERS[key](h=hess, g=grad, lbx=ctl.lo, ubx=ctl.hi)
+    _PEERS[key](h=hess, g=grad, lbx=ctl.power_min_w, ubx=ctl.power_max_w)
     t1 = time.perf_counter()
-    lsq_linear(rows, rhs, bounds=(ctl.lo, ctl.hi), method="bvls")
+    lsq_linear(rows, rhs, bounds=(ctl.power_min_w, ctl.power_max_w), method="bvls")
     t2 = time.perf_counter()
     return 1e3 * (t1 - t0), 1e3 * (t2 - t1)
 
@@ -309,10 +309,10 @@ def main_stack(args, ws, cfg) -> None:
         t0 = time.perf_counter()
         ctl = _controller(ws, cfg, h, args.online_model, model="stack")
         build = time.perf_counter() - t0
-        first = ctl.p.buffer_layers + 1
+        first = ctl.params.buffer_layers + 1
         last = min(first + args.layers - 1, ctl.sp.shape[1] - 1)
         rows = bench_stack(ctl, first, last, args.peer_layers if args.peer else 0)
-        name = f"stack window {ctl.h} layers" + (" (full)" if h == 0 else "")
+        name = f"stack window {ctl.horizon_layers} layers" + (" (full)" if h == 0 else "")
         for key in ("step_ms", "solver_ms"):
             print(f"{name:28s} {key[:-3]:9s} {_stats(rows[key][1:])}")
         ok = sum(s == "Solve_Succeeded" for s in rows["status"])
@@ -366,10 +366,10 @@ def main() -> None:
             t0 = time.perf_counter()
             ctl = _controller(ws, cfg, h, args.online_model, args.solver)
             build = time.perf_counter() - t0
-            first = ctl.p.buffer_layers + 1
+            first = ctl.params.buffer_layers + 1
             last = min(first + args.layers - 1, ctl.plate.area_m2.shape[1])
             rows = bench(ctl, first, last)
-            name = f"window {ctl.h} layers" + (" (full)" if h == 0 else "")
+            name = f"window {ctl.horizon_layers} layers" + (" (full)" if h == 0 else "")
             ok = sum(s.startswith("Solve_Succeeded") for s in rows["status"])
             warm = np.asarray(rows["warm"])
             for key in ("step_ms", "solver_ms", "overhead_ms"):

@@ -726,17 +726,17 @@ class _progress:
 
     def __init__(self, console, quiet: bool):
         self.console, self.quiet = console, quiet
-        self._p = None
+        self._progress = None
         self._warned = 0
 
     def __enter__(self):
         if not self.quiet:
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
-            self._p = Progress(TextColumn("layer"), MofNCompleteColumn(), BarColumn(), TextColumn("{task.fields[info]}"),
+            self._progress = Progress(TextColumn("layer"), MofNCompleteColumn(), BarColumn(), TextColumn("{task.fields[info]}"),
                                console=self.console, transient=True)
-            self._p.__enter__()
-            self._task = self._p.add_task("run", total=None, info="")
+            self._progress.__enter__()
+            self._task = self._progress.add_task("run", total=None, info="")
         return self
 
     def __call__(self, info: dict) -> None:
@@ -747,20 +747,20 @@ class _progress:
                     self.console.print(f"[yellow]layer {info['layer']}: warning: {msg}[/yellow]")
                 elif self._warned == self.MAX_WARNINGS + 1:
                     self.console.print("[yellow]more warnings: see the journal (planner report)[/yellow]")
-        if self._p is None:
+        if self._progress is None:
             return
         k, n = info["layer"], info["layers"]
         parts = info["parts"]
         ilts = ", ".join(f"{v['ilt_k'] - 273.15:.0f}" for v in parts.values() if v.get("ilt_k") is not None)
         powers = ", ".join(f"{v['power_w']:.0f}" for v in parts.values())
         eta_h = (n - k) * info["time_s"] / max(k, 1) / 3600
-        self._p.update(self._task, completed=k, total=n,
+        self._progress.update(self._task, completed=k, total=n,
                        info=f"ILT {ilts} °C  P {powers} W  dwell {info['idt_s']:.1f} s  {info['mode']}  "
                             f"sim. {info['time_s'] / 3600:.2f} h, {eta_h:.2f} h to go")
 
     def __exit__(self, *exc):
-        if self._p is not None:
-            self._p.__exit__(*exc)
+        if self._progress is not None:
+            self._progress.__exit__(*exc)
         return False
 
 

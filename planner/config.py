@@ -160,9 +160,9 @@ class Controller:
     """The switched heating/cooling controller (planner run --closed-loop), domain.md "Runtime"."""
 
     buffer_layers: int = _key(100, "layers at the feed-forward power before the controller starts", 0, 100000)
-    # w = 1, alpha = 0.3: on the virtual totem (T_ref 650 C) the same 901 layers within 1 % as
-    # w = 3, alpha = 0.5, with less than half the power swing (sum |dP| 308 W vs 728 W); the
-    # camera's ROI mean is already quiet (~0.1 K), so averaging layers only adds delay.
+    # w = 1, alpha = 0.3: the same tracking as w = 3, alpha = 0.5 with less than half the power
+    # swing (docs/control-study.md, "The switched law's defaults"); the camera's ROI mean is
+    # already quiet, so averaging layers only adds delay.
     window_layers: int = _key(1, "w: ILT measurements in the moving average y_hat", 1, 1000)
     q_per_k2: float = _key(1.0, "Q: weight of the tracking error", 0.0, None, lo_open=True)
     r_per_w2: float = _key(1e-4, "R: weight of the power deviation from the feed-forward", 0.0, None)

@@ -73,7 +73,7 @@ def test_the_correction_is_clipped_to_the_window_anti_windup():
     step(c, 1, None), step(c, 2, 800.0)
     for k in (3, 4, 5):  # 100 K cold, layer after layer: clipped at P_high
         assert step(c, k, 800.0).power_w["p"] == 200.0
-    assert c.s["p"].u_w == pytest.approx(10.0)  # P_high - P_plan, not 3 x 200 W of windup
+    assert c.part_states["p"].u_w == pytest.approx(10.0)  # P_high - P_plan, not 3 x 200 W of windup
     # The plan drops to 150 W; at T_ref the output follows it with the +10 W correction.
     assert step(c, 6, T_REF).power_w["p"] == pytest.approx(160.0)
 
@@ -181,26 +181,26 @@ class MainController(SwitchedController):
     went on from the last power at the switches (buffer -> heating, cooling -> heating)."""
 
     def heating_power(self, part, layer):
-        st = self.s[part]
+        st = self.part_states[part]
         cb = self.model.cb_k_per_w
-        q, r, alpha = self.p.q, self.p.r, self.p.step
-        y_hat = float(np.mean(st.history)) if st.history else self.t_ref[part]
-        grad = cb * q * (y_hat - self.t_ref[part]) + r * st.u_w
+        q, r, alpha = self.params.q, self.params.r, self.params.step
+        y_hat = float(np.mean(st.history)) if st.history else self.t_ref_k[part]
+        grad = cb * q * (y_hat - self.t_ref_k[part]) + r * st.u_w
         u = st.u_w - alpha * grad / (cb * q * cb + r)
-        ff = float(self.ff[part][layer - 1])
-        u = float(np.clip(u, self.lo - ff, self.hi - ff))
+        ff = float(self.feedforward[part][layer - 1])
+        u = float(np.clip(u, self.power_min_w - ff, self.power_max_w - ff))
         st.u_w = u
         return ff + u
 
     def decide(self, layer, ilt_k):
         power, mode = {}, {}
         for part in self.parts:
-            st = self.s[part]
+            st = self.part_states[part]
             if ilt_k.get(part) is not None:
                 st.history.append(float(ilt_k[part]))
-                del st.history[:-self.p.window_layers]
-            ff = float(self.ff[part][min(layer, len(self.ff[part])) - 1])
-            if layer <= self.p.buffer_layers:
+                del st.history[:-self.params.window_layers]
+            ff = float(self.feedforward[part][min(layer, len(self.feedforward[part])) - 1])
+            if layer <= self.params.buffer_layers:
                 st.mode = BUFFER
                 power[part] = ff
             else:
@@ -209,16 +209,16 @@ class MainController(SwitchedController):
                     st.u_w = (st.power_w - ff) if st.power_w is not None else 0.0
                 if st.mode == COOLING and st.snapshots <= 1:
                     st.mode = HEATING
-                    st.u_w = self.lo - ff
+                    st.u_w = self.power_min_w - ff
                     power[part] = self.heating_power(part, layer)
                 elif st.mode == HEATING:
-                    if st.power_w is not None and st.power_w <= self.lo + 1e-9 and not self.p.heating_only:
+                    if st.power_w is not None and st.power_w <= self.power_min_w + 1e-9 and not self.params.heating_only:
                         st.mode = COOLING
-                        power[part] = self.lo
+                        power[part] = self.power_min_w
                     else:
                         power[part] = self.heating_power(part, layer)
                 else:
-                    power[part] = self.lo
+                    power[part] = self.power_min_w
             mode[part] = st.mode
         cooling = any(m == COOLING for m in mode.values())
         expected = float(self.plan_idt[layer - 1]) if self.plan_idt is not None and layer <= len(self.plan_idt) else 0.0
@@ -226,7 +226,7 @@ class MainController(SwitchedController):
 
     def observe(self, layer, decision, snapshots):
         for part in self.parts:
-            st = self.s[part]
+            st = self.part_states[part]
             st.power_w = float(decision.power_w[part])
             n = snapshots.get(part, 1) if isinstance(snapshots, dict) else int(snapshots)
             st.snapshots = n if decision.mode.get(part) == COOLING else 0

@@ -245,7 +245,7 @@ def test_replan_dwell_puts_the_windows_dwells_into_the_plan(pyramid):
     ctl = st._policy(RunOptions("closed-loop", mpc=True, mpc_model="lumped", mpc_horizon=40, mpc_replan_dwell=True), cfg, ws, table, ctx)
     part = ctl.parts[0]
     assert not ctl.plan_idt.any()  # no plan.csv: nothing expected yet
-    ctl.s[part].history = [893.15 + 40.0]  # hot: the window plans dwell after its first layer
+    ctl.part_states[part].history = [893.15 + 40.0]  # hot: the window plans dwell after its first layer
     ctl._solve(200)
     assert not ctl._fell_back
     planned = ctl.plan_idt[199:239]
@@ -278,7 +278,7 @@ def test_the_online_models_window_has_the_heating_models_steady_state_gain(pyram
     for _ in range(3000):  # unit step of the LTI model xi+ = A xi + B u, y = C xi
         xi = hm.a @ xi + hm.b
         y = float(hm.c @ xi)
-    assert ctl.mp.dc_gain_k_per_w == pytest.approx(y, rel=1e-9)
+    assert ctl.mpc.dc_gain_k_per_w == pytest.approx(y, rel=1e-9)
     assert 0.5 < y / hm.cb_k_per_w  # a settled gain above the one-step gain: the heat stays
     ctl.bias = {p: 0.0 for p in ctl.parts}
     part = ctl.parts[0]
@@ -287,7 +287,7 @@ def test_the_online_models_window_has_the_heating_models_steady_state_gain(pyram
         own = data.coefficients(ctl.constants())
         act = data.active[0]
         i = 0  # the window's first layer, at no dwell
-        ff = float(ctl.ff[part][layer - 1])
+        ff = float(ctl.feedforward[part][layer - 1])
         cell = LayerCoefficients(*(np.asarray(getattr(c, f))[0, i] for c in (coef,) for f in
                                    ("slope", "offset_k", "gain_k_per_w", "t_inf_k", "tau_s")))
         base = LayerCoefficients(*(np.asarray(getattr(own, f))[0, i] for f in
@@ -319,14 +319,14 @@ def test_keep_heating_gives_p_low_only_when_the_plan_cools_a_hot_part(pyramid, d
     keep_heating_margin_k (4 K) above T_ref (893.15 K); otherwise the heating mode continues
     2 mW above P_low."""
     ctl = _online_controller(pyramid)
-    assert ctl.mp.keep_heating and ctl.mp.keep_heating_margin_k == 4.0
+    assert ctl.mpc.keep_heating and ctl.mpc.keep_heating_margin_k == 4.0
     part = ctl.parts[0]
-    ctl.s[part].history = [ilt_k]
+    ctl.part_states[part].history = [ilt_k]
     ctl.bias = {part: 0.0}
     ctl._solved_layer, ctl._fell_back = 150, False
-    ctl._power, ctl._stays_low = {part: ctl.lo + 1e-4}, {part: dwells_next}
+    ctl._power, ctl._stays_low = {part: ctl.power_min_w + 1e-4}, {part: dwells_next}
     p = ctl.heating_power(part, 150)
-    assert (p == ctl.lo) is cooling and ctl.lo <= p <= ctl.lo + 2.001e-3
+    assert (p == ctl.power_min_w) is cooling and ctl.power_min_w <= p <= ctl.power_min_w + 2.001e-3
 
 
 @pytest.mark.parametrize("window_w, last_w, applied_w", [
@@ -338,16 +338,16 @@ def test_keep_heating_gives_p_low_only_when_the_plan_cools_a_hot_part(pyramid, d
 def test_the_applied_power_takes_a_fraction_of_the_windows_step(pyramid, window_w, last_w, applied_w):
     """MpcParams.power_filter_gain (0.7): last + 0.7 (window - last), except at the bounds."""
     ctl = _online_controller(pyramid)
-    assert ctl.mp.power_filter_gain == 0.7
+    assert ctl.mpc.power_filter_gain == 0.7
     part = ctl.parts[0]
-    ctl.s[part].history, ctl.s[part].power_w = [893.15], last_w
+    ctl.part_states[part].history, ctl.part_states[part].power_w = [893.15], last_w
     ctl.bias = {part: 0.0}
     ctl._solved_layer, ctl._fell_back = 150, False
     ctl._power, ctl._stays_low = {part: window_w}, {part: False}
     assert ctl.heating_power(part, 150) == pytest.approx(applied_w, abs=1e-9)
     # Algorithm 1's switch is never filtered away: the window's P_low for a hot part that the plan cools
-    ctl.s[part].history, ctl._power, ctl._stays_low = [900.0], {part: ctl.lo}, {part: True}
-    assert ctl.heating_power(part, 150) == ctl.lo
+    ctl.part_states[part].history, ctl._power, ctl._stays_low = [900.0], {part: ctl.power_min_w}, {part: True}
+    assert ctl.heating_power(part, 150) == ctl.power_min_w
 
 
 @pytest.mark.parametrize("last_w, ilt_k, applied_w", [
@@ -360,9 +360,9 @@ def test_p_high_is_kept_while_the_part_is_just_below_t_ref(pyramid, last_w, ilt_
     """MpcParams.keep_high_within_rel (1 %): a window that steps off P_high (to 194 W here) is
     not followed while the part is measured below T_ref (893.15 K) but within 1 % of it."""
     ctl = _online_controller(pyramid)
-    assert ctl.mp.keep_high_within_rel == 0.01
+    assert ctl.mpc.keep_high_within_rel == 0.01
     part = ctl.parts[0]
-    ctl.s[part].history, ctl.s[part].power_w = [ilt_k], last_w
+    ctl.part_states[part].history, ctl.part_states[part].power_w = [ilt_k], last_w
     ctl.bias = {part: 0.0}
     ctl._solved_layer, ctl._fell_back = 150, False
     ctl._power, ctl._stays_low = {part: 194.0}, {part: False}
@@ -377,22 +377,22 @@ def test_a_model_far_off_hands_heating_to_the_feedback_law(pyramid, offset_k):
 
     ctl = _online_controller(pyramid)
     part = ctl.parts[0]
-    ctl.s[part].history, ctl.s[part].power_w, ctl.s[part].u_w = [880.0], 170.0, 20.0
+    ctl.part_states[part].history, ctl.part_states[part].power_w, ctl.part_states[part].u_w = [880.0], 170.0, 20.0
     ctl.bias = {part: offset_k}
     ctl._solved_layer, ctl._fell_back, ctl._record = 150, False, {}
     ctl._power, ctl._stays_low = {part: 141.0}, {part: True}
     p = ctl.heating_power(part, 150)
-    ctl.s[part].u_w = 20.0
+    ctl.part_states[part].u_w = 20.0
     assert p == SwitchedController.heating_power(ctl, part, 150)
     assert ctl._record["law"] == [part] and part not in ctl._fallback_parts
-    ctl.bias, ctl._record, ctl.s[part].u_w = {part: 0.5 * offset_k}, {}, 20.0
+    ctl.bias, ctl._record, ctl.part_states[part].u_w = {part: 0.5 * offset_k}, {}, 20.0
     assert ctl.heating_power(part, 150) != p and "law" not in ctl._record
 
 
 def test_mpc_model_gain_turns_the_correction_off(pyramid):
     """--mpc-model-gain: the online model plans with the planning model's own gain, as --mpc alone."""
     ctl = _online_controller(pyramid, model_gain=True)
-    assert ctl.mp.dc_gain_k_per_w is None
+    assert ctl.mpc.dc_gain_k_per_w is None
     ctl.bias = {p: 0.0 for p in ctl.parts}
     data, coef = ctl._window(150, np.array([900.0]))
     np.testing.assert_allclose(coef.gain_k_per_w, data.coefficients(ctl.constants()).gain_k_per_w, rtol=1e-12)

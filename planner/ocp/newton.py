@@ -1,39 +1,7 @@
-"""A warm-started Newton solver for :class:`~planner.ocp.problem.PlateProblem`'s NLP.
-
-The MPC (:mod:`planner.runtime.mpc`) solves nearly the same NLP at every layer: the window
-moved by one layer and the measured ILT changed a little. From the previous solution, shifted,
-an interior point (IPOPT) still needs 5 to 8 iterations, because it has to leave the bounds and
-come back along the central path; each costs ~0.75 ms at 200 layers, mostly MUMPS' work on a
-KKT system that is only a band. This solver does what an active-set method does near a
-solution:
-
-* **Semismooth Newton on the KKT conditions** (the primal-dual active-set method). With
-  r = grad f + J^T lambda, a power or dwell in the lower half of its box is taken as held at
-  its lower bound when z_i - lb_i < r_i / C, one in the upper half at its upper bound when
-  ub_i - z_i < -r_i / C, else free (the states are always free: their bounds only keep them
-  positive). A guess never jumps a variable across its box: a power at P_high pushed down
-  hard enough was guessed at P_low, and from there, pushed up, at P_high again, round and
-  round (tests/test_newton.py's pinned example); free, it moves by the Newton step instead. One Newton step solves the
-  linearised conditions of that guess: free rows H dz + J^T lambda' = -grad f, held rows
-  dz_i = bound_i - z_i, dynamics rows J dz = -g. With the solution's active set this is
-  Newton's method on a smooth system; from a shifted solution the guess is right after a
-  step or two.
-* **A banded solve.** The KKT matrix [[H, J^T], [J, 0]] of the multiple-shooting NLP couples
-  only neighbouring layers, so with the unknowns sorted layer by layer
-  (:meth:`~planner.ocp.problem.PlateProblem.stages`) it is a band of half-width 3 P + 1 for P
-  parts; a held variable's row replaced by a unit row keeps the band. LAPACK's banded LU
-  (``scipy.linalg.lapack.dgbsv``) solves it in ~90 us at 200 layers.
-* **The problem's own derivatives.** The gradient, constraint Jacobian and Lagrangian Hessian
-  are PlateProblem's CasADi functions (the ones IPOPT is given), evaluated in one CasADi call
-  per iteration that also forms the residuals, the next guess and the band's entries.
-* **Safeguards.** A step that does not lower the l1 merit f + nu |g|_1 is halved; the LU's
-  determinant sign is checked against the inertia of a minimum, and the Hessian of the free
-  variables shifted (as IPOPT does) when it is wrong; a free power or dwell that steps past a
-  bound is put on it.
-
-A solution is accepted only when the KKT conditions hold to the tolerances below with the
-guess unchanged and the states inside their bounds; otherwise the result says it failed and
-why, and the caller solves with IPOPT (:meth:`PlateProblem.solve` with ``newton=True``).
+"""A warm-started active-set Newton solver for :class:`~planner.ocp.problem.PlateProblem`'s NLP
+(:class:`ActiveSetNewton`): from the MPC's last solution, shifted, a semismooth Newton method on
+the KKT conditions with a banded solve, accepted only when the KKT conditions hold; otherwise
+the caller solves with IPOPT.
 """
 
 from __future__ import annotations
@@ -53,11 +21,12 @@ PRIMAL_TOL = 1e-7
 DUAL_TOL = 1e-6
 _DELTAS = (0.0, 1e-4, 1e-2, 1.0)  # Hessian shifts tried until the KKT matrix's inertia fits a minimum
 _HALVINGS = 6  # of a step that does not lower the merit function, before taking what is left of it
-# The guess weighs a bound's distance against the multiplier estimate r / _C. With _C = 1 a
-# power at P_high (1 from P_low in scaled units) pushed down by r > 1 was taken as held at
-# P_low; with _C = 100 a power a hair above P_low with a small push was set free, overshot and
-# took two more iterations on the MPC's windows (tests/test_newton.py, benchmarks/mpc.py).
-_C = 10.0
+# The guess weighs a bound's distance against the multiplier estimate r / _PUSH_SCALE (the
+# active-set method's constant c). With 1 a power at P_high (1 from P_low in scaled units)
+# pushed down by r > 1 was taken as held at P_low; with 100 a power a hair above P_low with a
+# small push was set free, overshot and took two more iterations on the MPC's windows
+# (tests/test_newton.py, benchmarks/mpc.py).
+_PUSH_SCALE = 10.0
 
 
 @dataclass(frozen=True)
@@ -75,7 +44,43 @@ class NewtonResult:
 
 
 class ActiveSetNewton:
-    """The solver for one built :class:`~planner.ocp.problem.PlateProblem` (see the module)."""
+    """The solver for one built :class:`~planner.ocp.problem.PlateProblem`.
+
+    The MPC (:mod:`planner.runtime.mpc`) solves nearly the same NLP at every layer: the window
+    moved by one layer and the measured ILT changed a little. From the previous solution, shifted,
+    an interior point (IPOPT) still needs several iterations, because it has to leave the bounds
+    and come back along the central path, each mostly MUMPS' work on a KKT system that is only a
+    band (docs/benchmarks.md, "The Newton method"). This solver does what an active-set method
+    does near a solution:
+
+    * **Semismooth Newton on the KKT conditions** (the primal-dual active-set method). With
+      r = grad f + J^T lambda, a power or dwell in the lower half of its box is taken as held at
+      its lower bound when z_i - lb_i < r_i / c, one in the upper half at its upper bound when
+      ub_i - z_i < -r_i / c (c: ``_PUSH_SCALE``), else free (the states are always free: their bounds only keep them
+      positive). A guess never jumps a variable across its box: a power at P_high pushed down
+      hard enough was guessed at P_low, and from there, pushed up, at P_high again, round and
+      round (tests/test_newton.py's pinned example); free, it moves by the Newton step instead.
+      One Newton step solves the linearised conditions of that guess: free rows
+      H dz + J^T lambda' = -grad f, held rows dz_i = bound_i - z_i, dynamics rows J dz = -g. With the solution's active set this is
+      Newton's method on a smooth system; from a shifted solution the guess is right after a
+      step or two.
+    * **A banded solve.** The KKT matrix [[H, J^T], [J, 0]] of the multiple-shooting NLP couples
+      only neighbouring layers, so with the unknowns sorted layer by layer
+      (:meth:`~planner.ocp.problem.PlateProblem.stages`) it is a band of half-width 3 P + 1 for P
+      parts; a held variable's row replaced by a unit row keeps the band. LAPACK's banded LU
+      (``scipy.linalg.lapack.dgbsv``) solves it.
+    * **The problem's own derivatives.** The gradient, constraint Jacobian and Lagrangian Hessian
+      are PlateProblem's CasADi functions (the ones IPOPT is given), evaluated in one CasADi call
+      per iteration that also forms the residuals, the next guess and the band's entries.
+    * **Safeguards.** A step that does not lower the l1 merit f + nu |g|_1 is halved; the LU's
+      determinant sign is checked against the inertia of a minimum, and the Hessian of the free
+      variables shifted (as IPOPT does) when it is wrong; a free power or dwell that steps past a
+      bound is put on it.
+
+    A solution is accepted only when the KKT conditions hold to PRIMAL_TOL and DUAL_TOL with the
+    guess unchanged and the states inside their bounds; otherwise the result says it failed and
+    why, and the caller solves with IPOPT (:meth:`PlateProblem.solve` with ``newton=True``).
+    """
 
     def __init__(self, problem, max_iter: int = 12):
         import casadi as ca
@@ -109,9 +114,9 @@ class ActiveSetNewton:
         # active at a solution; a state outside them fails the solve (below).
         control = ca.DM(np.r_[np.ones(n_x - n_g), np.zeros(n_g)])
         nearer_lo = z - lbx <= ubx - z  # a guess holds a variable only at the bound on its side
-        lo = ca.logic_or(lbx >= ubx, ca.logic_and(ca.logic_and(control, nearer_lo), z - lbx < r / _C))
+        lo = ca.logic_or(lbx >= ubx, ca.logic_and(ca.logic_and(control, nearer_lo), z - lbx < r / _PUSH_SCALE))
         hi = ca.logic_and(ca.logic_and(ca.logic_not(lo), ca.logic_and(control, ca.logic_not(nearer_lo))),
-                          ubx - z < -r / _C)
+                          ubx - z < -r / _PUSH_SCALE)
         free = 1 - lo - hi
         h_nz = ca.sparsity_cast(hess, ca.Sparsity.dense(s_hess.nnz(), 1))
         j_nz = ca.sparsity_cast(jac, ca.Sparsity.dense(s_jac.nnz(), 1))
@@ -123,9 +128,9 @@ class ActiveSetNewton:
         resid = ca.vertcat(f, ca.norm_inf(g), ca.norm_inf(free * r), changed, ca.norm_1(g))
         fn = ca.Function("newton_iteration", [z, p, lam, lbx, ubx, lo0, hi0],
                          [resid, lo, hi, vals, rhs_x, -g, r])
-        self.z, self.p, self.lam, self.lbx, self.ubx, self.lo, self.hi = (np.zeros(k) for k in (
+        self.z, self.nlp_par, self.lam, self.lbx, self.ubx, self.held_lo, self.held_hi = (np.zeros(k) for k in (
             n_x, n_p, n_g, n_x, n_x, n_x, n_x))
-        self._step = BoundFunction(fn, [self.z, self.p, self.lam, self.lbx, self.ubx, self.lo, self.hi])
+        self._step = BoundFunction(fn, [self.z, self.nlp_par, self.lam, self.lbx, self.ubx, self.held_lo, self.held_hi])
 
         # The KKT matrix's entries in the order of `vals`: the Hessian's upper triangle and its
         # mirror, J below and J^T to the right; unknowns [dz (n_x), lambda (n_g)].
@@ -159,13 +164,13 @@ class ActiveSetNewton:
         from scipy.linalg.lapack import dgbsv
 
         t0 = time.perf_counter()
-        self.lbx[:], self.ubx[:], self.p[:] = lbx, ubx, p
+        self.lbx[:], self.ubx[:], self.nlp_par[:] = lbx, ubx, p
         n_c = self.n_x - self.n_g
         self._clip_lo = np.r_[lbx[:n_c], np.full(self.n_g, -np.inf)]
         self._clip_hi = np.r_[ubx[:n_c], np.full(self.n_g, np.inf)]
         self.z[:] = np.clip(x0, lbx, ubx)
         self.lam[:] = lam_g0
-        self.lo[:] = -1.0  # no guess yet: every entry counts as changed
+        self.held_lo[:] = -1.0  # no guess yet: every entry counts as changed
         status, ok, it, f, minimum = "max_iter", False, 0, np.nan, False
         r = np.zeros(self.n_x)
         # Backtracking on the l1 merit f + nu |g|_1 (nu above the multipliers): a step that
@@ -200,7 +205,7 @@ class ActiveSetNewton:
                     break
                 if it == self.max_iter:
                     break
-                self.lo[:], self.hi[:] = lo, hi
+                self.held_lo[:], self.held_hi[:] = lo, hi
                 rhs = self._rhs
                 rhs[self._rank_x] = rhs_x
                 rhs[self._rank_g] = rhs_g

@@ -144,8 +144,8 @@ class Solution:
 
 
 # Cells per SX block. The cell derivatives are SX over a block of this many cells, mapped over
-# the blocks in MX: a map over single cells cost ~0.35 us of call overhead per cell and
-# evaluation (twice the SX's), expanding every cell to SX cost ~60 us per cell of build.
+# the blocks in MX: a map over single cells costs call overhead in every evaluation, expanding
+# every cell to SX costs build time (docs/benchmarks.md, optimize's "Before and after", 2.).
 _BLOCK = 64
 # A steady-rule start whose ILTs are the map's to within this [K] is used as is (initial_guess).
 _START_DEFECT_K = 5.0

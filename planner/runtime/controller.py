@@ -1,38 +1,7 @@
-"""The switched heating/cooling controller (domain.md, "Runtime"; the paper's Algorithm 1).
-
-Each part has its own mode. The first ``buffer_layers`` are open loop: with a plan in the
-workspace each of them gets the plan's power and the plan's dwell (the feed-forward alone),
-without one nominal power and no dwell. Then a part starts in HEATING:
-
-* HEATING: if the previous layer's power was above P_low, the feedback-optimisation law sets
-  the power (a projected, preconditioned gradient step on the tracking error of an identified
-  LTI model); otherwise the power goes to P_low and the part switches to COOLING.
-* COOLING: power P_low; after the recoat the plate takes a snapshot every cycle until the
-  part's ILT is at or below T_ref, then starts the layer. When the previous layer needed at
-  most one snapshot (no wait), the part switches back to HEATING.
-
-The modes never act at once. The law integrates a correction around the feed-forward power
-P_ff[k] (the plan's power; nominal power without a plan), not the power itself::
-
-    u_k = Proj_U[ u_{k-1} - alpha P^-1 ((CB)^T Q (y_hat_k - r) + R u_{k-1}) ],
-    P = (CB)^T Q (CB) + R,   y_hat_k = mean of the last w ILT measurements,
-    U = [P_low - P_ff[k], P_high - P_ff[k]],   P_k = P_ff[k] + u_k   (Kavas et al. 2023)
-
-so a step of the plan's power reaches the output the layer it is planned, and the projection
-onto U is the anti-windup: the correction never asks for more than the window gives.
-u_{k-1} is the correction the layer before was built with, whatever its mode: P_{k-1} -
-P_ff[k-1]. After the buffer that is 0 (the plan's power was applied), so control starts at
-the plan; after cooling it is P_low - P_ff[k-1], so heating resumes from P_low plus the
-plan's change since (Algorithm 1 resumes from P_low; without a plan P_ff is flat and this is
-exactly that). The R term pulls the correction back towards the plan.
-
-Where the plan's power is P_low (the plan asks to cool), the switch stays Algorithm 1's: on
-the applied power, not the plan's. There U = [0, P_high - P_low]: a part measured at or above
-T_ref gets P_low (the law's step is clipped at u = 0) and cools from the next layer on, one
-heating layer at P_low first as without a plan; a part measured below it is heated above the
-plan. A buffer that ends at P_low hands over straight to COOLING (the previous power was
-P_low). Cooling waits for T_ref as always; the plan's dwell is only what it expects (the
-fallback on camera faults and the dwell warning).
+"""The switched heating/cooling controller, the paper's Algorithm 1 (docs/domain.md, "The
+switched controller"): :class:`SwitchedController` gives each part a mode, heats with a
+feedback-optimisation law around the plan's power and cools by waiting for T_ref; the law's
+gain comes from an identified LTI model of the ILT's response to power, :class:`HeatingModel`.
 """
 
 from __future__ import annotations
@@ -130,20 +99,57 @@ class PartState:
 
 
 class SwitchedController:
+    """Algorithm 1 for the parts of one plate.
+
+    Each part has its own mode. The first ``buffer_layers`` are open loop: with a plan in the
+    workspace each of them gets the plan's power and the plan's dwell (the feed-forward alone),
+    without one nominal power and no dwell. Then a part starts in HEATING:
+
+    * HEATING: if the previous layer's power was above P_low, the feedback-optimisation law sets
+      the power (a projected, preconditioned gradient step on the tracking error of an identified
+      LTI model); otherwise the power goes to P_low and the part switches to COOLING.
+    * COOLING: power P_low; after the recoat the plate takes a snapshot every cycle until the
+      part's ILT is at or below T_ref, then starts the layer. When the previous layer needed at
+      most one snapshot (no wait), the part switches back to HEATING.
+
+    The modes never act at once. The law integrates a correction around the feed-forward power
+    P_ff[k] (the plan's power; nominal power without a plan), not the power itself::
+
+        u_k = Proj_U[ u_{k-1} - alpha P^-1 ((CB)^T Q (y_hat_k - r) + R u_{k-1}) ],
+        P = (CB)^T Q (CB) + R,   y_hat_k = mean of the last w ILT measurements,
+        U = [P_low - P_ff[k], P_high - P_ff[k]],   P_k = P_ff[k] + u_k   (Kavas et al. 2023)
+
+    so a step of the plan's power reaches the output the layer it is planned, and the projection
+    onto U is the anti-windup: the correction never asks for more than the window gives.
+    u_{k-1} is the correction the layer before was built with, whatever its mode: P_{k-1} -
+    P_ff[k-1]. After the buffer that is 0 (the plan's power was applied), so control starts at
+    the plan; after cooling it is P_low - P_ff[k-1], so heating resumes from P_low plus the
+    plan's change since (Algorithm 1 resumes from P_low; without a plan P_ff is flat and this is
+    exactly that). The R term pulls the correction back towards the plan.
+
+    Where the plan's power is P_low (the plan asks to cool), the switch stays Algorithm 1's: on
+    the applied power, not the plan's. There U = [0, P_high - P_low]: a part measured at or above
+    T_ref gets P_low (the law's step is clipped at u = 0) and cools from the next layer on, one
+    heating layer at P_low first as without a plan; a part measured below it is heated above the
+    plan. A buffer that ends at P_low hands over straight to COOLING (the previous power was
+    P_low). Cooling waits for T_ref as always; the plan's dwell is only what it expects (the
+    fallback on camera faults and the dwell warning).
+    """
+
     name = "closed-loop"
 
     def __init__(self, parts: list[str], t_ref_k: dict[str, float], feedforward_w: dict[str, np.ndarray],
                  plan_idt_s: np.ndarray | None, model: HeatingModel, params: ControllerParams,
                  power_min_w: float, power_max_w: float):
         self.parts = parts
-        self.t_ref = t_ref_k
-        self.ff = feedforward_w
+        self.t_ref_k = t_ref_k
+        self.feedforward = feedforward_w
         self.plan_idt = plan_idt_s  # what cooling expects (the MPC may replan it: --mpc-replan-dwell)
         self.plan_dwell_s = plan_idt_s  # the plan's own dwell (None: no plan), built in the buffer
         self.model = model
-        self.p = params
-        self.lo, self.hi = power_min_w, power_max_w
-        self.s = {q: PartState() for q in parts}
+        self.params = params
+        self.power_min_w, self.power_max_w = power_min_w, power_max_w
+        self.part_states = {q: PartState() for q in parts}
         if params.heating_only:
             self.name = "heating-only"
 
@@ -151,19 +157,19 @@ class SwitchedController:
 
     def feedforward_w(self, part: str, layer: int) -> float:
         """The feed-forward power [W] of a part's layer: the plan's (nominal without a plan)."""
-        ff = self.ff[part]
+        ff = self.feedforward[part]
         return float(ff[min(layer, len(ff)) - 1])
 
     def heating_power(self, part: str, layer: int) -> float:
         """The law's power for the layer; its state ``u_w`` is the correction to the feed-forward."""
-        st = self.s[part]
+        st = self.part_states[part]
         cb = self.model.cb_k_per_w
-        q, r, alpha = self.p.q, self.p.r, self.p.step
-        y_hat = float(np.mean(st.history)) if st.history else self.t_ref[part]
-        grad = cb * q * (y_hat - self.t_ref[part]) + r * st.u_w
+        q, r, alpha = self.params.q, self.params.r, self.params.step
+        y_hat = float(np.mean(st.history)) if st.history else self.t_ref_k[part]
+        grad = cb * q * (y_hat - self.t_ref_k[part]) + r * st.u_w
         u = st.u_w - alpha * grad / (cb * q * cb + r)
         ff = self.feedforward_w(part, layer)
-        u = float(np.clip(u, self.lo - ff, self.hi - ff))  # Proj_U: the anti-windup
+        u = float(np.clip(u, self.power_min_w - ff, self.power_max_w - ff))  # Proj_U: the anti-windup
         st.u_w = u
         return ff + u
 
@@ -172,11 +178,11 @@ class SwitchedController:
     def decide(self, layer: int, ilt_k: dict[str, float | None]) -> Decision:
         power, mode = {}, {}
         for part in self.parts:
-            st = self.s[part]
+            st = self.part_states[part]
             if ilt_k.get(part) is not None:
                 st.history.append(float(ilt_k[part]))
-                del st.history[:-self.p.window_layers]
-            if layer <= self.p.buffer_layers:
+                del st.history[:-self.params.window_layers]
+            if layer <= self.params.buffer_layers:
                 st.mode = BUFFER
                 power[part] = self.feedforward_w(part, layer)
             else:
@@ -189,13 +195,13 @@ class SwitchedController:
                     st.mode = HEATING
                     power[part] = self.heating_power(part, layer)
                 elif st.mode == HEATING:
-                    if st.power_w is not None and st.power_w <= self.lo + 1e-9 and not self.p.heating_only:
+                    if st.power_w is not None and st.power_w <= self.power_min_w + 1e-9 and not self.params.heating_only:
                         st.mode = COOLING
-                        power[part] = self.lo
+                        power[part] = self.power_min_w
                     else:
                         power[part] = self.heating_power(part, layer)
                 else:
-                    power[part] = self.lo
+                    power[part] = self.power_min_w
             mode[part] = st.mode
         cooling = any(m == COOLING for m in mode.values())
         expected = float(self.plan_idt[layer - 1]) if self.plan_idt is not None and layer <= len(self.plan_idt) else 0.0
@@ -209,20 +215,20 @@ class SwitchedController:
                       "plan_idt_s": dwell}
         # The buffer is the feed-forward alone: the plan's dwell is held (none without a plan).
         return Decision(power_w=power, mode=mode, wait_for_t_ref=cooling,
-                        idt_s=dwell if layer <= self.p.buffer_layers else 0.0, expected_idt_s=expected, record=record)
+                        idt_s=dwell if layer <= self.params.buffer_layers else 0.0, expected_idt_s=expected, record=record)
 
     def warn_dwell(self, layer: int, idt_s: float) -> str | None:
         """A warning when a layer's dwell is far above what the plan expected."""
         if self.plan_idt is None or layer > len(self.plan_idt):
             return None
         expected = float(self.plan_idt[layer - 1])
-        if idt_s > self.p.dwell_warning_factor * expected + 10.0:
+        if idt_s > self.params.dwell_warning_factor * expected + 10.0:
             return f"dwell {idt_s:.1f} s is far above the plan's {expected:.1f} s: the model underestimates the heat"
         return None
 
     def observe(self, layer: int, decision: Decision, snapshots: dict[str, int] | int) -> None:
         for part in self.parts:
-            st = self.s[part]
+            st = self.part_states[part]
             st.power_w = float(decision.power_w[part])
             if decision.mode.get(part) != HEATING:
                 # The correction this layer was built with (the law set it in a heating layer):
@@ -232,10 +238,10 @@ class SwitchedController:
             st.snapshots = n if decision.mode.get(part) == COOLING else 0
 
     def state(self) -> dict:
-        return {q: asdict(st) for q, st in self.s.items()}
+        return {q: asdict(st) for q, st in self.part_states.items()}
 
     def restore(self, state: dict) -> None:
-        self.s = {q: PartState(**state[q]) for q in self.parts}
+        self.part_states = {q: PartState(**state[q]) for q in self.parts}
 
 
 def switched_policy(opts, cfg, ctx, plan, workspace) -> SwitchedController:

@@ -1,49 +1,7 @@
-"""Online update of the conductance model during a build (issue 8, "Online model update").
-
-Every layer k with a measured pair (ILT_k, ILT_k+1), the known power, exposure, laser-off time
-and dwell says something about G_k (domain.md, "Planning model"). The model G(A) = alpha / A +
-beta (or G = gamma) is linear in its parameters, so a recursive least squares with exponential
-forgetting tracks them layer by layer:
-
-    theta = (alpha / A_REF, beta)        phi_k = (A_REF / A_k, 1)      G_k = phi_k . theta
-    linear: theta = (beta, kappa A_REF), phi_k = (1, A_k / A_REF)
-
-Two measurement equations, chosen by ``method``:
-
-* ``"residual"`` (default): the one-step ILT residual, linearised about the current estimate,
-  y_k = ILT_k+1 - layer_map(..., G(theta)) = (dT_k+1/dG) phi_k . (theta_true - theta). The
-  error is in kelvin, where the camera's noise is (about) the same on every layer; a layer
-  whose ILT hardly depends on G (a large, slow element) gets a small regressor and so little
-  weight, as it should.
-* ``"g"``: the inverse-identified G_k itself (:func:`planner.thermal.model.g_from_ilt_pair`),
-  y_k = G_k = phi_k . theta. Simple, but 1 K of noise on a slow layer is a large error in G.
-
-Cooling curves (``cooling_curves``, on; residual method): in a cooling-mode layer the camera
-reads the part every cycle while it waits for T_ref, with the laser off. Those readings are a
-measured cooling curve, T(t) = T_inf + (T_0 - T_inf) exp(-t / tau) with T_inf and tau set by G
-(the model's off phase), and :meth:`ConductanceEstimator.update_curve` makes each reading after
-the first one more residual update, predicted from the reading before. The layer's pair then
-ends at its first reading (right after the recoat, before the wait), so that no reading is used
-twice. A layer without a wait has one reading, and its pair is the whole layer as before.
-
-With ``absorptivity`` (off by default; residual method only) the absorbed fraction eta of the
-laser power is a third parameter: the layer map is linear in eta, and a lumped element fitted at
-one dwell overstates the ILT's response to power (on the virtual machine the model's
-one-step gain is ~1.8 K/W, the identified heating model's 0.43 K/W), which no conductance can
-correct. Power varies in heating mode and the dwell in cooling mode, which separates eta
-from G; its box keeps it in (0.05, 1]. It converges on data of the model itself
-(tests/test_estimator.py), but on the virtual machine, whose heat goes deeper than one
-element, the buffer layers (constant power) drive it to its floor and the MPC tracked worse
-with it (inverted pyramid: 209 against 228 layers within 1 %), hence off.
-
-With the MPC's gain correction (``MpcParams.dc_gain_k_per_w``, on with ``--online-model``) the
-estimator is given, as ``power_w``, the power at which the planning model's map responds as the
-corrected window does, so that the power gain's error is not read as a change of G
-(docs/control-study.md, "Gain correction").
-
-Bounds keep it physical: the parameters are projected on a box after every update, and onto
-G >= 0 over the areas seen so far (the planner floors G at 0 anyway, :func:`effective_g`).
-The state (theta, P, counters, the areas seen) is plain JSON for the journal and resume.
+"""Online update of the conductance model during a build (issue 8, "Online model update"):
+:class:`ConductanceEstimator`, a recursive least squares with forgetting on the parameters of
+G(A), fed every measured ILT pair (and a cooling layer's readings while it waits), kept inside
+a physical box, its state plain JSON for the journal.
 """
 
 from __future__ import annotations
@@ -73,7 +31,7 @@ def _g_and_steps(g: float) -> tuple[np.ndarray, float]:
 @dataclass(frozen=True)
 class EstimatorParams:
     forgetting: float = 0.98  # lambda: memory of ~1 / (1 - lambda) = 50 layers
-    method: str = "residual"  # "residual" or "g" (see the module docstring)
+    method: str = "residual"  # "residual" or "g" (see ConductanceEstimator)
     noise_k: float = 1.5  # camera accuracy [K] (domain.md, "Camera"): the measurement's scale
     prior_rel: float = 0.5  # initial standard deviation of each parameter, relative to |G| at A_REF
     # Box on the parameters [W/K, W m^2/K]: G of a few mm^2 to a few cm^2 of steel on steel is
@@ -91,14 +49,60 @@ class EstimatorParams:
 
 
 class ConductanceEstimator:
-    """RLS with forgetting on the conductance model; :meth:`update` once per measured layer."""
+    """RLS with forgetting on the conductance model; :meth:`update` once per measured layer.
+
+    Every layer k with a measured pair (ILT_k, ILT_k+1), the known power, exposure, laser-off time
+    and dwell says something about G_k (docs/domain.md, "The planning model"). The model G(A) = alpha / A +
+    beta (or G = gamma) is linear in its parameters, so a recursive least squares with exponential
+    forgetting tracks them layer by layer:
+
+        theta = (alpha / A_REF, beta)        phi_k = (A_REF / A_k, 1)      G_k = phi_k . theta
+        linear: theta = (beta, kappa A_REF), phi_k = (1, A_k / A_REF)
+
+    Two measurement equations, chosen by ``method``:
+
+    * ``"residual"`` (default): the one-step ILT residual, linearised about the current estimate,
+      y_k = ILT_k+1 - layer_map(..., G(theta)) = (dT_k+1/dG) phi_k . (theta_true - theta). The
+      error is in kelvin, where the camera's noise is (about) the same on every layer; a layer
+      whose ILT hardly depends on G (a large, slow element) gets a small regressor and so little
+      weight, as it should.
+    * ``"g"``: the inverse-identified G_k itself (:func:`planner.thermal.model.g_from_ilt_pair`),
+      y_k = G_k = phi_k . theta. Simple, but 1 K of noise on a slow layer is a large error in G.
+
+    Cooling curves (``cooling_curves``, on; residual method): in a cooling-mode layer the camera
+    reads the part every cycle while it waits for T_ref, with the laser off. Those readings are a
+    measured cooling curve, T(t) = T_inf + (T_0 - T_inf) exp(-t / tau) with T_inf and tau set by G
+    (the model's off phase), and :meth:`ConductanceEstimator.update_curve` makes each reading after
+    the first one more residual update, predicted from the reading before. The layer's pair then
+    ends at its first reading (right after the recoat, before the wait), so that no reading is used
+    twice. A layer without a wait has one reading, and its pair is the whole layer as before.
+
+    With ``absorptivity`` (off by default; residual method only) the absorbed fraction eta of the
+    laser power is a third parameter: the layer map is linear in eta, and a lumped element fitted at
+    one dwell overstates the ILT's response to power (on the virtual machine about four times the
+    identified heating model's: docs/control-study.md, "Why the MPC is not better here", 1.),
+    which no conductance can correct. Power varies in heating mode and the dwell in cooling mode, which separates eta
+    from G; its box keeps it in (0.05, 1]. It converges on data of the model itself
+    (tests/test_estimator.py), but on the virtual machine, whose heat goes deeper than one
+    element, the buffer layers (constant power) drive it to its floor and the MPC tracked worse
+    with it (docs/control-study.md, "Why the MPC is not better here", 3.), hence off.
+
+    With the MPC's gain correction (``MpcParams.dc_gain_k_per_w``, on with ``--online-model``) the
+    estimator is given, as ``power_w``, the power at which the planning model's map responds as the
+    corrected window does, so that the power gain's error is not read as a change of G
+    (docs/control-study.md, "Gain correction").
+
+    Bounds keep it physical: the parameters are projected on a box after every update, and onto
+    G >= 0 over the areas seen so far (the planner floors G at 0 anyway, :func:`effective_g`).
+    The state (theta, P, counters, the areas seen) is plain JSON for the journal and resume.
+    """
 
     def __init__(self, model: ConductanceModel, mat: ThermalConstants, params: EstimatorParams = EstimatorParams()):
         if params.method not in ("residual", "g"):
             raise ValueError(f"estimator method {params.method!r}: expected 'residual' or 'g'")
         self.kind = model.kind
         self.mat = mat
-        self.p = params
+        self.settings = params
         self.prior = model
         self.estimates_eta = params.absorptivity and params.method == "residual"
         self.theta = self._theta_of(model)
@@ -163,17 +167,17 @@ class ConductanceEstimator:
 
     def _project(self) -> None:
         if self.estimates_eta:
-            self.theta[-1] = float(np.clip(self.theta[-1], *self.p.eta_box))
+            self.theta[-1] = float(np.clip(self.theta[-1], *self.settings.eta_box))
         if self.kind == "constant":
-            self.theta[0] = float(np.clip(self.theta[0], *self.p.gamma_box))
+            self.theta[0] = float(np.clip(self.theta[0], *self.settings.gamma_box))
             return
         if self.kind == "linear":  # beta >= 0 and kappa >= 0 keep G >= 0 at every area
-            self.theta[0] = float(np.clip(self.theta[0], *self.p.beta_box))
-            self.theta[1] = float(np.clip(self.theta[1], *(v * A_REF_M2 for v in self.p.kappa_box)))
+            self.theta[0] = float(np.clip(self.theta[0], *self.settings.beta_box))
+            self.theta[1] = float(np.clip(self.theta[1], *(v * A_REF_M2 for v in self.settings.kappa_box)))
             return
-        lo_a, hi_a = (v / A_REF_M2 for v in self.p.alpha_box)
+        lo_a, hi_a = (v / A_REF_M2 for v in self.settings.alpha_box)
         self.theta[0] = float(np.clip(self.theta[0], lo_a, hi_a))
-        self.theta[1] = float(np.clip(self.theta[1], *self.p.beta_box))
+        self.theta[1] = float(np.clip(self.theta[1], *self.settings.beta_box))
         a_min = self.area_seen[0]
         if math.isfinite(a_min):
             # G(a_min) = theta0 A_REF / a_min + theta1 >= 0 (alpha < 0 is the binding case)
@@ -187,12 +191,12 @@ class ConductanceEstimator:
         with its area [m^2], power [W], own exposure [s], other laser time [s] and dwell [s].
         Returns whether it was used (pairs with a missing reading or a tiny area are not)."""
         if (ilt_k is None or ilt_next_k is None or not math.isfinite(ilt_k) or not math.isfinite(ilt_next_k)
-                or not area_m2 > self.p.min_area_m2):
+                or not area_m2 > self.settings.min_area_m2):
             self.skipped += 1
             return False
         off = off_time_s(idt_s, self.mat, other_laser_s)
         phi = self._phi(area_m2)
-        if self.p.method == "g":
+        if self.settings.method == "g":
             ident = g_from_ilt_pair(ilt_k, ilt_next_k, area_m2, power_w, exposure_s, off, self.mat)
             g = float(ident.g_w_per_k)
             if not math.isfinite(g) or bool(ident.ambiguous):
@@ -202,7 +206,7 @@ class ConductanceEstimator:
             # Noise in G: the camera's noise through the map's slope in G.
             g_now = max(float(phi @ self.theta), 1e-6)
             dtdg = self._dtdg(ilt_k, area_m2, power_w, exposure_s, off, g_now, self.mat)
-            r = (self.p.noise_k / max(abs(dtdg), 1e-9)) ** 2
+            r = (self.settings.noise_k / max(abs(dtdg), 1e-9)) ** 2
         else:
             mat = self.constants()
             g_now = max(float(phi @ self.theta[: self.n_g]), 0.0)
@@ -216,8 +220,8 @@ class ConductanceEstimator:
                                      replace(mat, absorptivity=eta + _DETA)))
                 h = np.append(h, (t1 - t_hat) / _DETA)
             y = ilt_next_k - t_hat + h @ self.theta
-            r = self.p.noise_k ** 2
-        self._rls(h, y, r, self.p.forgetting)
+            r = self.settings.noise_k ** 2
+        self._rls(h, y, r, self.settings.forgetting)
         self._settle(area_m2)
         self.updates += 1
         self._count_bounds()
@@ -226,15 +230,15 @@ class ConductanceEstimator:
     def _boxes(self) -> dict[str, tuple[float, float, float, str]]:
         """Each parameter's value, box and unit, in the model's SI units."""
         if self.kind == "constant":
-            out = {"gamma": (self.theta[0], *self.p.gamma_box, "W/K")}
+            out = {"gamma": (self.theta[0], *self.settings.gamma_box, "W/K")}
         elif self.kind == "linear":
-            out = {"beta": (self.theta[0], *self.p.beta_box, "W/K"),
-                   "kappa": (self.theta[1] / A_REF_M2, *self.p.kappa_box, "W/(m^2 K)")}
+            out = {"beta": (self.theta[0], *self.settings.beta_box, "W/K"),
+                   "kappa": (self.theta[1] / A_REF_M2, *self.settings.kappa_box, "W/(m^2 K)")}
         else:
-            out = {"alpha": (self.theta[0] * A_REF_M2, *self.p.alpha_box, "W m^2/K"),
-                   "beta": (self.theta[1], *self.p.beta_box, "W/K")}
+            out = {"alpha": (self.theta[0] * A_REF_M2, *self.settings.alpha_box, "W m^2/K"),
+                   "beta": (self.theta[1], *self.settings.beta_box, "W/K")}
         if self.estimates_eta:
-            out["absorptivity"] = (self.theta[-1], *self.p.eta_box, "1")
+            out["absorptivity"] = (self.theta[-1], *self.settings.eta_box, "1")
         return out
 
     def _count_bounds(self) -> None:
@@ -283,7 +287,7 @@ class ConductanceEstimator:
         is all a layer gives; never per reading. The noise of a residual is that of two readings,
         noise_k^2 (1 + s^2), s the phase's decay over the interval. Readings that are missing
         or not later than the one before are left out. Returns how many residuals were used."""
-        if self.p.method != "residual" or not area_m2 > self.p.min_area_m2:
+        if self.settings.method != "residual" or not area_m2 > self.settings.min_area_m2:
             return 0
         t = np.asarray(times_s, dtype=float)
         y_all = np.asarray(ilt_k, dtype=float)
@@ -306,12 +310,12 @@ class ConductanceEstimator:
         decay = np.exp(-(g_now + mat.convection_w_per_m2_k * area_m2) * dt / cap)
         theta0 = self.theta.copy()
         if forget:
-            self.cov = self.cov / self.p.forgetting
+            self.cov = self.cov / self.settings.forgetting
         for n in range(dt.size):
             h = dtdg[n] * phi
             if self.estimates_eta:
                 h = np.append(h, 0.0)  # no laser in the off phase
-            self._rls(h, end[n] - t_hat[n] + h @ theta0, self.p.noise_k ** 2 * (1.0 + decay[n] ** 2))
+            self._rls(h, end[n] - t_hat[n] + h @ theta0, self.settings.noise_k ** 2 * (1.0 + decay[n] ** 2))
         self._settle(area_m2)
         self.curve_updates += int(dt.size)
         return int(dt.size)

@@ -215,25 +215,25 @@ class Journal:
         naming the journal, the transaction rolled back (the layers before it stay intact)."""
 
         def __init__(self, journal: "Journal"):
-            self.j = journal
+            self.journal = journal
 
         def __enter__(self):
             try:
-                self.j.db.execute("BEGIN IMMEDIATE")
+                self.journal.db.execute("BEGIN IMMEDIATE")
             except sqlite3.DatabaseError as exc:
-                raise self.j._cannot_write(exc) from None
+                raise self.journal._cannot_write(exc) from None
 
         def __exit__(self, exc_type, exc, tb):
             if exc_type is None:
                 try:
-                    self.j.db.execute("COMMIT")
+                    self.journal.db.execute("COMMIT")
                     return False
                 except sqlite3.DatabaseError as failed:
                     exc = failed
             with contextlib.suppress(sqlite3.Error):
-                self.j.db.execute("ROLLBACK")
+                self.journal.db.execute("ROLLBACK")
             if isinstance(exc, sqlite3.DatabaseError):
-                raise self.j._cannot_write(exc) from None
+                raise self.journal._cannot_write(exc) from None
             return False
 
     def _tx(self):

@@ -1,58 +1,8 @@
-"""Predictive heating mode (issue 8): the switched controller with a receding-horizon NLP.
-
-In HEATING mode the one-step feedback law of :class:`~planner.runtime.controller.SwitchedController`
-is replaced by the optimize stage's NLP (:class:`planner.ocp.problem.PlateProblem`) over a
-window of the next H plate layers, started from the measured ILT; the window's first power is
-applied. Algorithm 1's switching (HEATING -> COOLING at P_low, back when no wait was needed)
-is the parent class's and stays as it is.
-
-* One problem shape for the whole run: the window is always H layers; past the plate's last
-  layer it is padded with cells without a layer (inactive: no dynamics, not tracked, no
-  energy), so a shrinking horizon at the end costs no rebuild. ``horizon=None`` is the full
-  remaining horizon (H = the layers after the buffer).
-* Warm start: the previous solution and its multipliers shifted by the layers since (last
-  entry repeated), IPOPT's warm-start options (PlateProblem.solve with lam_x0/lam_g0).
-* Latency budget: IPOPT's max_wall_time; a solve that fails, or whose layer took longer than
-  the budget, is not used: that layer takes the feedback law, and its part_layers row has
-  ``fallback = 1`` in a heating layer (a camera fallback only happens in cooling layers).
-* Offset-free: the model's one-step error on the last measured pair (measured ILT minus the
-  model's prediction from the ILT before, with the power and dwell applied), low-pass
-  filtered, is added to every layer of the window (``PlateData.bias_k``). The planning model
-  fitted at a 15 s dwell mispredicts a controlled build's layers by up to ~200 K on the
-  virtual machine (docs/calibration.md); without this the window's first power is biased the
-  same way, whatever the measurement.
-* Online model: with an estimator (:mod:`planner.runtime.estimator`), every measured ILT pair
-  updates the conductance model before the solve, and the window's G comes from it; a cooling
-  layer's readings during its wait (``observe_curve``, from planner run's loop) update it as a
-  cooling curve.
-* Gain correction (``dc_gain_k_per_w``, on with the online model): the lumped element's power
-  gain is not the machine's (docs/control-study.md), and G cannot fix it. Each window layer's
-  gain is set so that its settled response to a held power change, gain / (1 - slope), is the
-  identified heating model's C (I - A)^-1 B, about the feed-forward power (the level there is
-  the planning model's). The bias and the estimator are fed the power at which the planning
-  model's own map responds the same (the map is affine in power), so the physics stays in
-  :mod:`planner.thermal.model` and all three read one map.
-* ``keep_heating`` (on): Algorithm 1 is unchanged (it switches to cooling when the heating
-  law gives P_low), but the MPC gives exactly P_low only when its plan dwells in the next
-  layer and the part is measured more than ``keep_heating_margin_k`` (4 K) above T_ref; a
-  window that wants P_low otherwise keeps the heating mode just above it.
-* ``power_filter_gain`` (0.7): the applied power moves that fraction of the way from the last
-  layer's to the window's first power (not at P_low or P_high), so the power does not follow
-  the ILT's layer-to-layer scatter.
-* ``keep_high_within_rel`` (1 %): the power stays at P_high while the part is measured below
-  T_ref but within 1 % of it, as the switched law's does (a step off P_high costs the machine's
-  power-change pause, which the model does not know).
-* ``max_offset_k`` (50 K): while the model's offset is larger, the heating mode uses
-  Algorithm 1's feedback law (the record's ``law`` lists the parts); the solve still runs, so
-  the warm start stays current.
-* Heating mode holds no dwell, so the window's first dwell is 0; later layers may plan dwell
-  (``plan_dwell``: the part may be cooling then). ``replan_dwell``: the solved dwells become
-  the remaining plan's expected dwell (what a cooling layer falls back on when the camera
-  cannot tell, and what the dwell warning compares with).
-
-Per-layer record (``Decision.record``, journaled in ``policy_layers``): the solve's status,
-solve and total milliseconds, iterations, warm start, fallback; the bias [K] per part; with
-the online model its parameters. A fallback is also a warning of the layer.
+"""Predictive heating mode (issue 8): :class:`MpcController`, Algorithm 1 with its heating law
+replaced by a receding-horizon solve of the optimize stage's NLP (:class:`planner.ocp.problem.PlateProblem`)
+over the next H plate layers from the measured ILT, corrected for the model's offset, warm
+started, and falling back to the feedback law when a solve fails or is late; how it fares on
+the virtual machine is in docs/control-study.md.
 """
 
 from __future__ import annotations
@@ -102,20 +52,22 @@ class MpcParams:
     keep_heating_margin_k: float = 4.0
     # The applied power moves from the last layer's by this fraction of the window's step
     # (1: the window's first power as it is). Not at P_low (Algorithm 1's switch) or P_high.
-    # The ILT varies by ~1.5 K from layer to layer at a held power (the absorptivity's scatter);
-    # a window re-solved from each reading follows that scatter with the power.
+    # At a held power the ILT scatters from layer to layer (the absorptivity's scatter); a
+    # window re-solved from each reading follows that scatter with the power
+    # (docs/control-study.md, "What the MPC does now", 1.).
     power_filter_gain: float = 0.7
     # At P_high the switched law leaves it only once the part is measured above T_ref (its
     # integrator is clipped there). The window leaves it earlier, foreseeing the heat ahead, but
     # every power change costs the machine's pause (machine.controller_pause_s), which the
-    # model has no term for: on the colder pyramid a 1.5 W step off P_high cost ~10 K. So
-    # while the part is measured below T_ref but within this fraction of it (the 1 % band),
+    # model has no term for (docs/control-study.md, "Why the colder pyramid loses 2 layers").
+    # So while the part is measured below T_ref but within this fraction of it (the 1 % band),
     # P_high is kept. Further below (the rise after the buffer) the window's step stands: there
     # it is what keeps the rise from overshooting. 0: off.
     keep_high_within_rel: float = 0.01
     # While the model's one-step error (the offset) is above this [K], the heating mode uses
     # Algorithm 1's feedback law instead of the window: a plan from a model that far off is no
-    # guide to the heat ahead (the inverted pyramid: +300 to +430 K). None: never.
+    # guide to the heat ahead (the inverted pyramid's offset: docs/control-study.md, "Against
+    # the acceptance"). None: never.
     max_offset_k: float | None = 50.0
     # Warm-started layers try the active-set Newton method (planner.ocp.newton) before IPOPT.
     newton: bool = True
@@ -140,7 +92,59 @@ class PlateGrid:
 
 
 class MpcController(SwitchedController):
-    """Algorithm 1 with the heating law replaced by a receding-horizon solve (see the module)."""
+    """Algorithm 1 with the heating law replaced by a receding-horizon solve.
+
+    In HEATING mode the window's first power is applied; the switching (HEATING -> COOLING at
+    P_low, back when no wait was needed) is the parent class's and stays as it is.
+
+    * One problem shape for the whole run: the window is always H layers; past the plate's last
+      layer it is padded with cells without a layer (inactive: no dynamics, not tracked, no
+      energy), so a shrinking horizon at the end costs no rebuild. ``horizon=None`` is the full
+      remaining horizon (H = the layers after the buffer).
+    * Warm start: the previous solution and its multipliers shifted by the layers since (last
+      entry repeated), IPOPT's warm-start options (PlateProblem.solve with lam_x0/lam_g0).
+    * Latency budget: IPOPT's max_wall_time; a solve that fails, or whose layer took longer than
+      the budget, is not used: that layer takes the feedback law, and its part_layers row has
+      ``fallback = 1`` in a heating layer (a camera fallback only happens in cooling layers).
+    * Offset-free: the model's one-step error on the last measured pair (measured ILT minus the
+      model's prediction from the ILT before, with the power and dwell applied), low-pass
+      filtered, is added to every layer of the window (``PlateData.bias_k``). The planning model
+      fitted at a 15 s dwell mispredicts a controlled build's layers by far (docs/control-study.md,
+      "Why the MPC is not better here", 2.); without this the window's first power is biased the
+      same way, whatever the measurement.
+    * Online model: with an estimator (:mod:`planner.runtime.estimator`), every measured ILT pair
+      updates the conductance model before the solve, and the window's G comes from it; a cooling
+      layer's readings during its wait (``observe_curve``, from planner run's loop) update it as a
+      cooling curve.
+    * Gain correction (``dc_gain_k_per_w``, on with the online model): the lumped element's power
+      gain is not the machine's (docs/control-study.md), and G cannot fix it. Each window layer's
+      gain is set so that its settled response to a held power change, gain / (1 - slope), is the
+      identified heating model's C (I - A)^-1 B, about the feed-forward power (the level there is
+      the planning model's). The bias and the estimator are fed the power at which the planning
+      model's own map responds the same (the map is affine in power), so the physics stays in
+      :mod:`planner.thermal.model` and all three read one map.
+    * ``keep_heating`` (on): Algorithm 1 is unchanged (it switches to cooling when the heating
+      law gives P_low), but the MPC gives exactly P_low only when its plan dwells in the next
+      layer and the part is measured more than ``keep_heating_margin_k`` (4 K) above T_ref; a
+      window that wants P_low otherwise keeps the heating mode just above it.
+    * ``power_filter_gain`` (0.7): the applied power moves that fraction of the way from the last
+      layer's to the window's first power (not at P_low or P_high), so the power does not follow
+      the ILT's layer-to-layer scatter.
+    * ``keep_high_within_rel`` (1 %): the power stays at P_high while the part is measured below
+      T_ref but within 1 % of it, as the switched law's does (a step off P_high costs the machine's
+      power-change pause, which the model does not know).
+    * ``max_offset_k`` (50 K): while the model's offset is larger, the heating mode uses
+      Algorithm 1's feedback law (the record's ``law`` lists the parts); the solve still runs, so
+      the warm start stays current.
+    * Heating mode holds no dwell, so the window's first dwell is 0; later layers may plan dwell
+      (``plan_dwell``: the part may be cooling then). ``replan_dwell``: the solved dwells become
+      the remaining plan's expected dwell (what a cooling layer falls back on when the camera
+      cannot tell, and what the dwell warning compares with).
+
+    Per-layer record (``Decision.record``, journaled in ``policy_layers``): the solve's status,
+    solve and total milliseconds, iterations, warm start, fallback; the bias [K] per part; with
+    the online model its parameters. A fallback is also a warning of the layer.
+    """
 
     name = "closed-loop-mpc"
     window = "lumped"  # the model the window predicts with
@@ -152,12 +156,12 @@ class MpcController(SwitchedController):
         self.plate = plate
         self.mat = mat
         self.base_model = model
-        self.mp = mpc
+        self.mpc = mpc
         self.estimator = estimator
         n_p, n_l = plate.area_m2.shape
-        self.h = window_layers(mpc.horizon, n_l - self.p.buffer_layers, least=2)
-        self.problem = cached_problem(n_p, self.h, mat, self.lo, self.hi, mpc.max_iter)
-        self.bounds = Bounds(self.lo, self.hi, power_nominal_w, max_idt_s, no_dwell=not mpc.plan_dwell,
+        self.horizon_layers = window_layers(mpc.horizon, n_l - self.params.buffer_layers, least=2)
+        self.problem = cached_problem(n_p, self.horizon_layers, mat, self.power_min_w, self.power_max_w, mpc.max_iter)
+        self.bounds = Bounds(self.power_min_w, self.power_max_w, power_nominal_w, max_idt_s, no_dwell=not mpc.plan_dwell,
                              no_first_dwell=True)
         if mpc.replan_dwell:
             planned = np.zeros(n_l)
@@ -187,7 +191,7 @@ class MpcController(SwitchedController):
 
     def _decision_state(self) -> dict:
         """:meth:`_init_decision_state`'s state for the journal (plain JSON)."""
-        return {"horizon": self.h, "prev": self._prev, "curve": self._curve, "idt_s": self._idt, "bias_k": self.bias,
+        return {"horizon": self.horizon_layers, "prev": self._prev, "curve": self._curve, "idt_s": self._idt, "bias_k": self.bias,
                 "stays_low": self._stays_low}
 
     def _restore_decision_state(self, m: dict) -> None:
@@ -225,19 +229,19 @@ class MpcController(SwitchedController):
             # The estimator and the bias see the power at which the planning model responds as
             # the gain-corrected window does (the applied power without a correction): all three
             # read the same map; otherwise the estimator turns the gain's error into G.
-            p_ref = float(self.ff[part][min(j, len(self.ff[part]) - 1)])
+            p_ref = float(self.feedforward[part][min(j, len(self.feedforward[part]) - 1)])
             if self.estimator is not None:
                 area, te, other = float(pl.area_m2[i, j]), float(pl.exposure_s[i, j]), float(pl.other_laser_s[i, j])
                 curve = self._curve[1].get(part) if self._curve and self._curve[0] == prev_layer else None
-                if curve is not None and len(curve[0]) >= 2 and self.estimator.p.cooling_curves:
+                if curve is not None and len(curve[0]) >= 2 and self.estimator.settings.cooling_curves:
                     # Exposure and recoat up to the first reading, then the wait's cooling curve.
                     self.estimator.update(t0, curve[1][0], area, self._model_power(i, j, power, p_ref), te, other, 0.0)
                     self.estimator.update_curve(curve[0], curve[1], area)
                 else:
                     self.estimator.update(t0, t1, area, self._model_power(i, j, power, p_ref), te, other, self._idt)
-            if self.mp.bias_gain > 0:  # with the updated model
+            if self.mpc.bias_gain > 0:  # with the updated model
                 pred = self._one_step(i, j, t0, self._model_power(i, j, power, p_ref), self._idt)
-                self.bias[part] += self.mp.bias_gain * ((t1 - pred) - self.bias[part])
+                self.bias[part] += self.mpc.bias_gain * ((t1 - pred) - self.bias[part])
 
     def _cell(self, i: int, j: int) -> LayerCoefficients:
         """The layer map's coefficients (no bias) of part i's plate layer index j, current model."""
@@ -249,7 +253,7 @@ class MpcController(SwitchedController):
         gain-corrected map (:meth:`_scaled`) at power_w [W]: p_ref + (gain' / gain) (power -
         p_ref), p_ref [W] the feed-forward. The map is affine in power, so this is exact;
         power_w itself when there is no correction."""
-        if self.mp.dc_gain_k_per_w is None:
+        if self.mpc.dc_gain_k_per_w is None:
             return power_w
         c = self._cell(i, j)
         new, _ = self._scaled(c.gain_k_per_w, c.offset_k, c.slope, p_ref_w)
@@ -266,7 +270,7 @@ class MpcController(SwitchedController):
         """The plate's data padded with H layers without a layer (no model in it yet)."""
         if self._padded is None:
             pl, n_p = self.plate, self.plate.area_m2.shape[0]
-            pad = np.zeros((n_p, self.h))
+            pad = np.zeros((n_p, self.horizon_layers))
 
             def ext(v):
                 return np.concatenate([v, pad], axis=1)
@@ -274,7 +278,7 @@ class MpcController(SwitchedController):
             self._padded = PlateData(
                 area_m2=ext(pl.area_m2), exposure_s=ext(pl.exposure_s), other_laser_s=ext(pl.other_laser_s),
                 g_w_per_k=ext(np.zeros_like(pl.area_m2)), active=ext(pl.active.astype(float)).astype(bool),
-                t_ref_k=np.array([self.t_ref[p] for p in self.parts], float), ilt0_k=np.zeros(n_p),
+                t_ref_k=np.array([self.t_ref_k[p] for p in self.parts], float), ilt0_k=np.zeros(n_p),
                 buffer_layers=0)
         return self._padded
 
@@ -300,7 +304,7 @@ class MpcController(SwitchedController):
         b = self._coef
         if b is None or b[0] != key or not (b[1] <= start and stop <= b[2]):
             geo = self._geometry()
-            lo, hi = (0, geo.shape[1]) if self.estimator is None else (start, min(start + self.h + 1, geo.shape[1]))
+            lo, hi = (0, geo.shape[1]) if self.estimator is None else (start, min(start + self.horizon_layers + 1, geo.shape[1]))
             hi = max(hi, stop)
             # Past the plate's last layer every cell is padding, whose coefficients do not
             # depend on the model: only the plate's own layers are computed.
@@ -329,7 +333,7 @@ class MpcController(SwitchedController):
         """The NLP's data for the H plate layers from ``layer`` on, started from ilt0 [K]
         (n_parts,), and its layer coefficients (the plate's, sliced, with the bias added)."""
         geo = self._geometry()
-        w = slice(layer - 1, layer - 1 + self.h)
+        w = slice(layer - 1, layer - 1 + self.horizon_layers)
         g, c = self._block(w.start, w.stop)
         bias = np.array([self.bias[p] for p in self.parts], float)
         data = PlateData(area_m2=geo.area_m2[:, w], exposure_s=geo.exposure_s[:, w],
@@ -343,8 +347,8 @@ class MpcController(SwitchedController):
 
     def _ff_window(self, part: str, layer: int) -> np.ndarray:
         """The feed-forward power [W] of the H layers from ``layer`` on (the last repeated)."""
-        ff = np.asarray(self.ff[part], float)
-        idx = np.minimum(np.arange(layer - 1, layer - 1 + self.h), len(ff) - 1)
+        ff = np.asarray(self.feedforward[part], float)
+        idx = np.minimum(np.arange(layer - 1, layer - 1 + self.horizon_layers), len(ff) - 1)
         return ff[idx]
 
     def _scaled(self, gain, offset, slope, p_ref_w, active=True):
@@ -355,9 +359,9 @@ class MpcController(SwitchedController):
         temperature by gain' dP. The window, the bias and the estimator all use this map (the
         last two through :meth:`_model_power`); arrays broadcast, ``active`` masks the cells
         without a layer (left as they are)."""
-        if self.mp.dc_gain_k_per_w is None:
+        if self.mpc.dc_gain_k_per_w is None:
             return gain, offset
-        new = np.where(active, self.mp.dc_gain_k_per_w * (1.0 - slope), gain)
+        new = np.where(active, self.mpc.dc_gain_k_per_w * (1.0 - slope), gain)
         return new, offset + (gain - new) * p_ref_w
 
     def _shifted(self, layer: int):
@@ -367,9 +371,9 @@ class MpcController(SwitchedController):
             return None, None, None
         last, x, lam_x, lam_g = self._warm
         s = layer - last
-        if s <= 0 or s >= self.h - 1:
+        if s <= 0 or s >= self.horizon_layers - 1:
             return None, None, None
-        n_p, h = self.plate.area_m2.shape[0], self.h
+        n_p, h = self.plate.area_m2.shape[0], self.horizon_layers
 
         def shift(v, width):
             v = v.reshape(n_p, width) if v.ndim == 1 else v
@@ -386,26 +390,26 @@ class MpcController(SwitchedController):
         t0 = time.perf_counter()
         self._solved_layer = layer
         self._power, self._fell_back = {}, True
-        ilt0 = np.array([self.s[p].history[-1] if self.s[p].history else self.t_ref[p] for p in self.parts], float)
+        ilt0 = np.array([self.part_states[p].history[-1] if self.part_states[p].history else self.t_ref_k[p] for p in self.parts], float)
         data, coef = self._window(layer, ilt0)
         x0, lam_x, lam_g = self._shifted(layer)
         status, solve_s, iters, cold_retry, solver = "exception", 0.0, -1, False, "ipopt"
         try:
-            sol = self.problem.solve(data, self.bounds, self.mp.weights, x0=x0, lam_x0=lam_x, lam_g0=lam_g,
-                                     time_limit_s=self.mp.budget_s, profile="mpc", coefficients=coef,
-                                     newton=self.mp.newton)
+            sol = self.problem.solve(data, self.bounds, self.mpc.weights, x0=x0, lam_x0=lam_x, lam_g0=lam_g,
+                                     time_limit_s=self.mpc.budget_s, profile="mpc", coefficients=coef,
+                                     newton=self.mpc.newton)
             solve_s, iters, solver = sol.solve_s, sol.iterations, sol.solver
-            left = self.mp.budget_s - (time.perf_counter() - t0)
+            left = self.mpc.budget_s - (time.perf_counter() - t0)
             if x0 is not None and not (sol.success or sol.status in _OK) and left > 0:
                 # An interior-point warm start can stall when the data moved (a new bias, a
                 # switch); the model's own rule is a start that rarely takes more than 10
                 # iterations, so the rest of the budget goes to a cold solve.
                 cold_retry = True
-                sol = self.problem.solve(data, self.bounds, self.mp.weights, time_limit_s=left, coefficients=coef)
+                sol = self.problem.solve(data, self.bounds, self.mpc.weights, time_limit_s=left, coefficients=coef)
                 solve_s, iters = solve_s + sol.solve_s, iters + sol.iterations
             status = sol.status + (" (warm start failed, cold)" if cold_retry else "")
             total = time.perf_counter() - t0
-            if (sol.success or sol.status in _OK) and total <= self.mp.budget_s:
+            if (sol.success or sol.status in _OK) and total <= self.mpc.budget_s:
                 self._power = {p: float(sol.power_w[i, 0]) for i, p in enumerate(self.parts)}
                 # Whether the plan dwells after this layer (the plate's dwell: every part; see
                 # heating_power); a one-layer window has no next layer to tell
@@ -413,13 +417,13 @@ class MpcController(SwitchedController):
                 self._stays_low = {p: nxt_dwell > _PLAN_DWELL_S for p in self.parts}
                 self._fell_back = False
                 self._warm = (layer, sol.x, sol.lam_x, sol.lam_g)
-                if self.mp.replan_dwell:
-                    n = min(self.h, len(self.plan_idt) - (layer - 1))
+                if self.mpc.replan_dwell:
+                    n = min(self.horizon_layers, len(self.plan_idt) - (layer - 1))
                     self.plan_idt[layer - 1: layer - 1 + n] = sol.idt_s[:n]
             else:
                 self._warm = None  # a stale start would only get staler
-                if total > self.mp.budget_s:
-                    status = f"late ({1000 * total:.0f} ms > budget {1000 * self.mp.budget_s:.0f} ms): {status}"
+                if total > self.mpc.budget_s:
+                    status = f"late ({1000 * total:.0f} ms > budget {1000 * self.mpc.budget_s:.0f} ms): {status}"
         except Exception as exc:  # a failed solve must never stop the build: the law takes over
             self._warm = None
             status = f"exception: {str(exc).splitlines()[0][:100]}"
@@ -438,29 +442,29 @@ class MpcController(SwitchedController):
         if self._fell_back or part not in self._power:
             self._fallback_parts.add(part)
             return super().heating_power(part, layer)
-        if self.mp.max_offset_k is not None and abs(self.bias[part]) > self.mp.max_offset_k:
+        if self.mpc.max_offset_k is not None and abs(self.bias[part]) > self.mpc.max_offset_k:
             self._record.setdefault("law", []).append(part)  # not a fallback: the solve was fine
             return super().heating_power(part, layer)
-        ff = float(self.ff[part][layer - 1])
-        power = float(np.clip(self._power[part], self.lo, self.hi))
-        hist, ref, last = self.s[part].history, self.t_ref[part], self.s[part].power_w
+        ff = float(self.feedforward[part][layer - 1])
+        power = float(np.clip(self._power[part], self.power_min_w, self.power_max_w))
+        hist, ref, last = self.part_states[part].history, self.t_ref_k[part], self.part_states[part].power_w
         # An interior point stops a hair inside its bounds: snap, or Algorithm 1 would not see
         # P_low (no switch to cooling) and every layer at P_high would cost the machine's pause.
-        if power <= self.lo + WINDOW_TOL_W:
+        if power <= self.power_min_w + WINDOW_TOL_W:
             # P_low switches Algorithm 1 to cooling (see MpcParams.keep_heating)
-            hot = not hist or hist[-1] > ref + self.mp.keep_heating_margin_k
-            cool = not self.mp.keep_heating or (self._stays_low.get(part, True) and hot)
-            power = self.lo if cool else self.lo + 2 * WINDOW_TOL_W
-        elif power >= self.hi - WINDOW_TOL_W:
-            power = self.hi
-        if (last is not None and last >= self.hi - 1e-9 and power < self.hi and hist
-                and ref * (1.0 - self.mp.keep_high_within_rel) < hist[-1] < ref):
-            power = self.hi
-        if last is not None and self.mp.power_filter_gain < 1 and self.lo < power < self.hi:
+            hot = not hist or hist[-1] > ref + self.mpc.keep_heating_margin_k
+            cool = not self.mpc.keep_heating or (self._stays_low.get(part, True) and hot)
+            power = self.power_min_w if cool else self.power_min_w + 2 * WINDOW_TOL_W
+        elif power >= self.power_max_w - WINDOW_TOL_W:
+            power = self.power_max_w
+        if (last is not None and last >= self.power_max_w - 1e-9 and power < self.power_max_w and hist
+                and ref * (1.0 - self.mpc.keep_high_within_rel) < hist[-1] < ref):
+            power = self.power_max_w
+        if last is not None and self.mpc.power_filter_gain < 1 and self.power_min_w < power < self.power_max_w:
             # (clipped above P_low: only the window's own P_low is Algorithm 1's switch)
-            power = float(np.clip(last + self.mp.power_filter_gain * (power - last), self.lo + 2 * WINDOW_TOL_W,
-                                  self.hi))
-        self.s[part].u_w = power - ff  # the law continues from here should a later layer fall back
+            power = float(np.clip(last + self.mpc.power_filter_gain * (power - last), self.power_min_w + 2 * WINDOW_TOL_W,
+                                  self.power_max_w))
+        self.part_states[part].u_w = power - ff  # the law continues from here should a later layer fall back
         return power
 
     def decide(self, layer: int, ilt_k: dict[str, float | None]):
@@ -478,7 +482,7 @@ class MpcController(SwitchedController):
             held = self.estimator.bound_warning()
             if held:
                 decision.notes.append(held)
-        if self.mp.bias_gain > 0:
+        if self.mpc.bias_gain > 0:
             self._record["bias_k"] = dict(self.bias)
         decision.record = {**(decision.record or {}), **self._record}  # (the feed-forward's, with a plan)
         self._prev = (layer, {p: ilt_k.get(p) for p in self.parts}, dict(decision.power_w))
@@ -504,7 +508,7 @@ class MpcController(SwitchedController):
         out = {"parts": super().state(),
                "mpc": {**self._decision_state(),
                        "warm": None if self._warm is None else [self._warm[0]] + [v.tolist() for v in self._warm[1:]],
-                       "plan_idt_s": None if not self.mp.replan_dwell else self.plan_idt.tolist()}}
+                       "plan_idt_s": None if not self.mpc.replan_dwell else self.plan_idt.tolist()}}
         if self.estimator is not None:
             out["estimator"] = self.estimator.state()
         return out
@@ -515,7 +519,7 @@ class MpcController(SwitchedController):
         self._restore_decision_state(m)
         w = m["warm"]
         self._warm = None if w is None else (int(w[0]), *(np.asarray(v, float) for v in w[1:]))
-        if self.mp.replan_dwell and m.get("plan_idt_s") is not None:
+        if self.mpc.replan_dwell and m.get("plan_idt_s") is not None:
             self.plan_idt = np.asarray(m["plan_idt_s"], float)
         if self.estimator is not None and "estimator" in state:
             self.estimator.restore(state["estimator"])
@@ -555,6 +559,6 @@ def mpc_policy(opts, cfg, ctx, plan, workspace, table, base: SwitchedController)
                        replan_dwell=opts.mpc_replan_dwell, dc_gain_k_per_w=dc,
                        newton=opts.mpc_solver == "newton", max_offset_k=opts.mpc_max_offset_k)
     est = ConductanceEstimator(mf.model, mf.constants) if opts.online_model else None
-    return MpcController(base.parts, base.t_ref, base.ff, base.plan_idt, base.model, base.p, base.lo, base.hi,
+    return MpcController(base.parts, base.t_ref_k, base.feedforward, base.plan_idt, base.model, base.params, base.power_min_w, base.power_max_w,
                          plate=grid, mat=mf.constants, model=mf.model, mpc=params,
                          power_nominal_w=cfg.process.power_nominal_w, max_idt_s=cfg.machine.max_idt_s, estimator=est)

@@ -76,7 +76,7 @@ class Reader:
     def __init__(self, ctx: RunContext, params: cam.CameraParams):
         self.ctx = ctx
         self.params = params
-        self.hom = cam.camera_homography(params)
+        self.homography = cam.camera_homography(params)
         self.calib = cam.calibration(params, "powder")
         self._layer = -1
         self._rois: tuple = ()
@@ -88,7 +88,7 @@ class Reader:
             for p in self.ctx.parts:
                 loops = self.ctx.loops[p][min(layer, len(self.ctx.loops[p])) - 1]
                 try:
-                    rois.append(cam.roi_from_section(p, loops, self.hom, self.params))
+                    rois.append(cam.roi_from_section(p, loops, self.homography, self.params))
                 except cam.RoiError as exc:
                     unreadable[p] = exc.message
             self._rois = (tuple(rois), unreadable)

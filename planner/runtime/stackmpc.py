@@ -55,11 +55,11 @@ class StackMpcController(MpcController):
         self._stacks = stacks  # the parts' geometry, plate order (the systems again for new parameters)
         self._mat = mat
         self.stack_model = stack_model
-        self.mp = mpc
+        self.mpc = mpc
         self.estimator = refit
         self.max_idt_s = max_idt_s
         n_p, n_l = plate.shape
-        self.h = window_layers(mpc.horizon, n_l - self.p.buffer_layers, least=1)
+        self.horizon_layers = window_layers(mpc.horizon, n_l - self.params.buffer_layers, least=1)
         self.stepper = st.PlateStepper(plate.systems, plate.recoat_s, n_l)
         self.history = PlateHistory.empty(plate.exposure_s.T.copy(), plate.other_laser_s.T.copy())
         self.pauses = np.zeros(n_l)  # the machine's pause before each plate layer [s] (applied)
@@ -75,7 +75,7 @@ class StackMpcController(MpcController):
         n_p, n_l = self.sp.shape
         out = np.empty((n_p, n_l))
         for i, p in enumerate(self.parts):
-            ff = np.asarray(self.ff[p], float)
+            ff = np.asarray(self.feedforward[p], float)
             out[i] = ff[np.minimum(np.arange(n_l), len(ff) - 1)]
         return out
 
@@ -95,7 +95,7 @@ class StackMpcController(MpcController):
         self._ahead_idt = np.asarray(ref.idt_s, float)
         off = sp.other_laser_s + sp.recoat_s
         self._maps = [window_maps(sys_, ref, j, sp.exposure_s[j], off[j], self._ahead_idt, sp.controller_pause_s,
-                                  self.h)
+                                  self.horizon_layers)
                       for j, sys_ in enumerate(sp.systems)]
 
     def _set_model(self, model: st.StackModel) -> None:
@@ -153,8 +153,8 @@ class StackMpcController(MpcController):
             pred = float(self.stepper.states_k[j][0])
             model_ilt[part] = round(pred, 3)
             y = ilt_k.get(part)
-            if y is not None and self.mp.bias_gain > 0 and layer >= 2:
-                self.bias[part] += self.mp.bias_gain * ((float(y) - pred) - self.bias[part])
+            if y is not None and self.mpc.bias_gain > 0 and layer >= 2:
+                self.bias[part] += self.mpc.bias_gain * ((float(y) - pred) - self.bias[part])
         self._record["ilt_model_k"] = model_ilt
         if self.estimator is not None:
             measured = int(np.isfinite(self.history.ilt_k[:i]).any(axis=1).sum())
@@ -181,15 +181,15 @@ class StackMpcController(MpcController):
                 n_own = len(self.sp.systems[j])
                 if i >= n_own or not self.sp.active[j, i]:
                     continue
-                h = min(self.h, n_own - i)
+                h = min(self.horizon_layers, n_own - i)
                 tracked = i + 1 + np.arange(h) < n_own
                 if not tracked.any():  # the part's last layer: nothing after it to hold
                     self._power[part] = float(self.feedforward_w(part, layer))
                     continue
-                last = self.s[part].power_w
+                last = self.part_states[part].power_w
                 last = float(self.feedforward_w(part, layer)) if last is None else float(last)
-                args = (self._maps[j], i, h, self.stepper.states_k[j], float(self.t_ref[part]), float(self.bias[part]),
-                        last, self.sp.exposure_s[j, i:i + h], self.lo, self.hi, self.mp.weights, tracked,
+                args = (self._maps[j], i, h, self.stepper.states_k[j], float(self.t_ref_k[part]), float(self.bias[part]),
+                        last, self.sp.exposure_s[j, i:i + h], self.power_min_w, self.power_max_w, self.mpc.weights, tracked,
                         self._warm_start(part, layer, h), False, WITHIN_REL)
                 # A changed power costs the machine's pause before the exposure, a held one does not:
                 # both are solved, the better taken.
@@ -207,12 +207,12 @@ class StackMpcController(MpcController):
         except Exception as exc:  # a failed solve must never stop the build: the law takes over
             ok, status = False, f"exception: {str(exc).splitlines()[0][:100]}"
         total = time.perf_counter() - t0
-        if ok and total <= self.mp.budget_s:
+        if ok and total <= self.mpc.budget_s:
             self._fell_back = False
         else:
             self._power = {}
             if ok:
-                status = f"late ({1000 * total:.0f} ms > budget {1000 * self.mp.budget_s:.0f} ms): {status}"
+                status = f"late ({1000 * total:.0f} ms > budget {1000 * self.mpc.budget_s:.0f} ms): {status}"
         self.last_timing = {"solve_s": solve_s, "total_s": total, "iterations": iters, "status": status, "warm": warm,
                             "solver": "projected-newton"}
         self._record["mpc"] = {"status": status, "solver": "projected-newton", "solve_ms": round(1000 * solve_s, 3),
@@ -269,9 +269,9 @@ def stack_mpc_policy(cfg, params: MpcParams, mf, table, plate, other_laser_s, on
     stacks = [st.PartStack.from_table(table, p) for p in parts]
     systems = [st.stack_system(s, mf.stack.params, mf.constants, mf.stack.layout) for s in stacks]
     sp = StackPlate(systems, plate.exposure_s, other_laser_s, plate.active,
-                    np.array([base.t_ref[p] for p in parts], float), base.p.buffer_layers, mf.constants.recoat_s,
+                    np.array([base.t_ref_k[p] for p in parts], float), base.params.buffer_layers, mf.constants.recoat_s,
                     cfg.machine.controller_pause_s)
     refit = StackRefit(mf.stack, mf.constants, stacks, parts) if online else None
-    return StackMpcController(base.parts, base.t_ref, base.ff, base.plan_idt, base.model, base.p, base.lo, base.hi,
+    return StackMpcController(base.parts, base.t_ref_k, base.feedforward, base.plan_idt, base.model, base.params, base.power_min_w, base.power_max_w,
                               plate=sp, stacks=stacks, mat=mf.constants, stack_model=mf.stack, mpc=params,
                               max_idt_s=cfg.machine.max_idt_s, refit=refit)

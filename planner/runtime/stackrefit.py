@@ -38,7 +38,7 @@ class StackRefit:
         self.mat = mat
         self.stacks = stacks
         self.parts = parts
-        self.p = params
+        self.settings = params
         self.refits = 0
         self.last_refit_layer = 0
         self.at_bound: dict[str, int] = {}  # parameter -> layer from which it has sat on its range
@@ -52,9 +52,9 @@ class StackRefit:
 
     def due(self, layer: int, measured_layers: int) -> bool:
         self.layer = layer
-        if measured_layers < self.p.min_layers:
+        if measured_layers < self.settings.min_layers:
             return False
-        return layer - self.last_refit_layer >= self.p.every_layers
+        return layer - self.last_refit_layer >= self.settings.every_layers
 
     def refit(self, layer: int, history: "PlateHistory", fused_at_s: np.ndarray, pause_s_each: np.ndarray) -> bool:
         """Refit on the build up to plate layer ``layer`` - 1 (1-based, complete with dwell);
@@ -79,7 +79,7 @@ class StackRefit:
                 pre_idt_k=history.pre_idt_k[sl, j], rows=np.arange(own), pause_s=pause_s_each[sl],
                 fused_at_s=fused_at_s[sl]))
         try:
-            fit = fit_stack(runs, self.mat, self.model, prior=(self.p.prior_sd_log, self.p.noise_k))
+            fit = fit_stack(runs, self.mat, self.model, prior=(self.settings.prior_sd_log, self.settings.noise_k))
         except PlannerError:
             return False
         self.refits += 1
@@ -96,7 +96,7 @@ class StackRefit:
         """A warning, once per stay, when a parameter has sat on its range for more than
         ``bound_layers`` layers; None otherwise."""
         for name, since in self.at_bound.items():
-            if self.layer - since > self.p.bound_layers and name not in self.warned:
+            if self.layer - since > self.settings.bound_layers and name not in self.warned:
                 self.warned.add(name)
                 lo, hi = st.PARAM_RANGES[name]
                 v = float(getattr(self.model.params, name))

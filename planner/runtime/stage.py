@@ -544,7 +544,7 @@ def _camera_loss(opts: RunOptions, cfg: Config, policy) -> CameraLoss:
         if getattr(policy, "plan_dwell_s", None) is None:
             raise PlannerError("--on-camera-loss plan: there is no plan.csv to build on when the camera is lost; run "
                                "`planner optimize` first, or give --on-camera-loss stop")
-        plan = (policy.ff, policy.plan_dwell_s)
+        plan = (policy.feedforward, policy.plan_dwell_s)
     return CameraLoss(limit=cfg.controller.camera_loss_layers, action=action, plan=plan)
 
 

@@ -58,7 +58,7 @@ class ExternalMachine:
         self.name = Path(argv[0]).name
         self.info: pm.MachineInfo | None = None
         self._id = 0
-        self._t = 0.0
+        self._last_time_s = 0.0
         self._t_mono = time.monotonic()
         self._next = 1
         self._failed = False
@@ -195,13 +195,13 @@ class ExternalMachine:
                 raise MachineError(f"{self._who}: {exc.message}") from None
             if "time_s" in res:
                 t = float(res["time_s"])
-                if t < self._t - CLOCK_SLACK_S and op not in ("hello", "start"):
+                if t < self._last_time_s - CLOCK_SLACK_S and op not in ("hello", "start"):
                     # Layer times, dwells and the build time are differences of the machine's
                     # clock: one that goes back journals impossible layers (issue 18).
                     self._failed = True
-                    raise MachineError(f"{self._who}: {where}: time_s {t:g} s is {self._t - t:g} s before the last "
-                                       f"reply's {self._t:g} s: the machine's clock must not go backwards")
-                self._t = t
+                    raise MachineError(f"{self._who}: {where}: time_s {t:g} s is {self._last_time_s - t:g} s before the last "
+                                       f"reply's {self._last_time_s:g} s: the machine's clock must not go backwards")
+                self._last_time_s = t
                 self._t_mono = time.monotonic()
             return res
 
@@ -269,10 +269,10 @@ class ExternalMachine:
             self._failed = True
             raise MachineError(f"{self._who}: ran layer {res['layer']}, asked for layer {k}")
         times = [float(res[f]) for f in ("t_start_s", "t_exposed_s", "t_recoated_s")]
-        if not times[0] <= times[1] <= times[2] <= self._t + CLOCK_SLACK_S:
+        if not times[0] <= times[1] <= times[2] <= self._last_time_s + CLOCK_SLACK_S:
             self._failed = True
             raise MachineError(f"{self._who}: run_layer (layer {k}): t_start_s {times[0]:g}, t_exposed_s {times[1]:g}, "
-                               f"t_recoated_s {times[2]:g} and time_s {self._t:g} s are not in order: the machine's "
+                               f"t_recoated_s {times[2]:g} and time_s {self._last_time_s:g} s are not in order: the machine's "
                                "clock must not go backwards")
         self._next = k + 1
         return LayerDone(k, *times)
@@ -302,8 +302,8 @@ class ExternalMachine:
 
     def now_s(self) -> float:
         if self.info is not None and self.info.clock == "real":
-            return self._t + (time.monotonic() - self._t_mono)
-        return self._t
+            return self._last_time_s + (time.monotonic() - self._t_mono)
+        return self._last_time_s
 
     def state(self) -> bytes | None:
         if not self.info.state:

@@ -43,19 +43,19 @@ class VirtualMachine:
         self.params = params or VirtualParams(recoat_s=latencies.recoat_s)
         self.plate = VirtualPlate(table, self.params, seed)
         self.seed = int(seed)
-        self.lat = latencies
+        self.latencies = latencies
         self.order = list(order or table.parts)
         self.loops = loops_by_layer
-        self.cp = camera_params or cam.CameraParams()
-        self.hom = cam.camera_homography(self.cp)
-        self.calib = cam.calibration(self.cp, "powder")
-        self.background = cam.make_background(self.hom, self.calib, self.cp)
-        n = self.cp.width_px * self.cp.height_px
+        self.camera_params = camera_params or cam.CameraParams()
+        self.homography = cam.camera_homography(self.camera_params)
+        self.calib = cam.calibration(self.camera_params, "powder")
+        self.background = cam.make_background(self.homography, self.calib, self.camera_params)
+        n = self.camera_params.width_px * self.camera_params.height_px
         bank_rng = np.random.default_rng([self.seed, 0x5EED])
         # Noise of noise_bank_frames frames, already scaled; a frame adds a window of it at an
         # offset drawn from (seed, layer, snapshot), so every frame is reproducible on its own.
-        self._bank = bank_rng.standard_normal(n * (self.cp.noise_bank_frames + 1), dtype=np.float32)
-        self._bank *= np.float32(self.cp.noise_k)
+        self._bank = bank_rng.standard_normal(n * (self.camera_params.noise_bank_frames + 1), dtype=np.float32)
+        self._bank *= np.float32(self.camera_params.noise_k)
         self._bg_min = float(self.background.deviation_radiant_k.min())
         self._bg_max = float(self.background.deviation_radiant_k.max())
         self.faults = faults
@@ -85,9 +85,9 @@ class VirtualMachine:
                                    f"[{self.power_min_w:g}, {self.power_max_w:g}] W")
         changed = self._power is not None and any(abs(power_w[q] - self._power.get(q, np.nan)) > 1e-9 for q in power_w)
         self._power = dict(power_w)
-        if changed and self.lat.pause_s > 0:
-            self.plate.wait(self.lat.pause_s)
-            return self.lat.pause_s
+        if changed and self.latencies.pause_s > 0:
+            self.plate.wait(self.latencies.pause_s)
+            return self.latencies.pause_s
         return 0.0
 
     def run_layer(self) -> LayerDone:
@@ -98,7 +98,7 @@ class VirtualMachine:
             if self.plate.layers_done(part) < self.plate.n_layers(part):
                 self.plate.expose(part, float(self._power[part]), self.support_power_w)
         t1 = self.plate.time_s
-        self.plate.recoat(self.lat.recoat_s)
+        self.plate.recoat(self.latencies.recoat_s)
         self._layer += 1
         self._seq = 0
         return LayerDone(self._layer, t0, t1, self.plate.time_s)
@@ -157,7 +157,7 @@ class VirtualMachine:
             for part in self.table.parts:
                 loops = self.loops[part]
                 try:
-                    rois.append(cam.roi_from_section(part, loops[min(k, len(loops)) - 1], self.hom, self.cp))
+                    rois.append(cam.roi_from_section(part, loops[min(k, len(loops)) - 1], self.homography, self.camera_params))
                 except cam.RoiError:
                     pass  # too small for the camera to resolve: it sees powder there
             self._rois = tuple(rois)
@@ -168,8 +168,8 @@ class VirtualMachine:
         surface = self.plate.surface_k()
         powder = self.params.powder_far_temperature_k
         frame = cam.render_frame(self.rois(), surface, powder, self.calib, None, noise_k=0.0,
-                                 background=self.background, params=self.cp)
-        if self.cp.noise_k > 0:
+                                 background=self.background, params=self.camera_params)
+        if self.camera_params.noise_k > 0:
             rng = np.random.default_rng([self.seed, self._layer, self._seq])
             n = frame.size
             start = int(rng.integers(0, self._bank.size - n + 1))
@@ -177,8 +177,8 @@ class VirtualMachine:
             # Clip to the camera's range only where a value can reach it (10 sigma of noise):
             # a full-frame clip per snapshot would double the cost of a frame.
             temps = [self.calib.radiant_k(t) for t in surface.values()] + [self.calib.radiant_k(powder)]
-            margin = 10 * self.cp.noise_k
-            if max(temps) + self._bg_max + margin >= self.cp.range_max_k or \
-                    min(temps) + self._bg_min - margin <= self.cp.range_min_k:
-                np.clip(frame, np.float32(self.cp.range_min_k), np.float32(self.cp.range_max_k), out=frame)
+            margin = 10 * self.camera_params.noise_k
+            if max(temps) + self._bg_max + margin >= self.camera_params.range_max_k or \
+                    min(temps) + self._bg_min - margin <= self.camera_params.range_min_k:
+                np.clip(frame, np.float32(self.camera_params.range_min_k), np.float32(self.camera_params.range_max_k), out=frame)
         return frame

@@ -357,7 +357,7 @@ class VirtualPlate:
             "has_recoat": np.array(bool(self.last_recoat_k)),
             "has_coef": np.array(self._coef is not None),
             "tf": self._coef["tf"].copy() if self._coef is not None else np.zeros(0),
-            "S": self._S.copy(),
+            "S": self._t_integral_ks.copy(),
             "tau": np.array(self._tau),
             "loss_clock_s": np.array(self._loss_clock_s),
         }
@@ -395,7 +395,7 @@ class VirtualPlate:
             self.T = a["tf"].astype(float).copy()
             self._freeze()  # the very coefficients the saved run was stepping with
             self.T = live
-        self._S = a["S"].astype(float).copy()
+        self._t_integral_ks = a["S"].astype(float).copy()
         self._tau = float(a["tau"])
 
     # ------------------------------------------------------------------------------------------
@@ -501,7 +501,7 @@ class VirtualPlate:
             self._loc_p.append(ip)
             offset += n_loc
         n = offset
-        self.n = n
+        self.n_nodes = n
         cat = lambda j: np.concatenate([pa[j] for pa in parts_arrays])  # noqa: E731
         self.mass, rg, rl, side, self.T, self._powder = (cat(j) for j in range(6))
         self._present = self.mass > 0.0
@@ -513,26 +513,26 @@ class VirtualPlate:
         self._gpw = np.where(self._solid, h_pw * side, 0.0)
         ia = np.concatenate([l[0] for l in links]).astype(np.int64)
         ib = np.concatenate([l[1] for l in links]).astype(np.int64)
-        self._ia, self._ib = ia, ib
-        self._ra = np.concatenate([l[2] for l in links])
-        self._rb = np.concatenate([l[3] for l in links])
+        self._link_from, self._link_to = ia, ib
+        self._link_res_from = np.concatenate([l[2] for l in links])
+        self._link_res_to = np.concatenate([l[3] for l in links])
         self._ginv = np.concatenate([l[4] for l in links])
         off = ib - ia
         self._band = band
         self._band_sel = [(o, np.flatnonzero(off == o)) for o in range(1, band + 1)]
         if band == 1:
             self._e_pos = ia[self._band_sel[0][1]]
-        self._ip = ip_ = np.array([q[0] for q in plate], dtype=np.int64)
+        self._plate_nodes = ip_ = np.array([q[0] for q in plate], dtype=np.int64)
         self._rpl = np.array([q[1] for q in plate])
-        self._it = np.array([q[0] for q in top], dtype=np.int64)
+        self._top_nodes = np.array([q[0] for q in top], dtype=np.int64)
         self._area_top = np.array([q[1] for q in top])
-        self._top_row = {int(j): r for r, j in enumerate(self._it)}
-        self._eps_top = np.where(self._powder[self._it], p.emissivity_powder, p.emissivity_solid)
+        self._top_row = {int(j): r for r, j in enumerate(self._top_nodes)}
+        self._eps_top = np.where(self._powder[self._top_nodes], p.emissivity_powder, p.emissivity_solid)
         # plate and top entries are few (one or two per part): plain Python rows are cheaper
         self._plate_rows = [(int(j), float(r), float(self._rl[j]), int(self._owner[j])) for j, r in zip(ip_, self._rpl)]
         self._top_rows = [
             [int(j), float(a), float(e), float(self._rhi[j]), int(self._owner[j])]
-            for j, a, e in zip(self._it, self._area_top, self._eps_top)
+            for j, a, e in zip(self._top_nodes, self._area_top, self._eps_top)
         ]
         self._ns_idx = np.flatnonzero(~self._solid)
         self._ns_k = self._kpow[self._ns_idx]
@@ -540,7 +540,7 @@ class VirtualPlate:
         # Nodes whose temperature swings within a layer: the top two of every region (laser,
         # fresh powder). Deeper nodes move slowly and are refrozen at every layer's rebuild.
         watch = set()
-        for j in self._it.tolist():
+        for j in self._top_nodes.tolist():
             watch.add(j)
             below = j - (2 if self._stacks[int(self._owner[j])].has_supports else 1)
             if below >= 0 and self._owner[below] == self._owner[j]:
@@ -550,7 +550,7 @@ class VirtualPlate:
             self._gfull_pos = self._e_pos
         self._coef = None
         self._fact = None
-        self._S = np.zeros(n)
+        self._t_integral_ks = np.zeros(n)  # the integral of T over time since the freeze [K s]: the losses are linear in it
         self._tau = 0.0
 
     def _aged_side(self, i: int, nd: dict, contour: str, plain: np.ndarray) -> np.ndarray:
@@ -670,8 +670,8 @@ class VirtualPlate:
         k = p.conductivity_w_per_m_k + p.conductivity_slope_w_per_m_k2 * tf
         k[self._ns_idx] = self._ns_k
         C = self.mass * (p.specific_heat_j_per_kg_k + p.specific_heat_slope_j_per_kg_k2 * tf) + self._cdummy
-        ia, ib, n = self._ia, self._ib, self.n
-        G = 1.0 / (self._ra / k[ia] + self._rb / k[ib] + self._ginv)
+        ia, ib, n = self._link_from, self._link_to, self.n_nodes
+        G = 1.0 / (self._link_res_from / k[ia] + self._link_res_to / k[ib] + self._ginv)
         kd = self._gpw + np.bincount(ia, G, n) + np.bincount(ib, G, n)
         fb = self._gpw_far.copy()
         # Boundary rows: each loss is linear in its node temperature, loss = w T - b [W].
@@ -714,11 +714,11 @@ class VirtualPlate:
         bh = _BETA * h
         d = c["C"] + bh * c["kd"]
         G = c["G"]
-        n = self.n
+        n = self.n_nodes
         if n <= self._band:  # the first layer: a 1x1 or 2x2 system
             mat = np.diag(d)
             for _, sel in self._band_sel:
-                mat[self._ib[sel], self._ia[sel]] = mat[self._ia[sel], self._ib[sel]] = -bh * G[sel]
+                mat[self._link_to[sel], self._link_from[sel]] = mat[self._link_from[sel], self._link_to[sel]] = -bh * G[sel]
             self._fact = (h, "dense", np.linalg.inv(mat))
         elif self._band == 1:
             e = np.zeros(n - 1)
@@ -730,7 +730,7 @@ class VirtualPlate:
         else:
             ab = np.zeros((self._band + 1, n))
             ab[0] = d
-            ia = self._ia
+            ia = self._link_from
             for o, sel in self._band_sel:
                 ab[o, ia[sel]] = -bh * G[sel]
             cb, info = lapack.dpbtrf(ab, lower=1)
@@ -752,12 +752,12 @@ class VirtualPlate:
             if self._tau > 0.0:
                 self._acc[2:] += self._pending()
             self.T = self._true_t()
-        self._S = np.zeros(self.n)
+        self._t_integral_ks = np.zeros(self.n_nodes)
         self._tau = 0.0
 
     def _pending(self) -> np.ndarray:
         """Losses [J] per channel (plate, powder, convection, radiation) and part since the freeze."""
-        c, S, tau, npart = self._coef, self._S, self._tau, len(self.parts)
+        c, S, tau, npart = self._coef, self._t_integral_ks, self._tau, len(self.parts)
         out = np.zeros((4, npart))
         for j, g, b, owner in c["plate"]:
             out[0, owner] += g * S[j] - b * tau
@@ -788,8 +788,8 @@ class VirtualPlate:
             r[:-1] += gf * T[1:]
             r[1:] += gf * T[:-1]
         else:
-            G, ia, ib = c["G"], self._ia, self._ib
-            r += np.bincount(ia, G * T[ib], self.n) + np.bincount(ib, G * T[ia], self.n)
+            G, ia, ib = c["G"], self._link_from, self._link_to
+            r += np.bincount(ia, G * T[ib], self.n_nodes) + np.bincount(ib, G * T[ia], self.n_nodes)
         if node >= 0:
             r[node] += watts
         bh = _BETA * h
@@ -798,7 +798,7 @@ class VirtualPlate:
         if h > _MIN_STEP_S and _drift(x2, None, self._watch) > p.max_change_k:
             return False
         # losses are linear in T while frozen: integrate T with the scheme's stage weights
-        S = self._S
+        S = self._t_integral_ks
         S += h * T
         S += (h * _W_G) * x1
         S += (h * _W_1) * x2

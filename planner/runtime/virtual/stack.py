@@ -42,8 +42,8 @@ class Stack:
     """The nodes of one part, bottom to top, as Python lists (cheap to append and merge)."""
 
     def __init__(self, geometry: dict[str, np.ndarray], params: VirtualParams):
-        self.g = geometry
-        self.p = params
+        self.geometry = geometry
+        self.params = params
         self.n_layers = len(geometry["area_m2"])
         self.has_supports = bool(np.any(geometry["support_area_m2"] > 0.0))
         self.nodes: dict[str, list] = {f: [] for f in FIELDS}
@@ -52,7 +52,7 @@ class Stack:
 
     def add_layer(self, k: int, t_k: float) -> None:
         """Append layer k (1-based) on top as one node at temperature t_k [K] (both regions)."""
-        g, rho, t = self.g, self.p.density_kg_per_m3, self.g["layer_m"]
+        g, rho, t = self.geometry, self.params.density_kg_per_m3, self.geometry["layer_m"]
         a, s = float(g["area_m2"][k - 1]), float(g["support_area_m2"][k - 1])
         nd = self.nodes
         nd["lo"].append(k)
@@ -78,10 +78,10 @@ class Stack:
 
     def allowed_layers(self, depth: int) -> int:
         """Most layers a node whose top lies ``depth`` layers below the top layer may hold."""
-        extra = depth - int(self.p.fine_layers)
-        if extra < 0 or self.p.merge_growth == 0.0:
+        extra = depth - int(self.params.fine_layers)
+        if extra < 0 or self.params.merge_growth == 0.0:
             return 1
-        return 1 + int(self.p.merge_growth * extra)
+        return 1 + int(self.params.merge_growth * extra)
 
     def merge(self) -> int:
         """Merge neighbouring deep nodes where :meth:`allowed_layers` permits; returns the count.
@@ -104,7 +104,7 @@ class Stack:
 
     def _merge_pair(self, a: int, b: int) -> None:
         """Merge node b (above) into node a (below)."""
-        nd, p = self.nodes, self.p
+        nd, p = self.nodes, self.params
         for r in ("p", "s"):
             ma, mb = nd["m_" + r][a], nd["m_" + r][b]
             m = ma + mb
