@@ -26,7 +26,7 @@ buffer 100 layers), for a 200-layer window and for the full remaining horizon (9
 Every layer after the buffer is one step of the receding horizon, warm-started from the
 previous layer's solution shifted by one (what a run of heating layers does; the statistics
 are over these, and the first step, which has nothing to start from, is printed apart): the "machine"
-is the planning model itself with 1.5 K of camera noise (domain.md, "Camera"), cooling to
+is the planning model itself with 1.5 K of camera noise (docs/domain.md, "The camera"), cooling to
 T_ref after the recoat wherever the model's pre-dwell temperature is above it (what the
 cooling mode's snapshots do). Per layer:
 

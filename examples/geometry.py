@@ -1,4 +1,4 @@
-"""Closed forms of the example parts (domain.md, "Test geometries"); all lengths in mm.
+"""Closed forms of the example parts (docs/domain.md, "Test geometries"); all lengths in mm.
 
 Every part is centred on x = y = 0 and stands on the plate z = 0. The pyramid and the totem
 are square in plan, so each is fully described by its side length side(z) [mm]; the section

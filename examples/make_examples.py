@@ -2,7 +2,7 @@
 
     python examples/make_examples.py [--out examples/stl]
 
-Writes, all centred on x = y = 0 and standing on z = 0 (domain.md, "Test geometries"):
+Writes, all centred on x = y = 0 and standing on z = 0 (docs/domain.md, "Test geometries"):
 
 - ``inverted_pyramid.stl``: inverted square frustum, 10 mm tall, all four side faces at a
   45 deg overhang, bottom 4 mm x 4 mm. side(z) = 4 + 2 z mm, area(z) = (4 + 2 z)^2 mm^2

@@ -39,7 +39,7 @@ _BUILD_T_WHY = "a build's temperatures lie between 0 C and 2000 K (above the mel
 
 @dataclass(frozen=True)
 class Material:
-    """Lumped top-element model constants (domain.md, "Planning model"), 316L."""
+    """Lumped top-element model constants (docs/domain.md, "The planning model"), 316L."""
 
     # The bounds keep c_p rho dl (the element's heat capacity) and h in what metals and a gas
     # flow can have, so that the model's exponentials neither overflow nor lose every digit.
@@ -71,7 +71,7 @@ _POWER_WHY = "an LPBF laser delivers up to a few kW"
 
 @dataclass(frozen=True)
 class Process:
-    """Scan strategy and process window (domain.md, "Process parameters")."""
+    """Scan strategy and process window (docs/domain.md, "Process parameters")."""
 
     layer_thickness_mm: float = _key(0.03, "powder layer thickness", 0.0, 1.0, lo_open=True)
     hatch_spacing_mm: float = _key(0.1, "distance between hatch vectors", 0.001, 10.0,
@@ -98,7 +98,7 @@ MAX_IDT_LIMIT_S = 3600.0
 
 @dataclass(frozen=True)
 class Machine:
-    """Timings of the machine (domain.md, "Runtime")."""
+    """Timings of the machine (docs/domain.md, "The switched controller")."""
 
     recoat_s: float = _key(10.5, "recoating time tau_c", 0.0, 3600.0,
                            why="a recoat takes seconds; more than an hour is a typo (minutes? milliseconds?)")
@@ -116,7 +116,7 @@ class Machine:
 
 @dataclass(frozen=True)
 class Supports:
-    """Breakaway line supports (domain.md, "Test geometries")."""
+    """Breakaway line supports (docs/domain.md, "Test geometries")."""
 
     # Walls or gaps near 0 would fill the area under an overhang with ever more walls.
     wall_mm: float = _key(0.4, "thickness of one support wall", 0.01, 10.0,
@@ -157,7 +157,7 @@ class Optimize:
 
 @dataclass(frozen=True)
 class Controller:
-    """The switched heating/cooling controller (planner run --closed-loop), domain.md "Runtime"."""
+    """The switched heating/cooling controller (planner run --closed-loop), docs/domain.md, "The switched controller"."""
 
     buffer_layers: int = _key(100, "layers at the feed-forward power before the controller starts", 0, 100000)
     # w = 1, alpha = 0.3: the same tracking as w = 3, alpha = 0.5 with less than half the power
@@ -385,7 +385,7 @@ def to_toml(cfg: Config, commented: bool = False) -> str:
     if commented:
         lines += [
             "# planner configuration. Every key names its unit; delete a key to use the default.",
-            "# Built-in defaults: 316L on the machine of Kavas et al. (see domain.md).",
+            "# Built-in defaults: 316L on the machine of Kavas et al. (docs/domain.md).",
             "",
         ]
     for name, section in cfg.all_sections().items():

@@ -1,6 +1,6 @@
 """What "within 1 %" means, once for every stage: a layer is within the band when its ILT is
-within 1 % of T_ref, |ILT - T_ref| / T_ref <= 0.01, both in kelvin (domain.md, "Results to
-reproduce in kind"). The plan, the run's metrics and the report's figures all count with it."""
+within 1 % of T_ref, |ILT - T_ref| / T_ref <= 0.01, both in kelvin (docs/domain.md, "The paper's
+results"). The plan, the run's metrics and the report's figures all count with it."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The example parts against their closed forms (domain.md, "Test geometries").
+"""The example parts against their closed forms (docs/domain.md, "Test geometries").
 
 Volumes are checked with the exact frustum formula V = h/3 (A1 + A2 + sqrt(A1 A2)) per
 section; the side lengths at the break points against numbers worked out by hand from the

@@ -229,7 +229,7 @@ def test_totem_transitions(examples_dir, tmp_path):
 
     t = LayerTable.from_csv(tmp_path / "layers.csv")
     s = sections(t.layer, t.area_mm2)
-    # three diverging sections and two converging ones (domain.md), equal heights of ~6 mm
+    # three diverging sections and two converging ones (docs/domain.md, "Test geometries"), equal heights of ~6 mm
     assert s.kind == (DIVERGING, CONVERGING, DIVERGING, CONVERGING, DIVERGING)
     assert np.all(np.abs(s.transitions - np.array([334, 500, 667, 834])) <= 2)
 

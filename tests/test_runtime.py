@@ -50,7 +50,7 @@ def test_uncontrolled_run_journal_and_metrics(pyramid_ws):
     assert s["energy_kj"] == pytest.approx(np.sum(pl["energy_j"]) / 1000)
     assert s["build_time_h"] == pytest.approx(layers["t_end_s"][-1] / 3600)
     assert meta["seed"] == 0 and meta["layers_sha256"]
-    # the ILT rises through the overhang (domain.md): far above the start at the top
+    # the ILT rises through the overhang (docs/domain.md, "The process"): far above the start at the top
     assert np.nanmean(ilt[-20:]) > np.nanmean(ilt[40:60]) + 150
     # journal is WAL
     con = sqlite3.connect(path)

@@ -1,4 +1,4 @@
-"""Line supports against the inverted pyramid's closed form (domain.md, "Test geometries").
+"""Line supports against the inverted pyramid's closed form (docs/domain.md, "Test geometries").
 
 The pyramid (examples/geometry.py) has side(z) = 4 + 2 z mm, so its face towards -x is the
 plane z = -x - 2 over the trapezoid x in [-12, -2], |y| <= -x, and likewise for the other

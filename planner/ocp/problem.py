@@ -1,4 +1,4 @@
-"""The feed-forward plan as a CasADi NLP (domain.md, "Feed-forward plan").
+"""The feed-forward plan as a CasADi NLP (docs/domain.md, "The feed-forward plan").
 
 Decisions, for a plate of P parts and N plate layers (cells are (part, layer), part-major):
 

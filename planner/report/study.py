@@ -1,5 +1,5 @@
 """`planner study supports PART.stl`: the paper's supported-against-unsupported comparison as one
-command (Kavas et al., "Supported versus unsupported overhangs"; domain.md).
+command (Kavas et al., "Supported versus unsupported overhangs"; docs/domain.md, "The paper's results").
 
 The part is sliced twice, into two sub-workspaces of WORK/study-supports/: ``unsupported`` (no
 supports) and ``supported`` (generated breakaway line supports, config section [supports]).

@@ -1,6 +1,6 @@
 """The thermal camera: geometry, regions of interest, calibration, synthetic frames, reading ILT.
 
-What the runtime needs from a camera (domain.md, "Camera"; docs/camera.md): each part's ILT
+What the runtime needs from a camera (docs/domain.md, "The camera"; docs/camera.md): each part's ILT
 is the mean of the calibrated signal over its region of interest (ROI) in a frame taken after
 recoating, i.e. through a fresh powder layer.
 
@@ -57,7 +57,7 @@ class RoiError(PlannerError):
 
 @dataclass(frozen=True)
 class CameraParams:
-    """The thermal camera (InfraTec HD800, quarter frame; domain.md "Camera"), its ROIs,
+    """The thermal camera (InfraTec HD800, quarter frame; docs/domain.md, "The camera"), its ROIs,
     calibration, fault thresholds, and the synthetic camera of the virtual machine."""
 
     # --- geometry (Kavas et al.: 74 deg to the plate, lens 42 cm from the plate centre) ------

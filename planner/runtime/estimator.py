@@ -32,7 +32,7 @@ def _g_and_steps(g: float) -> tuple[np.ndarray, float]:
 class EstimatorParams:
     forgetting: float = 0.98  # lambda: memory of ~1 / (1 - lambda) = 50 layers
     method: str = "residual"  # "residual" or "g" (see ConductanceEstimator)
-    noise_k: float = 1.5  # camera accuracy [K] (domain.md, "Camera"): the measurement's scale
+    noise_k: float = 1.5  # camera accuracy [K] (docs/domain.md, "The camera"): the measurement's scale
     prior_rel: float = 0.5  # initial standard deviation of each parameter, relative to |G| at A_REF
     # Box on the parameters [W/K, W m^2/K]: G of a few mm^2 to a few cm^2 of steel on steel is
     # 1e-4 .. 1e-1 W/K (the default model: 4.5e-3 at large areas).

@@ -1,4 +1,4 @@
-"""Run metrics in the paper's form (domain.md, "Results to reproduce in kind").
+"""Run metrics in the paper's form (docs/domain.md, "The paper's results").
 
 A layer is "within 1 %" when |ILT - T_ref| / T_ref <= 0.01 with temperatures in kelvin;
 the rise time is the first layer that is within 1 %. Layers count from 1.

@@ -1,6 +1,6 @@
 """The run loop: drive a machine layer by layer, read the camera, decide, journal.
 
-Per plate layer k (domain.md, "Runtime")::
+Per plate layer k (docs/domain.md, "The switched controller")::
 
     decide the powers of layer k  ->  set_power (a pause if changed)  ->  run_layer
     (exposure of each part, recoat)  ->  snapshot: pre-dwell temperature  ->  dwell, in

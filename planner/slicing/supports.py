@@ -1,4 +1,4 @@
-"""Breakaway line supports under a part's downward-facing regions (domain.md, "Test geometries").
+"""Breakaway line supports under a part's downward-facing regions (docs/domain.md, "Test geometries").
 
 Units: mm for lengths, degrees for angles, in the build frame (plate at z = 0, +z up).
 

@@ -1,4 +1,4 @@
-"""Fit the conductance model G(A) to a build log (domain.md, "Fitting G").
+"""Fit the conductance model G(A) to a build log (docs/domain.md, "Fitting G").
 
 1. Inverse identification: G_k for every consecutive layer pair of every part of the log
    (:func:`planner.thermal.model.g_from_ilt_pair`); pairs without a solution are listed.

@@ -1,4 +1,4 @@
-"""The one model of the physics: the lumped top element (domain.md, "Planning model").
+"""The one model of the physics: the lumped top element (docs/domain.md, "The planning model").
 
 Each layer k of a part is one element of heat capacity C = c_p rho dl a_k [J/K] over the
 layer's exposed area a_k [m^2], losing heat by conduction to the part below (an effective
@@ -598,8 +598,8 @@ def simulate(ilt0_k, a_m2, power_w, exposure_s, idt_s, g_w_per_k, mat: ThermalCo
 
 @dataclass(frozen=True)
 class CooledTrajectory:
-    """The cooling-mode trajectory (domain.md, "Runtime"): after each recoat the plate waits until
-    every part is at or below T_ref. Arrays (n_layers[, n_parts]); idt_needed_s is each part's
+    """The cooling-mode trajectory (docs/domain.md, "The switched controller"): after each recoat
+    the plate waits until every part is at or below T_ref. Arrays (n_layers[, n_parts]); idt_needed_s is each part's
     own need (inf if unreachable), plate_idt_s the dwell applied (the largest need, capped)."""
 
     ilt_k: np.ndarray
@@ -689,8 +689,8 @@ def g_from_ilt_pair(
     is NaN with the reason: above the G -> 0 value (more heat than the laser power can explain)
     or below the lowest value any G gives.
 
-    Uniqueness: domain.md calls the map monotone in G, which holds while the element stays above
-    the plate temperature: dT_{k+1}/dG = -int exp(-L (t - s) / C) (T(s) - T_s) / C ds < 0. If
+    Uniqueness: the map is monotone in G (docs/domain.md, "Fitting G"), which holds while the
+    element stays above the plate temperature: dT_{k+1}/dG = -int exp(-L (t - s) / C) (T(s) - T_s) / C ds < 0. If
     ILT_k >= T_s and ILT_{k+1} > T_s the whole layer stayed above T_s (each phase is monotone and
     the off phase heads below T_s), so every G giving ILT_{k+1} > T_s lies on that falling
     branch: the root is unique, and it is the one returned. An element that relaxes fully within the layer ends slightly BELOW

@@ -1,11 +1,12 @@
-"""A closed-form stand-in for the converging/diverging "totem" (domain.md, "Test geometries").
+"""A closed-form stand-in for the converging/diverging "totem" (docs/domain.md, "Test geometries").
 
 Used by the tests, the benchmark and the provisional default model until the sliced STL of
 ``examples/stl`` and the virtual machine exist. It is NOT the paper's part: the paper gives the
 overhang angles (52, 50, 48 deg diverging; 130, 120 deg converging), the height (30 mm, 1000
 layers at 30 um), the 0.4 mm bottom connection and >= 10 mm^2 within 100 layers, but not the
 heights of the sections; those below are our choice, made so that the largest sections take
-3..5 s to expose at the paper's scan parameters, as domain.md reports.
+3..5 s to expose at the paper's scan parameters, as the paper reports (docs/domain.md, "The
+switched controller").
 
 A square section of side s(z) [mm]; an overhang angle theta (from the plate, measured inside
 the part: < 90 deg diverging, > 90 deg converging) moves each face by 1/tan(theta) per mm of
