@@ -1,24 +1,8 @@
-"""The run journal: one SQLite file per run (``runs/<id>/journal.sqlite``, WAL).
-
-Everything a run decides and measures, one transaction per layer, so a run killed at any
-instant leaves every finished layer intact and nothing of the unfinished one. The machine's
-and the controller's state after each layer is stored in the same transaction, which is what
-``planner run --resume`` continues from.
-
-Tables (times in s since the run's start, temperatures in K, powers in W):
-
-* ``meta(key, value)``: JSON values: run id, mode, seed, config, layer-table hash, parts...
-* ``layers(layer, mode, power_changed, idt_s, snapshots, t_start_s, t_exposed_s,
-  t_recoated_s, t_end_s, warnings)``: one row per plate layer.
-* ``part_layers(layer, part, power_w, ilt_k, pre_idt_k, exposure_s, energy_j, mode,
-  fallback)``: one row per part and layer; ``ilt_k`` is measured just before the layer's
-  exposure, ``pre_idt_k`` after its recoat, before the dwell.
-* ``snapshots(layer, seq, part, time_s, ilt_k, fault)``: every camera reading.
-* ``events(layer, time_s, level, message)``: warnings and notes.
-* ``state(layer, machine, controller)``: state after the layer (blobs) for resume.
-* ``policy_layers(layer, record)``: what the policy says about the layer, JSON (the MPC's
-  solve status, solve and total ms, fallback; the online model's parameters), for layers
-  whose policy keeps such a record.
+"""The run journal: one SQLite file per run (``runs/<id>/journal.sqlite``, WAL), everything a
+run decides and measures, one transaction per layer, so a run killed at any instant leaves every
+finished layer intact and nothing of the unfinished one. The machine's and the controller's
+state after each layer is stored in the same transaction, which is what ``planner run
+--resume`` continues from.
 """
 
 from __future__ import annotations
@@ -96,7 +80,23 @@ def _reads(method):
 
 
 class Journal:
-    """A run's journal, open for writing (or reading)."""
+    """A run's journal, open for writing (or reading).
+
+    Tables (times in s since the run's start, temperatures in K, powers in W):
+
+    * ``meta(key, value)``: JSON values: run id, mode, seed, config, layer-table hash, parts...
+    * ``layers(layer, mode, power_changed, idt_s, snapshots, t_start_s, t_exposed_s,
+      t_recoated_s, t_end_s, warnings)``: one row per plate layer.
+    * ``part_layers(layer, part, power_w, ilt_k, pre_idt_k, exposure_s, energy_j, mode,
+      fallback)``: one row per part and layer; ``ilt_k`` is measured just before the layer's
+      exposure, ``pre_idt_k`` after its recoat, before the dwell.
+    * ``snapshots(layer, seq, part, time_s, ilt_k, fault)``: every camera reading.
+    * ``events(layer, time_s, level, message)``: warnings and notes.
+    * ``state(layer, machine, controller)``: state after the layer (blobs) for resume.
+    * ``policy_layers(layer, record)``: what the policy says about the layer, JSON (the MPC's
+      solve status, solve and total ms, fallback; the online model's parameters), for layers
+      whose policy keeps such a record.
+    """
 
     def __init__(self, path: Path, create: bool = False, readonly: bool = False):
         """``readonly``: for readers (export, report): never writes, so a journal in a read-only

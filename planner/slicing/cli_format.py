@@ -1,49 +1,11 @@
-"""Common Layer Interface (CLI) files, ASCII, with Aconity's CLI+ parameter lines.
+"""Common Layer Interface (CLI) files, ASCII, with Aconity's CLI+ parameter lines: the job
+(:class:`CliJob` of :class:`CliLayer`), :func:`write_cli` and :func:`read_cli`.
 
 The format is the *Common Layer Interface (CLI), version 2.0* of the Brite-EuRam project
 "Rapid Prototyping Techniques" (the spec once hosted at cranfield.ac.uk/aero/rapid/CLI and now
 at hmilch.net/downloads/cli_format.html). A file is a header (``$$HEADERSTART`` ...
 ``$$HEADEREND``) and a geometry section (``$$GEOMETRYSTART`` ... ``$$GEOMETRYEND``) of layers,
 each layer a ``$$LAYER/z`` followed by the polylines and hatches of the parts ("labels") in it.
-
-What is written (``write_cli``)
-    ``$$HEADERSTART``, ``$$ASCII``, ``$$UNITS/u``, ``$$VERSION/200``, ``$$DATE/ddmmyy``,
-    ``$$DIMENSION/x1,y1,z1,x2,y2,z2`` (bounding box of all geometry, in mm as the spec has it,
-    not in units), ``$$LAYERS/n``, one ``$$LABEL/id,text`` per label, ``$$HEADEREND``; then
-    ``$$GEOMETRYSTART``, per layer ``$$LAYER/z`` and, label by label in order of first
-    appearance, that label's ``$$POLYLINE/id,dir,n,x1,y1,...`` and
-    ``$$HATCHES/id,n,x1s,y1s,x1e,y1e,...``; finally ``$$GEOMETRYEND``. One command per line,
-    LF line ends, ASCII. Coordinates and z are in units of ``u`` mm (``CliJob.units_mm``,
-    1.0 by default) as decimals, with as many decimals as keep the rounding error at or below
-    5e-7 mm (6 at u = 1 mm), so a written file reads back to within 1e-6 mm. Decimal
-    coordinates are what the ASCII variant of the spec allows (REAL parameters) and what
-    Aconity, EOS and Materialise import; the integer-times-units style of some writers is read
-    but not written. Empty hatch blocks are not written.
-
-What is read (``read_cli``)
-    The same commands, with the variants seen in the wild: any whitespace and line breaks
-    around and inside commands (a command runs from its ``$$`` to the next ``$$``), CRLF,
-    lower-case command names, ``//comment//`` anywhere (an unclosed ``//`` runs to the end of
-    the line), integer coordinates scaled by ``$$UNITS`` (returned coordinates are in mm),
-    a missing ``$$ASCII``, ``$$VERSION``, ``$$LABEL`` or ``$$LAYERS``. ``$$ALIGN``,
-    ``$$USERDATA`` and geometry commands other than those above (``$$FOCUS``, ``$$PARAM``,
-    ...) are skipped. A ``$$DATE`` that is not ddmmyy is read as no date; yy means 20yy.
-    Refused, with the line: binary CLI, a missing ``$$HEADERSTART``, ``$$HEADEREND``,
-    ``$$GEOMETRYSTART``, ``$$GEOMETRYEND`` or ``$$UNITS``, counts that disagree with the coordinates (or
-    ``$$LAYERS`` with the layers), values that are not numbers, geometry outside a layer,
-    layers whose z does not increase.
-
-CLI+ (Aconity's extension, also written by PySLM's ``writeCLI(isCliPlus=True)``)
-    ``$$POWER/<W>`` and ``$$SPEED/<mm/s>`` lines inside the geometry section set the laser
-    parameters for the geometry that follows them; the machine holds them until the next
-    such line (they are modal). ``write_cli`` writes both lines before the geometry of every
-    label that has parameters in that layer (``CliLayer.parameters``), so no layer relies on
-    a value set in an earlier one. ``read_cli`` attaches the values in force to the label
-    whose geometry comes first after a ``$$POWER``/``$$SPEED`` line; a label whose geometry
-    is not preceded by such a line gets no entry (the machine would use whatever was set
-    last). A label given two different parameter sets within one layer (e.g. contour and
-    hatch at different powers) is refused: the planner keeps one power and speed per part
-    and layer.
 """
 
 from __future__ import annotations
@@ -107,7 +69,20 @@ class CliHatches:
 
 @dataclass(frozen=True)
 class CliParameters:
-    """CLI+ laser parameters of one part in one layer."""
+    """CLI+ laser parameters of one part in one layer.
+
+    CLI+ is Aconity's extension, also written by PySLM's ``writeCLI(isCliPlus=True)``.
+    ``$$POWER/<W>`` and ``$$SPEED/<mm/s>`` lines inside the geometry section set the laser
+    parameters for the geometry that follows them; the machine holds them until the next
+    such line (they are modal). ``write_cli`` writes both lines before the geometry of every
+    label that has parameters in that layer (``CliLayer.parameters``), so no layer relies on
+    a value set in an earlier one. ``read_cli`` attaches the values in force to the label
+    whose geometry comes first after a ``$$POWER``/``$$SPEED`` line; a label whose geometry
+    is not preceded by such a line gets no entry (the machine would use whatever was set
+    last). A label given two different parameter sets within one layer (e.g. contour and
+    hatch at different powers) is refused: the planner keeps one power and speed per part
+    and layer.
+    """
 
     power_w: float
     speed_mm_per_s: float
@@ -161,6 +136,20 @@ def write_cli(path: str | os.PathLike, job: CliJob) -> Path:
 
     The file appears complete or not at all: it is written to a temporary file beside
     ``path`` and renamed over it.
+
+    What is written:
+    ``$$HEADERSTART``, ``$$ASCII``, ``$$UNITS/u``, ``$$VERSION/200``, ``$$DATE/ddmmyy``,
+    ``$$DIMENSION/x1,y1,z1,x2,y2,z2`` (bounding box of all geometry, in mm as the spec has it,
+    not in units), ``$$LAYERS/n``, one ``$$LABEL/id,text`` per label, ``$$HEADEREND``; then
+    ``$$GEOMETRYSTART``, per layer ``$$LAYER/z`` and, label by label in order of first
+    appearance, that label's ``$$POLYLINE/id,dir,n,x1,y1,...`` and
+    ``$$HATCHES/id,n,x1s,y1s,x1e,y1e,...``; finally ``$$GEOMETRYEND``. One command per line,
+    LF line ends, ASCII. Coordinates and z are in units of ``u`` mm (``CliJob.units_mm``,
+    1.0 by default) as decimals, with as many decimals as keep the rounding error at or below
+    5e-7 mm (6 at u = 1 mm), so a written file reads back to within 1e-6 mm. Decimal
+    coordinates are what the ASCII variant of the spec allows (REAL parameters) and what
+    Aconity, EOS and Materialise import; the integer-times-units style of some writers is read
+    but not written. Empty hatch blocks are not written.
     """
     path = Path(path)
     _check_job(job)
@@ -322,7 +311,20 @@ class _Source:
 
 
 def read_cli(path: str | os.PathLike) -> CliJob:
-    """Read an ASCII CLI file (with or without CLI+ lines); coordinates come back in mm."""
+    """Read an ASCII CLI file (with or without CLI+ lines); coordinates come back in mm.
+
+    The same commands, with the variants seen in the wild: any whitespace and line breaks
+    around and inside commands (a command runs from its ``$$`` to the next ``$$``), CRLF,
+    lower-case command names, ``//comment//`` anywhere (an unclosed ``//`` runs to the end of
+    the line), integer coordinates scaled by ``$$UNITS`` (returned coordinates are in mm),
+    a missing ``$$ASCII``, ``$$VERSION``, ``$$LABEL`` or ``$$LAYERS``. ``$$ALIGN``,
+    ``$$USERDATA`` and geometry commands other than those above (``$$FOCUS``, ``$$PARAM``,
+    ...) are skipped. A ``$$DATE`` that is not ddmmyy is read as no date; yy means 20yy.
+    Refused, with the line: binary CLI, a missing ``$$HEADERSTART``, ``$$HEADEREND``,
+    ``$$GEOMETRYSTART``, ``$$GEOMETRYEND`` or ``$$UNITS``, counts that disagree with the coordinates (or
+    ``$$LAYERS`` with the layers), values that are not numbers, geometry outside a layer,
+    layers whose z does not increase.
+    """
     path = Path(path)
     try:
         raw = path.read_bytes()

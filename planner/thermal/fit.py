@@ -1,29 +1,6 @@
-"""Fit the conductance model G(A) to a build log (docs/domain.md, "Fitting G").
-
-1. Inverse identification: G_k for every consecutive layer pair of every part of the log
-   (:func:`planner.thermal.model.g_from_ilt_pair`); pairs without a solution are listed.
-2. Least squares (``scipy.optimize.least_squares(method="lm")``) over the pairs (k, k+1) with
-   FIRST <= k < LAST (so ``--layers 100:300`` uses the 200 pairs whose two ILTs are both in
-   100..300, the paper's "first 200 layers"), for G = gamma and G = alpha / A + beta (the
-   paper's two) and for G = beta + kappa A (ours: docs/calibration.md shows a machine where
-   neither of the paper's can follow a conductance that grows with the area).
-3. Forward prediction of the whole log from the first fitted layer, starting from the measured
-   ILT there and driven by the log's power, dwell and exposure; MAPE (kelvin, as the paper)
-   inside the fit range (layers FIRST+1..LAST) and after it (LAST+1..end).
-
-The residual. The paper minimises sum (G_k - G(A_k))^2 over the identified G_k. We minimise by
-default the one-step ILT residual r_k = T(ILT_k^meas; G(A_k)) - ILT_{k+1}^meas [K] instead
-(``residual="ilt"``), because (a) the camera's error is in kelvin and about the same on every
-layer (+-1.5 K), while the error of an identified G_k is that error divided by the layer's
-sensitivity dT/dG, which varies by orders of magnitude over a build, so unweighted G residuals
-let the least informative layers dominate; to first order the ILT residual IS the G residual
-weighted by that sensitivity, i.e. the maximum-likelihood fit for Gaussian ILT noise; and (b) it
-uses every pair, including those whose G_k has no solution (dropping them biases the fit toward
-the layers that happen to be invertible). ``residual="g"`` gives the paper's fit for comparison.
-Both agree exactly on noise-free logs. The identified G_k are used to start the least squares
-(a linear fit, closed form) and are reported.
-
-Standard errors: sqrt(diag((J^T J)^-1) * SSR / (m - p)) from the Jacobian at the solution.
+"""Fit the conductance model G(A) to a build log (docs/domain.md, "Fitting G"): inverse
+identification of G_k, least-squares fits of the three families over a layer range, and the
+forward prediction with its MAPE (:func:`fit_log`).
 """
 
 from __future__ import annotations
@@ -176,6 +153,31 @@ def fit_log(
     ``table``: the ``LayerTable`` of the build (areas; exposure if the log has none; the other
     parts' laser time). ``parts``: restrict the fit to these parts (default: all in the log,
     fitted jointly: one material, one model).
+
+    1. Inverse identification: G_k for every consecutive layer pair of every part of the log
+       (:func:`planner.thermal.model.g_from_ilt_pair`); pairs without a solution are listed.
+    2. Least squares (``scipy.optimize.least_squares(method="lm")``) over the pairs (k, k+1) with
+       FIRST <= k < LAST (so ``--layers 100:300`` uses the 200 pairs whose two ILTs are both in
+       100..300, the paper's "first 200 layers"), for G = gamma and G = alpha / A + beta (the
+       paper's two) and for G = beta + kappa A (ours: docs/calibration.md shows a machine where
+       neither of the paper's can follow a conductance that grows with the area).
+    3. Forward prediction of the whole log from the first fitted layer, starting from the measured
+       ILT there and driven by the log's power, dwell and exposure; MAPE (kelvin, as the paper)
+       inside the fit range (layers FIRST+1..LAST) and after it (LAST+1..end).
+
+    The residual. The paper minimises sum (G_k - G(A_k))^2 over the identified G_k. We minimise by
+    default the one-step ILT residual r_k = T(ILT_k^meas; G(A_k)) - ILT_{k+1}^meas [K] instead
+    (``residual="ilt"``), because (a) the camera's error is in kelvin and about the same on every
+    layer (+-1.5 K), while the error of an identified G_k is that error divided by the layer's
+    sensitivity dT/dG, which varies by orders of magnitude over a build, so unweighted G residuals
+    let the least informative layers dominate; to first order the ILT residual IS the G residual
+    weighted by that sensitivity, i.e. the maximum-likelihood fit for Gaussian ILT noise; and (b) it
+    uses every pair, including those whose G_k has no solution (dropping them biases the fit toward
+    the layers that happen to be invertible). ``residual="g"`` gives the paper's fit for comparison.
+    Both agree exactly on noise-free logs. The identified G_k are used to start the least squares
+    (a linear fit, closed form) and are reported.
+
+    Standard errors: sqrt(diag((J^T J)^-1) * SSR / (m - p)) from the Jacobian at the solution.
     """
     if residual not in RESIDUALS:
         raise PlannerError(f"fit residual {residual!r}: expected one of {', '.join(RESIDUALS)}")

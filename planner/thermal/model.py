@@ -1,38 +1,7 @@
-"""The one model of the physics: the lumped top element (docs/domain.md, "The planning model").
-
-Each layer k of a part is one element of heat capacity C = c_p rho dl a_k [J/K] over the
-layer's exposed area a_k [m^2], losing heat by conduction to the part below (an effective
-conductance G_k [W/K], positive; the paper's K_k with the opposite sign) and by convection
-from its top (h a_k):
-
-    C dT/dt = -G (T - T_s) - h a (T - T_e) + eta P      laser on, for the exposure tau_e,k
-    C dT/dt = -G (T - T_s) - h a (T - T_e)              laser off, for the rest of the layer
-
-The time line of layer k (from the part's point of view)::
-
-    ILT_k --[own exposure]--> post-exposure --[other laser time + recoat]--> pre-dwell
-          --[dwell tau_idt,k]--> ILT_{k+1}
-
-"Other laser time" is the time the laser spends on this part's supports and on the other parts
-of the plate: the part cools meanwhile. For the part exposed first in a layer this time line is
-exact; for parts exposed later the camera's ILT (taken before the layer starts) is a few
-seconds earlier than "just before own exposure" (see docs/build-log.md).
-
-Both phases are linear with constant coefficients: with L = G + h a, S = G T_s + h a T_e + eta P
-and x = L dt / C the exact solution is
-
-    T(dt) = T_inf + (T0 - T_inf) exp(-x),  T_inf = S / L
-          = T0 + (S - L T0) (dt / C) phi(x),   phi(x) = (1 - exp(-x)) / x
-
-The second form is what :func:`phase_end` evaluates: it needs no division by L (finite for
-L -> 0, so the least-squares fit can wander through G <= 0 without NaN), and it is accurate for
-small x through expm1.
-
-numpy and CasADi. Every kernel here takes numpy arrays (broadcasting over layers and parts) or
-CasADi SX/MX/DM symbols. The namespace of primitives (exp, expm1, where, ...) is chosen from the
-arguments' types by :func:`namespace`; the formula is written once over it. Mixed calls (numpy
-areas with a CasADi power vector) are converted to CasADi (numpy arrays become DM column vectors),
-so pass 1-D arrays of the same length as the symbol or scalars.
+"""The one model of the physics: the lumped top element (docs/domain.md, "The planning model"),
+one element per layer losing heat by conduction G_k into the part below and by convection from
+its top, solved exactly per phase; every kernel takes numpy arrays or CasADi symbols, so the
+fit, the prediction, the NLP and the controllers evaluate the same formula.
 """
 
 from __future__ import annotations
@@ -126,7 +95,13 @@ def is_symbolic(x: Any) -> bool:
 
 
 def namespace(*args):
-    """The primitive namespace for these arguments: CASADI if any is a CasADi object, else NUMPY."""
+    """The primitive namespace for these arguments: CASADI if any is a CasADi object, else NUMPY.
+
+    The namespace of primitives (exp, expm1, where, ...) is chosen from the arguments' types and
+    every formula is written once over it. Mixed calls (numpy areas with a CasADi power vector)
+    are converted to CasADi (numpy arrays become DM column vectors), so pass 1-D arrays of the
+    same length as the symbol, or scalars.
+    """
     return CASADI if any(is_symbolic(a) for a in args) else NUMPY
 
 
@@ -424,6 +399,21 @@ def phase_end(t0_k, a_m2, power_w, dt_s, g_w_per_k, mat: ThermalConstants):
     t0_k: start temperature [K]; a_m2: exposed area [m^2]; power_w: laser power [W] (0 for the
     off phase); g_w_per_k: conductance [W/K]. Arrays broadcast (e.g. layers x parts); any CasADi
     argument makes the result a CasADi expression.
+
+    The element, of heat capacity C = c_p rho dl a [J/K]::
+
+        C dT/dt = -G (T - T_s) - h a (T - T_e) + eta P      laser on, for the exposure
+        C dT/dt = -G (T - T_s) - h a (T - T_e)              laser off
+
+    Each phase is linear with constant coefficients: with L = G + h a, S = G T_s + h a T_e + eta P
+    and x = L dt / C the exact solution is::
+
+        T(dt) = T_inf + (T0 - T_inf) exp(-x),  T_inf = S / L
+              = T0 + (S - L T0) (dt / C) phi(x),   phi(x) = (1 - exp(-x)) / x
+
+    The second form is the one evaluated: it needs no division by L (finite for L -> 0, so the
+    least-squares fit can wander through G <= 0 without NaN), and it is accurate for small x
+    through expm1.
     """
     ns = namespace(t0_k, a_m2, power_w, dt_s, g_w_per_k)
     t0, a, p, dt, g = (ns.asarg(v) for v in (t0_k, a_m2, power_w, dt_s, g_w_per_k))
@@ -451,7 +441,16 @@ def layer_map(ilt_k, a_m2, power_w, exposure_s, off_s, g_w_per_k, mat: ThermalCo
     """ILT_{k+1} [K] from ILT_k [K]: exposure_s [s] at power_w [W], then off_s [s] without laser.
 
     off_s is everything between the end of this part's exposure and the start of its next one:
-    other laser time + recoat + dwell (see :func:`off_time_s`).
+    other laser time + recoat + dwell (see :func:`off_time_s`). The time line of layer k, from
+    the part's point of view::
+
+        ILT_k --[own exposure]--> post-exposure --[other laser time + recoat]--> pre-dwell
+              --[dwell tau_idt,k]--> ILT_{k+1}
+
+    "Other laser time" is the time the laser spends on this part's supports and on the other
+    parts of the plate: the part cools meanwhile. For the part exposed first in a layer this
+    time line is exact; for parts exposed later the camera's ILT (taken before the layer starts)
+    is a few seconds earlier than "just before own exposure" (see docs/build-log.md).
     """
     t_exp = phase_end(ilt_k, a_m2, power_w, exposure_s, g_w_per_k, mat)
     return phase_end(t_exp, a_m2, 0.0, off_s, g_w_per_k, mat)

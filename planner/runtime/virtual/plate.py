@@ -1,24 +1,7 @@
-"""The virtual build plate: every part's stack on one time line, driven from outside like a machine.
-
-Physics (docs/virtual-machine.md): 1D finite-volume conduction along z through each part's
-solidified layers (each layer's own cross-section as its conduction and storage area, deep
-layers merged, see stack.py), its supports as a second region joined to it, the heated plate
-under the bottom connection, sideways losses into the powder, convection and radiation at the
-top, the laser's absorbed power in the layer being exposed, a powder layer added by each recoat.
-
-Time stepping: TR-BDF2 (gamma = 2 - sqrt 2), L-stable and second order, with the properties
-(k(T), c_p(T)) and the radiation linearised at the start of each step. Both stages have the
-same symmetric positive definite banded matrix C + (gamma h / 2) K, so it is factorised once per
-step with LAPACK's banded Cholesky (the routines behind scipy.linalg.solveh_banded: pttrf/pttrs
-when tridiagonal, pbtrf/pbtrs when supports widen the band to 3) and used for both stages; it
-is reused while the step length and the linearisation repeat (the dwell's snapshot cycles).
-Each step changes a node's energy by exactly C_f dT; at every relinearisation the temperatures
-are read through the exact enthalpy of c_p(T) (:meth:`VirtualPlate._true_t`), and the losses
-are integrated with the scheme's own stage weights, so the energy balance closes to round-off.
-
-Why not exact per-phase exponentials: with k(T), c_p(T) and radiation the system is only linear
-if frozen per phase, and a 15 s dwell changes the top temperature by tens of kelvin (k by ~5 %,
-T^3 by ~20 %); refreezing often enough costs more eigen-decompositions than TR-BDF2 costs solves.
+"""The virtual build plate: every part's stack on one time line, driven from outside like a
+machine (:class:`VirtualPlate`): 1D finite-volume conduction through each part's layers and
+supports into the plate and the powder, stepped by TR-BDF2 with an energy balance that closes
+to round-off (docs/virtual-machine.md).
 """
 
 from __future__ import annotations
@@ -156,6 +139,26 @@ class VirtualPlate:
     the plate temperature. Per layer a driver calls :meth:`expose` (or :meth:`expose_layer`)
     for each part, then :meth:`recoat`, then :meth:`wait` for any dwell, pause or snapshot
     cycle, reading :meth:`surface_k` whenever its camera would take a frame.
+
+    Physics (docs/virtual-machine.md): 1D finite-volume conduction along z through each part's
+    solidified layers (each layer's own cross-section as its conduction and storage area, deep
+    layers merged, see stack.py), its supports as a second region joined to it, the heated plate
+    under the bottom connection, sideways losses into the powder, convection and radiation at the
+    top, the laser's absorbed power in the layer being exposed, a powder layer added by each recoat.
+
+    Time stepping: TR-BDF2 (gamma = 2 - sqrt 2), L-stable and second order, with the properties
+    (k(T), c_p(T)) and the radiation linearised at the start of each step. Both stages have the
+    same symmetric positive definite banded matrix C + (gamma h / 2) K, so it is factorised once per
+    step with LAPACK's banded Cholesky (the routines behind scipy.linalg.solveh_banded: pttrf/pttrs
+    when tridiagonal, pbtrf/pbtrs when supports widen the band to 3) and used for both stages; it
+    is reused while the step length and the linearisation repeat (the dwell's snapshot cycles).
+    Each step changes a node's energy by exactly C_f dT; at every relinearisation the temperatures
+    are read through the exact enthalpy of c_p(T) (:meth:`VirtualPlate._true_t`), and the losses
+    are integrated with the scheme's own stage weights, so the energy balance closes to round-off.
+
+    Why not exact per-phase exponentials: with k(T), c_p(T) and radiation the system is only linear
+    if frozen per phase, and a 15 s dwell changes the top temperature by tens of kelvin (k by ~5 %,
+    T^3 by ~20 %); refreezing often enough costs more eigen-decompositions than TR-BDF2 costs solves.
     """
 
     def __init__(self, table: LayerTable, params: VirtualParams | None = None, seed: int = 0):

@@ -1,25 +1,6 @@
-"""One part's solidified stack along z: the nodes, their geometry, and how deep nodes merge.
-
-Units SI (m, kg, K). Node i covers layers lo..hi (1-based, inclusive) of one part; node 0 sits on
-the plate and the last node is the layer being built (powder until exposed). Every node carries
-two regions that share its layer range: the part (area A_j of each layer j) and the part's
-supports (area S_j, possibly zero). For each region a node keeps exact sums over its layers:
-
-    mass   = sum rho t A_j                        storage (c_p(T) times this)
-    r_geo  = sum t / A_j            [1/m]          series resistance, divided by k(T)
-    r_lo   = mass-weighted resistance from the node's bottom face to its layers [1/m]
-    side   = sum perimeter_j t      [m^2]          face to the surrounding powder
-
-r_lo is what makes a merged node honest: with a steady flux through the node, its mean
-(mass-weighted) temperature lies r_lo / k above the bottom face and (r_geo - r_lo) / k below the
-top face. For one layer r_lo = r_geo / 2 (the usual finite-volume half cell); for a merged node
-whose layers widen upwards (the totem's neck) the mass sits high and most of the resistance lies
-below it, which a half-and-half split would get wrong by up to a factor of two.
-
-Supports join the part where their area changes (docs/virtual-machine.md, "Supports"): where
-S drops from layer j-1 to j the walls that end at j-1 touch part layer j ("down" joint at the
-node holding j); where S grows, the new walls stand on part layer j-1 ("up" joint). Joints
-inside one merged node link its own part and support regions ("same").
+"""One part's solidified stack along z for the virtual machine (:class:`Stack`): its nodes, each
+with exact sums over its layers for the part and its supports, how deep nodes merge, and where
+supports join the part.
 """
 
 from __future__ import annotations
@@ -39,7 +20,29 @@ FIELDS = (
 
 
 class Stack:
-    """The nodes of one part, bottom to top, as Python lists (cheap to append and merge)."""
+    """The nodes of one part, bottom to top, as Python lists (cheap to append and merge).
+
+    Units SI (m, kg, K). Node i covers layers lo..hi (1-based, inclusive) of one part; node 0 sits on
+    the plate and the last node is the layer being built (powder until exposed). Every node carries
+    two regions that share its layer range: the part (area A_j of each layer j) and the part's
+    supports (area S_j, possibly zero). For each region a node keeps exact sums over its layers:
+
+        mass   = sum rho t A_j                        storage (c_p(T) times this)
+        r_geo  = sum t / A_j            [1/m]          series resistance, divided by k(T)
+        r_lo   = mass-weighted resistance from the node's bottom face to its layers [1/m]
+        side   = sum perimeter_j t      [m^2]          face to the surrounding powder
+
+    r_lo is what makes a merged node honest: with a steady flux through the node, its mean
+    (mass-weighted) temperature lies r_lo / k above the bottom face and (r_geo - r_lo) / k below the
+    top face. For one layer r_lo = r_geo / 2 (the usual finite-volume half cell); for a merged node
+    whose layers widen upwards (the totem's neck) the mass sits high and most of the resistance lies
+    below it, which a half-and-half split would get wrong by up to a factor of two.
+
+    Supports join the part where their area changes (docs/virtual-machine.md, "Supports"): where
+    S drops from layer j-1 to j the walls that end at j-1 touch part layer j ("down" joint at the
+    node holding j); where S grows, the new walls stand on part layer j-1 ("up" joint). Joints
+    inside one merged node link its own part and support regions ("same").
+    """
 
     def __init__(self, geometry: dict[str, np.ndarray], params: VirtualParams):
         self.geometry = geometry
