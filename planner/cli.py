@@ -30,6 +30,8 @@ if __name__ in ("planner.cli", "__main__"):
 import typer  # noqa: E402
 
 from planner.errors import PlannerError
+from planner.runtime.options import (DEFAULT_MPC_BUDGET_S, DEFAULT_MPC_HORIZON, DEFAULT_MPC_MAX_OFFSET_K,
+                                     DEFAULT_MPC_MODEL, DEFAULT_MPC_SOLVER)
 
 # What each option's value is, for the help (typer's default shows Python types: <list[str]>).
 _VALUE_NAMES = {
@@ -358,14 +360,6 @@ def _check_seed(seed: int, name: str = "--seed") -> None:
         raise PlannerError(f"{name} {seed}: expected a whole number >= 0")
 
 
-def _check_run_id(run_id: Optional[str]) -> None:
-    """--id names the run's folder WORK/runs/<id>: one plain folder name."""
-    import re
-
-    if run_id is not None and (run_id in ("", ".", "..") or not re.fullmatch(r"[A-Za-z0-9._-]+", run_id)):
-        raise PlannerError(f"--id {run_id!r}: expected a folder name of letters, digits, '.', '_' or '-'")
-
-
 def _weights(text: Optional[str], cfg):
     from planner.ocp.problem import Weights
 
@@ -412,30 +406,23 @@ def optimize_cmd(
     ] = None,
 ):
     """Plan the laser power and dwell of every layer (CasADi + IPOPT): plan.csv, plan.json."""
-    from planner.config import MAX_IDT_LIMIT_S
+    from dataclasses import replace
+
+    from planner.ocp.problem import Weights
     from planner.ocp.stage import OptimizeOptions, run_optimize
     from planner.thermal.modelfile import load_model
     from planner.workspace import Workspace
 
     cfg, source = _load(work, config)
-    if idt_only and power_only:
-        raise PlannerError("--idt-only and --power-only exclude each other")
     o = cfg.optimize
-    max_idt_s = cfg.machine.max_idt_s if max_idt is None else max_idt
-    if not 0 <= max_idt_s <= MAX_IDT_LIMIT_S:
-        raise PlannerError(f"--max-idt {max_idt}: must be >= 0 seconds and at most {MAX_IDT_LIMIT_S:g} "
-                           "(as machine.max_idt_s)")
-    if buffer_layers is not None and buffer_layers < 0:
-        raise PlannerError(f"--buffer-layers {buffer_layers}: must be >= 0")
-    if time_limit is not None and not time_limit > 0:
-        raise PlannerError(f"--time-limit {time_limit}: must be > 0 seconds")
     opts = OptimizeOptions(
-        t_ref_k=_t_ref_map(t_ref, o.t_ref_k),
-        buffer_layers=o.buffer_layers if buffer_layers is None else buffer_layers,
-        max_idt_s=max_idt_s, weights=_weights(weights, cfg), idt_only=idt_only, power_only=power_only,
-        order=tuple(s.strip() for s in order.split(",")) if order else None,
+        t_ref_k={"": o.t_ref_k}, buffer_layers=o.buffer_layers if buffer_layers is None else buffer_layers,
+        max_idt_s=cfg.machine.max_idt_s if max_idt is None else max_idt, weights=Weights(), idt_only=idt_only,
+        power_only=power_only, order=tuple(s.strip() for s in order.split(",")) if order else None,
         time_limit_s=o.time_limit_s if time_limit is None else time_limit, max_iter=o.max_iter, warm_start=not cold,
     )
+    opts.validate()  # before --t-ref and --weights are read (the order of the checks)
+    opts = replace(opts, t_ref_k=_t_ref_map(t_ref, o.t_ref_k), weights=_weights(weights, cfg))
     console = _console()
     notify = _notifier(console, as_json)
     mfile = load_model(work, model)
@@ -615,17 +602,19 @@ def run_cmd(
     machine: Annotated[str, typer.Option(help="'virtual' (in process) or 'exec:COMMAND' (docs/machine-protocol.md).")] = "virtual",
     run_id: Annotated[Optional[str], typer.Option("--id", help="Name of the run (default: time stamp and mode).")] = None,
     mpc: Annotated[bool, typer.Option("--mpc", help="With --closed-loop: heating mode re-solves a receding window of the plan's NLP every layer.")] = False,
-    mpc_horizon: Annotated[int, typer.Option("--mpc-horizon", help="MPC window [layers]; 0: the full remaining horizon.")] = 200,
-    mpc_budget: Annotated[float, typer.Option("--mpc-budget", help="Latency budget of one MPC solve [s] (wall clock); a later or failed solve falls back to the feedback law.")] = 0.5,
+    mpc_horizon: Annotated[int, typer.Option("--mpc-horizon", help="MPC window [layers]; 0: the full remaining horizon.")] = DEFAULT_MPC_HORIZON,
+    mpc_budget: Annotated[float, typer.Option("--mpc-budget", help="Latency budget of one MPC solve [s] (wall clock); a later or failed solve falls back to the feedback law.")] = DEFAULT_MPC_BUDGET_S,
     mpc_replan_dwell: Annotated[bool, typer.Option("--mpc-replan-dwell", help="With --mpc: the MPC's planned dwells [s] replace the remaining plan's expected dwell.")] = False,
     online_model: Annotated[bool, typer.Option("--online-model", help="With --mpc: update the conductance model G(A) [W/K] from every measured layer (RLS); the window's power gain is corrected to the heating model's steady-state gain [K/W].")] = False,
     mpc_model_gain: Annotated[bool, typer.Option("--mpc-model-gain", help="With --online-model: plan with the planning model's own power gain (no correction to the heating model's).")] = False,
-    mpc_solver: Annotated[str, typer.Option("--mpc-solver", help="With --mpc: 'newton' (an active-set Newton method from the last layer's solution, IPOPT when it does not converge) or 'ipopt' (IPOPT every layer).")] = "newton",
-    mpc_max_offset: Annotated[float, typer.Option("--mpc-max-offset", help="With --mpc: while the model's one-step error is above this [K], heating uses the feedback law instead of the window; inf: never.")] = 50.0,
-    mpc_model: Annotated[str, typer.Option("--mpc-model", help="With --mpc: the window's model: 'stack' (the layer-stack planning model), 'lumped' (the conductance model G(A)) or 'auto' (model.json's planning family).")] = "auto",
+    mpc_solver: Annotated[str, typer.Option("--mpc-solver", help="With --mpc: 'newton' (an active-set Newton method from the last layer's solution, IPOPT when it does not converge) or 'ipopt' (IPOPT every layer).")] = DEFAULT_MPC_SOLVER,
+    mpc_max_offset: Annotated[float, typer.Option("--mpc-max-offset", help="With --mpc: while the model's one-step error is above this [K], heating uses the feedback law instead of the window; inf: never.")] = DEFAULT_MPC_MAX_OFFSET_K,
+    mpc_model: Annotated[str, typer.Option("--mpc-model", help="With --mpc: the window's model: 'stack' (the layer-stack planning model), 'lumped' (the conductance model G(A)) or 'auto' (model.json's planning family).")] = DEFAULT_MPC_MODEL,
     on_camera_loss: Annotated[Optional[str], typer.Option("--on-camera-loss", help="After controller.camera_loss_layers layers in a row without a reading: 'stop' the run (resumable) or build on the 'plan' until the camera reads again (default: controller.on_camera_loss).")] = None,
 ):
     """Build on the virtual (or an external) machine, layer by layer; journal in WORK/runs/<id>/."""
+    from dataclasses import replace
+
     from planner.runtime.stage import RunOptions, resume_run, start_run
     from planner.workspace import Workspace
 
@@ -659,38 +648,17 @@ def run_cmd(
             if len(modes) != 1:
                 raise PlannerError("give one mode: --closed-loop, --heating-only, --open-loop, --uncontrolled, "
                                    "--static-idt SECONDS or --excite")
-            if static_idt is not None and not 0 <= static_idt <= cfg.machine.max_idt_s:
-                raise PlannerError(f"--static-idt {static_idt}: expected a dwell in [0, {cfg.machine.max_idt_s:g}] "
-                                   "seconds (machine.max_idt_s)")
-            _check_seed(seed)
-            _check_run_id(run_id)
-            if buffer_layers is not None and buffer_layers < 0:
-                raise PlannerError(f"--buffer-layers {buffer_layers}: must be >= 0")
-            if (mpc or online_model or mpc_replan_dwell) and modes[0] != "closed-loop":
-                raise PlannerError("--mpc, --online-model and --mpc-replan-dwell need --closed-loop")
-            if (online_model or mpc_replan_dwell) and not mpc:
-                raise PlannerError("--online-model and --mpc-replan-dwell act through the MPC: give --mpc with them")
-            if mpc_model_gain and not online_model:
-                raise PlannerError("--mpc-model-gain turns off the online model's gain correction: give --online-model with it")
-            if mpc_model not in ("auto", "stack", "lumped"):
-                raise PlannerError(f"--mpc-model {mpc_model!r}: expected 'stack', 'lumped' or 'auto'")
-            if mpc_solver not in ("newton", "ipopt"):
-                raise PlannerError(f"--mpc-solver {mpc_solver!r}: expected 'newton' or 'ipopt'")
-            if not mpc_budget > 0:
-                raise PlannerError(f"--mpc-budget {mpc_budget}: must be > 0 seconds")
-            if not mpc_max_offset > 0:
-                raise PlannerError(f"--mpc-max-offset {mpc_max_offset}: must be > 0 kelvin (inf: never)")
-            if mpc_horizon < 0 or mpc_horizon == 1:
-                raise PlannerError(f"--mpc-horizon {mpc_horizon}: must be 0 (full horizon) or at least 2 layers")
-            opts = RunOptions(mode=modes[0], seed=seed, static_idt_s=15.0 if static_idt is None else static_idt,
-                              t_ref_k=_t_ref_map(t_ref, cfg.optimize.t_ref_k), buffer_layers=buffer_layers,
-                              machine=machine, run_id=run_id, mpc=mpc, mpc_horizon=mpc_horizon or None,
-                              online_model=online_model, mpc_budget_s=mpc_budget,
+            opts = RunOptions(mode=modes[0], seed=seed,
+                              static_idt_s=RunOptions.static_idt_s if static_idt is None else static_idt,
+                              buffer_layers=buffer_layers, machine=machine, run_id=run_id, mpc=mpc,
+                              mpc_horizon=mpc_horizon or None, online_model=online_model, mpc_budget_s=mpc_budget,
                               mpc_replan_dwell=mpc_replan_dwell, mpc_model_gain=mpc_model_gain,
                               mpc_solver=mpc_solver,
-                              mpc_max_offset_k=None if math.isinf(mpc_max_offset) else mpc_max_offset,
+                              mpc_max_offset_k=None if mpc_max_offset == math.inf else mpc_max_offset,
                               mpc_model=mpc_model,
                               on_camera_loss=on_camera_loss)
+            opts.validate(cfg.machine.max_idt_s)  # before --t-ref is read (the order of the checks)
+            opts = replace(opts, t_ref_k=_t_ref_map(t_ref, cfg.optimize.t_ref_k))
             summary = start_run(ws, cfg, source, opts, progress, notify)
     if not as_json:
         _print_run(console, summary)
@@ -987,7 +955,7 @@ def study_control_cmd(
     part: Annotated[Path, typer.Argument(help="STL of the part, built six times: three controllers, two machines.")],
     t_ref: Annotated[Optional[str], typer.Option("--t-ref", help="Reference ILT with a unit, e.g. 620C (default: config).")] = None,
     mismatch: Annotated[float, typer.Option("--mismatch", help="Mismatch case: virtual powder conductivity lower and absorptivity higher by this fraction [1] (0.3 = 30 %).")] = 0.3,
-    mpc_horizon: Annotated[int, typer.Option("--mpc-horizon", help="MPC window [layers]; 0: the full remaining horizon.")] = 200,
+    mpc_horizon: Annotated[int, typer.Option("--mpc-horizon", help="MPC window [layers]; 0: the full remaining horizon.")] = DEFAULT_MPC_HORIZON,
     seed: Annotated[int, typer.Option(help="Seed of the virtual machine and camera (every build).")] = 0,
     seeds: Annotated[int, typer.Option("--seeds", help="Seeds per build, from --seed on: every build runs once per seed, the table gives each and the MPC + online minus switched spread [1].")] = 1,
     supports: Annotated[str, typer.Option(help="'none', 'lines' (generate breakaway line supports) or an STL of the supports; results in WORK/study-control/<part>-supported/.")] = "none",

@@ -38,6 +38,20 @@ class OptimizeOptions:
     compare_sequential: bool = True
     warm_start: bool = True
 
+    def validate(self) -> None:
+        """One line naming the flag and the value for the first option that cannot be planned."""
+        from planner.config import MAX_IDT_LIMIT_S
+
+        if self.idt_only and self.power_only:
+            raise PlannerError("--idt-only and --power-only exclude each other")
+        if not 0 <= self.max_idt_s <= MAX_IDT_LIMIT_S:
+            raise PlannerError(f"--max-idt {self.max_idt_s}: must be >= 0 seconds and at most {MAX_IDT_LIMIT_S:g} "
+                               "(as machine.max_idt_s)")
+        if self.buffer_layers < 0:
+            raise PlannerError(f"--buffer-layers {self.buffer_layers}: must be >= 0")
+        if self.time_limit_s is not None and not self.time_limit_s > 0:
+            raise PlannerError(f"--time-limit {self.time_limit_s}: must be > 0 seconds")
+
 
 @dataclass(frozen=True)
 class Plate:
@@ -240,6 +254,7 @@ def run_optimize(workspace: Workspace, cfg: Config, config_source: str, model: M
     130, and nothing written."""
     from planner.interrupts import Watch
 
+    opts.validate()
     with Watch("optimize", kept="no plan written; plan.csv as it was") as watch:
         return _optimize(workspace, cfg, config_source, model, opts, notify, watch)
 

@@ -250,8 +250,7 @@ def run_control_study(part: Path, workspace: Workspace, cfg: Config, config_sour
         raise PlannerError(f"{part}: no such STL file")
     if not -1.0 < mismatch_rel < 1.0:
         raise PlannerError(f"--mismatch {mismatch_rel:g}: must be a fraction in (-1, 1) (0.3 is 30 %)")
-    if horizon < 0 or horizon == 1:
-        raise PlannerError(f"--mpc-horizon {horizon}: must be 0 (full horizon) or at least 2 layers")
+    RunOptions(mode="closed-loop", seed=seed, mpc=True, mpc_horizon=horizon).validate(cfg.machine.max_idt_s)
     if seeds < 1:
         raise PlannerError(f"--seeds {seeds}: must be at least 1 (builds per controller and machine)")
     t_ref = cfg.optimize.t_ref_k if t_ref_k is None else float(t_ref_k)

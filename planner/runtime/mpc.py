@@ -19,18 +19,17 @@ from planner.ocp.stage import WINDOW_TOL_W
 from planner.thermal.affine import LayerCoefficients, next_ilt
 from planner.runtime.controller import HEATING, SwitchedController
 from planner.runtime.estimator import ConductanceEstimator
+from planner.runtime.options import DEFAULT_MPC_BUDGET_S, DEFAULT_MPC_HORIZON, DEFAULT_MPC_MAX_OFFSET_K
 from planner.thermal.model import ConductanceModel, ThermalConstants, effective_g
 
-DEFAULT_HORIZON = 200
-DEFAULT_BUDGET_S = 0.5
 _PLAN_DWELL_S = 0.1  # a planned dwell above this counts as one [s] (IPOPT leaves ~1e-9 s where none is)
 _OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
 
 @dataclass(frozen=True)
 class MpcParams:
-    horizon: int | None = DEFAULT_HORIZON  # window [layers]; None: the full remaining horizon
-    budget_s: float = DEFAULT_BUDGET_S  # latency budget of one layer's solve, wall clock [s]
+    horizon: int | None = DEFAULT_MPC_HORIZON  # window [layers]; None: the full remaining horizon
+    budget_s: float = DEFAULT_MPC_BUDGET_S  # latency budget of one layer's solve, wall clock [s]
     weights: Weights = Weights()
     plan_dwell: bool = True  # the window may plan dwell after its first layer (cooling ahead)
     replan_dwell: bool = False  # the window's dwells replace the remaining plan's expected dwell
@@ -68,7 +67,7 @@ class MpcParams:
     # Algorithm 1's feedback law instead of the window: a plan from a model that far off is no
     # guide to the heat ahead (the inverted pyramid's offset: docs/control-study.md, "Against
     # the acceptance"). None: never.
-    max_offset_k: float | None = 50.0
+    max_offset_k: float | None = DEFAULT_MPC_MAX_OFFSET_K
     # Warm-started layers try the active-set Newton method (planner.ocp.newton) before IPOPT.
     newton: bool = True
 

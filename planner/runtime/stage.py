@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import signal
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -18,37 +18,12 @@ from planner.runtime import journal as journal_file
 from planner.runtime.journal import Journal
 from planner.runtime.machines.base import MachineError
 from planner.runtime.metrics import mpc_law_layers, run_metrics
+from planner.runtime.options import (DEFAULT_MPC_BUDGET_S, DEFAULT_MPC_HORIZON, DEFAULT_MPC_MAX_OFFSET_K,
+                                     DEFAULT_MPC_SOLVER, PLAN_MODES, RunOptions)
 from planner.runtime.blind import CameraLoss, CameraLost
 from planner.runtime.run import GracefulStop, Reader, RunContext, StopRequested, run_layers
 from planner.slicing.table import LayerTable
 from planner.workspace import Workspace, sha256_file
-
-MODES = ("uncontrolled", "static-idt", "open-loop", "excite", "closed-loop", "heating-only")
-PLAN_MODES = ("open-loop", "closed-loop", "heating-only")  # the modes that build plan.csv (if any)
-
-
-@dataclass(frozen=True)
-class RunOptions:
-    mode: str
-    seed: int = 0
-    static_idt_s: float = 15.0
-    t_ref_k: dict | None = None  # per part ("" = every part)
-    buffer_layers: int | None = None
-    machine: str = "virtual"
-    run_id: str | None = None
-    faults: dict | None = None  # snapshot index -> fault kind (tests, demonstrations)
-    max_layers: int | None = None  # stop after this many plate layers (tests of resume)
-    mpc: bool = False  # --closed-loop --mpc: predictive heating mode (planner.runtime.mpc)
-    mpc_horizon: int | None = 200  # window [layers]; None or 0: the full remaining horizon
-    online_model: bool = False  # --online-model: the MPC's G from the online estimate
-    mpc_budget_s: float = 0.5  # --mpc-budget: wall-clock budget of a layer's solve [s]
-    mpc_replan_dwell: bool = False  # --mpc-replan-dwell: the MPC's dwells become the plan's expected ones
-    mpc_model_gain: bool = False  # --mpc-model-gain: no gain correction / keep-heating with the online model
-    mpc_solver: str = "newton"  # --mpc-solver: "newton" (active-set Newton from warm starts, IPOPT if it fails) or "ipopt"
-    mpc_max_offset_k: float | None = 50.0  # --mpc-max-offset: above this model offset [K] the law heats; None: never
-    mpc_model: str = "auto"  # --mpc-model: the window's model, "stack", "lumped" or "auto" (model.json's family)
-    on_camera_loss: str | None = None  # --on-camera-loss: "stop" or "plan"; None: controller.on_camera_loss
-
 
 def _loops(workspace: Workspace, cfg: Config) -> dict[str, list[list[np.ndarray]]]:
     from planner.slicing.stage import reslice_from_sidecar
@@ -193,8 +168,7 @@ def _t_ref(opts: RunOptions, cfg: Config, parts: list[str]) -> dict[str, float]:
 
 def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOptions, progress=lambda i: None,
               notify=lambda m: None) -> dict:
-    if opts.mode not in MODES:
-        raise PlannerError(f"run mode {opts.mode!r}: expected one of {', '.join(MODES)}")
+    opts.validate(cfg.machine.max_idt_s)
     with contextlib.ExitStack() as held:
         with workspace.reading():  # the inputs, and their hashes in the meta, are one set
             layers_path = workspace.require("layers.csv", "planner slice PART.stl")
@@ -330,10 +304,13 @@ def _conflicts(meta: dict, cfg: Config, given: dict) -> list[tuple[str, str]]:
     journal = {"--seed": meta["seed"], "--machine": meta["machine"], "--id": meta["run"],
                "--buffer-layers": cfg.controller.buffer_layers if meta.get("buffer_layers") is None
                else meta["buffer_layers"],
-               "--mpc": mpc.get("mpc", False), "--mpc-horizon": mpc.get("mpc_horizon", 200),
-               "--mpc-budget": mpc.get("mpc_budget_s", 0.5), "--mpc-replan-dwell": mpc.get("mpc_replan_dwell", False),
+               "--mpc": mpc.get("mpc", False), "--mpc-horizon": mpc.get("mpc_horizon", DEFAULT_MPC_HORIZON),
+               "--mpc-budget": mpc.get("mpc_budget_s", DEFAULT_MPC_BUDGET_S),
+               "--mpc-replan-dwell": mpc.get("mpc_replan_dwell", False),
                "--online-model": mpc.get("online_model", False), "--mpc-model-gain": mpc.get("mpc_model_gain", False),
-               "--mpc-solver": mpc.get("mpc_solver", "newton"), "--mpc-max-offset": mpc.get("mpc_max_offset_k", 50.0),
+               "--mpc-solver": mpc.get("mpc_solver", DEFAULT_MPC_SOLVER),
+               "--mpc-max-offset": mpc.get("mpc_max_offset_k", DEFAULT_MPC_MAX_OFFSET_K),
+               # a journal from before --mpc-model ran the lumped window
                "--mpc-model": mpc.get("mpc_model", "lumped")}
     shown = {"--mpc-horizon": lambda v: "0" if v is None else str(v), "--mpc-max-offset": lambda v: "inf" if v is None else f"{v:g}"}
     out = []
