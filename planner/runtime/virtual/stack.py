@@ -1,25 +1,6 @@
-"""One part's solidified stack along z: the nodes, their geometry, and how deep nodes merge.
-
-Units SI (m, kg, K). Node i covers layers lo..hi (1-based, inclusive) of one part; node 0 sits on
-the plate and the last node is the layer being built (powder until exposed). Every node carries
-two regions that share its layer range: the part (area A_j of each layer j) and the part's
-supports (area S_j, possibly zero). For each region a node keeps exact sums over its layers:
-
-    mass   = sum rho t A_j                        storage (c_p(T) times this)
-    r_geo  = sum t / A_j            [1/m]          series resistance, divided by k(T)
-    r_lo   = mass-weighted resistance from the node's bottom face to its layers [1/m]
-    side   = sum perimeter_j t      [m^2]          face to the surrounding powder
-
-r_lo is what makes a merged node honest: with a steady flux through the node, its mean
-(mass-weighted) temperature lies r_lo / k above the bottom face and (r_geo - r_lo) / k below the
-top face. For one layer r_lo = r_geo / 2 (the usual finite-volume half cell); for a merged node
-whose layers widen upwards (the totem's neck) the mass sits high and most of the resistance lies
-below it, which a half-and-half split would get wrong by up to a factor of two.
-
-Supports join the part where their area changes (docs/virtual-machine.md, "Supports"): where
-S drops from layer j-1 to j the walls that end at j-1 touch part layer j ("down" joint at the
-node holding j); where S grows, the new walls stand on part layer j-1 ("up" joint). Joints
-inside one merged node link its own part and support regions ("same").
+"""One part's solidified stack along z for the virtual machine (:class:`Stack`): its nodes, each
+with exact sums over its layers for the part and its supports, how deep nodes merge, and where
+supports join the part.
 """
 
 from __future__ import annotations
@@ -39,11 +20,33 @@ FIELDS = (
 
 
 class Stack:
-    """The nodes of one part, bottom to top, as Python lists (cheap to append and merge)."""
+    """The nodes of one part, bottom to top, as Python lists (cheap to append and merge).
+
+    Units SI (m, kg, K). Node i covers layers lo..hi (1-based, inclusive) of one part; node 0 sits on
+    the plate and the last node is the layer being built (powder until exposed). Every node carries
+    two regions that share its layer range: the part (area A_j of each layer j) and the part's
+    supports (area S_j, possibly zero). For each region a node keeps exact sums over its layers:
+
+        mass   = sum rho t A_j                        storage (c_p(T) times this)
+        r_geo  = sum t / A_j            [1/m]          series resistance, divided by k(T)
+        r_lo   = mass-weighted resistance from the node's bottom face to its layers [1/m]
+        side   = sum perimeter_j t      [m^2]          face to the surrounding powder
+
+    r_lo is what makes a merged node honest: with a steady flux through the node, its mean
+    (mass-weighted) temperature lies r_lo / k above the bottom face and (r_geo - r_lo) / k below the
+    top face. For one layer r_lo = r_geo / 2 (the usual finite-volume half cell); for a merged node
+    whose layers widen upwards (the totem's neck) the mass sits high and most of the resistance lies
+    below it, which a half-and-half split would get wrong by up to a factor of two.
+
+    Supports join the part where their area changes (docs/virtual-machine.md, "Supports"): where
+    S drops from layer j-1 to j the walls that end at j-1 touch part layer j ("down" joint at the
+    node holding j); where S grows, the new walls stand on part layer j-1 ("up" joint). Joints
+    inside one merged node link its own part and support regions ("same").
+    """
 
     def __init__(self, geometry: dict[str, np.ndarray], params: VirtualParams):
-        self.g = geometry
-        self.p = params
+        self.geometry = geometry
+        self.params = params
         self.n_layers = len(geometry["area_m2"])
         self.has_supports = bool(np.any(geometry["support_area_m2"] > 0.0))
         self.nodes: dict[str, list] = {f: [] for f in FIELDS}
@@ -52,7 +55,7 @@ class Stack:
 
     def add_layer(self, k: int, t_k: float) -> None:
         """Append layer k (1-based) on top as one node at temperature t_k [K] (both regions)."""
-        g, rho, t = self.g, self.p.density_kg_per_m3, self.g["layer_m"]
+        g, rho, t = self.geometry, self.params.density_kg_per_m3, self.geometry["layer_m"]
         a, s = float(g["area_m2"][k - 1]), float(g["support_area_m2"][k - 1])
         nd = self.nodes
         nd["lo"].append(k)
@@ -78,10 +81,10 @@ class Stack:
 
     def allowed_layers(self, depth: int) -> int:
         """Most layers a node whose top lies ``depth`` layers below the top layer may hold."""
-        extra = depth - int(self.p.fine_layers)
-        if extra < 0 or self.p.merge_growth == 0.0:
+        extra = depth - int(self.params.fine_layers)
+        if extra < 0 or self.params.merge_growth == 0.0:
             return 1
-        return 1 + int(self.p.merge_growth * extra)
+        return 1 + int(self.params.merge_growth * extra)
 
     def merge(self) -> int:
         """Merge neighbouring deep nodes where :meth:`allowed_layers` permits; returns the count.
@@ -104,7 +107,7 @@ class Stack:
 
     def _merge_pair(self, a: int, b: int) -> None:
         """Merge node b (above) into node a (below)."""
-        nd, p = self.nodes, self.p
+        nd, p = self.nodes, self.params
         for r in ("p", "s"):
             ma, mb = nd["m_" + r][a], nd["m_" + r][b]
             m = ma + mb
