@@ -264,8 +264,10 @@ def _dump(ws, run_id):
     dict(ws="pyramid", mode="closed-loop", t_ref_k={"": 893.15}),
     dict(ws="pyramid", mode="heating-only", t_ref_k={"": 893.15}, max_layers=160),
     dict(ws="plate", mode="closed-loop", t_ref_k={"a": 893.15, "b": 873.15}, buffer_layers=30, max_layers=200),
+    # a budget no loaded machine misses: a solve that ran late in one build and not the other
+    # would fall back to the feedback law there, and the journals would differ for the clock's sake
     dict(ws="pyramid", mode="closed-loop", t_ref_k={"": 893.15}, mpc=True, mpc_replan_dwell=True, max_layers=200,
-         mpc_model="lumped"),
+         mpc_model="lumped", mpc_budget_s=600.0),
 ], ids=["pyramid-closed-loop", "pyramid-heating-only", "plate-buffer-30", "pyramid-mpc-replan-dwell"])
 def test_without_a_plan_the_closed_loop_journals_what_mains_did(case, pyramid_ws, plate_ws, monkeypatch):
     from planner.runtime import mpc

@@ -137,7 +137,8 @@ def test_a_failing_solver_falls_back(pyramid, monkeypatch):
 
 def test_stop_and_resume_with_the_online_model_equals_uninterrupted(pyramid):
     ws, cfg = Workspace(pyramid), Config()
-    opts = dict(seed=5, t_ref_k={"": 893.15}, mpc=True, mpc_model="lumped", mpc_horizon=60, online_model=True, mpc_replan_dwell=True)
+    opts = dict(seed=5, t_ref_k={"": 893.15}, mpc=True, mpc_model="lumped", mpc_horizon=60, online_model=True, mpc_replan_dwell=True,
+                mpc_budget_s=600.0)  # no solve late on a loaded machine: the two builds must decide alike
     start_run(ws, cfg, "defaults", RunOptions("closed-loop", run_id="on-full", **opts))
     part = start_run(ws, cfg, "defaults", RunOptions("closed-loop", run_id="on-cut", max_layers=140, **opts))
     assert part["last_layer"] == 140 and not part["finished"]
@@ -170,7 +171,7 @@ def test_stop_and_resume_with_the_online_model_equals_uninterrupted(pyramid):
 
 def test_sigkill_then_resume_gives_the_uninterrupted_journal(pyramid):
     args = ["run", "--closed-loop", "--mpc", "--mpc-model", "lumped", "--online-model", "--mpc-horizon", "60", "--t-ref", T_REF,
-            "--work", str(pyramid), "--seed", "9"]
+            "--work", str(pyramid), "--seed", "9", "--mpc-budget", "600"]
     assert run(*args, "--id", "k-ref", "--json").exit_code == 0
     journal = pyramid / "runs" / "k-cut" / "journal.sqlite"
     proc = subprocess.Popen([sys.executable, "-m", "planner.cli", *args, "--id", "k-cut", "--json"],
