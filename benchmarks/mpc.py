@@ -54,6 +54,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import planner  # noqa: F401  (first: it sets OPENBLAS_NUM_THREADS=1 before numpy loads, as the CLI does)
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -122,9 +122,7 @@ def window_response(maps: WindowMaps, first: int, h: int, x0, hold: bool = False
         raise ValueError(f"window of {h} layers: the maps were built for at most {maps.horizon + 1}")
     k = np.arange(h)
     kk = first + k  # the layer each ILT comes after
-    d = k[:, None] - k[None, :]  # layers between a power's and an ILT's
-    low = d >= 0
-    big_m = np.where(low, maps.gain_k_per_w[kk[:, None], np.where(low, d, 0)], 0.0)
+    big_m = _skewed(maps.gain_k_per_w, first, h)
     # The first layer's power and free response go through its own (now) map, then the ahead
     # maps of the layers after it: the row d = k of the ILT after layer first + k.
     a, c, g = (maps.a_hold, maps.c_hold, maps.g_hold) if hold else (maps.a_now, maps.c_now, maps.g_now)
@@ -133,6 +131,24 @@ def window_response(maps: WindowMaps, first: int, h: int, x0, hold: bool = False
     big_m[:, 0] = to_first @ g[first]
     m = to_first @ x1 + maps.offset_cum_k[kk, k]
     return big_m, m
+
+
+def _skewed(gain: np.ndarray, first: int, h: int) -> np.ndarray:
+    """M[k, j] = gain[first + k, k - j] for k >= j, else 0, (h, h): the window's response matrix.
+    Along a column the entries are one row and one column further in ``gain`` (a fixed stride in
+    memory), along a row one column back, so M is a strided view of ``gain`` masked to its lower
+    triangle (the upper triangle of the view reads neighbouring rows' entries, never used)."""
+    g = np.ascontiguousarray(gain)
+    band = g.shape[1]
+    item = g.itemsize
+    view = np.lib.stride_tricks.as_strided(g[first:], shape=(h, h), strides=((band + 1) * item, -item),
+                                           writeable=False)
+    # the view's (0, j) entries start j elements before g[first, 0]: take it from a base that has them
+    if first * band < h:
+        pad = np.zeros((h // band + 2) * band + g.size)
+        pad[-g.size:] = g.ravel()
+        return _skewed(pad.reshape(-1, band), first + h // band + 2, h)
+    return np.tril(view)
 
 
 def solve_window(maps: WindowMaps, first: int, h: int, x0, t_ref_k: float, bias_k: float, last_power_w: float,
@@ -255,7 +271,7 @@ def box_qp(hess, grad0, lo, hi, x0=None, max_iter: int = 100, tol: float = 1e-9)
     window whose powers sit on P_low or P_high over long stretches settles in a few. Returns (x,
     iterations, converged: the projected gradient below ``tol`` relative to the gradient's
     scale, or a full step that moves no variable by more than ``tol`` [units of x])."""
-    from scipy.linalg import cho_factor, cho_solve
+    from scipy.linalg.lapack import dpotrf, dpotrs
 
     lo = np.broadcast_to(np.asarray(lo, float), grad0.shape)
     hi = np.broadcast_to(np.asarray(hi, float), grad0.shape)
@@ -267,6 +283,7 @@ def box_qp(hess, grad0, lo, hi, x0=None, max_iter: int = 100, tol: float = 1e-9)
         return 0.5 * v @ (hess @ v) + grad0 @ v
 
     f = objective(x)
+    factor = None  # (the free variables, the Cholesky factor of their Hessian block)
     g_scale = max(1.0, float(np.max(np.abs(grad0), initial=0.0)), float(np.max(np.abs(hess), initial=0.0)) * max(
         float(np.max(np.abs(hi), initial=0.0)), 1.0))
     for it in range(1, max_iter + 1):
@@ -279,7 +296,14 @@ def box_qp(hess, grad0, lo, hi, x0=None, max_iter: int = 100, tol: float = 1e-9)
         free = np.nonzero(~held)[0]
         step = np.where(held, -g, 0.0)
         if free.size:
-            step[free] = -cho_solve(cho_factor(hess[np.ix_(free, free)]), g[free])
+            # A QP's Newton step on an unchanged free set reuses its factorisation.
+            if factor is None or not np.array_equal(factor[0], free):
+                block = hess if free.size == len(x) else hess[free][:, free]
+                chol, info = dpotrf(block, lower=1, clean=0)
+                if info != 0:
+                    raise np.linalg.LinAlgError("box_qp: the Hessian's free block is not positive definite")
+                factor = (free, chol)
+            step[free] = -dpotrs(factor[1], g[free], lower=1)[0]
         alpha = 1.0
         for _ in range(40):
             xn = np.clip(x + alpha * step, lo, hi)
