@@ -21,6 +21,22 @@ def timings(fn, reps: int, warmup: int = 1) -> tuple[list[float], object]:
     return times, out
 
 
+def timings_cpu(fn, reps: int, warmup: int = 1) -> tuple[list[float], list[float], object]:
+    """(wall seconds, process CPU seconds of each of ``reps`` calls, the last result) after
+    ``warmup`` untimed calls: on a shared machine the CPU time says what the wall time would be
+    without the other processes."""
+    out = None
+    for _ in range(warmup):
+        out = fn()
+    wall, cpu = [], []
+    for _ in range(reps):
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = fn()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return wall, cpu, out
+
+
 def median_time(fn, reps: int, warmup: int = 1) -> tuple[float, object]:
     """(median wall seconds over ``reps`` calls, the last result), after ``warmup`` untimed calls."""
     times, out = timings(fn, reps, warmup)

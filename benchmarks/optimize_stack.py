@@ -31,7 +31,8 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-from measure import cpu_model, timings  # benchmarks/measure.py
+import planner  # noqa: F401  (first: it sets OPENBLAS_NUM_THREADS=1 before numpy loads, as the CLI does)
+from measure import cpu_model, timings_cpu  # benchmarks/measure.py
 
 ROOT = Path(__file__).resolve().parents[1]
 STL = ROOT / "examples" / "stl"
@@ -40,10 +41,11 @@ CASES = {"totem": ([("totem", 0.0)], 923.15), "pyramid": ([("inverted_pyramid", 
          "4 totems": ([("totem", -60.0), ("totem", -20.0), ("totem", 20.0), ("totem", 60.0)], 923.15)}
 
 
-def median_time(fn, reps: int) -> tuple[float, float, object]:
-    """Median and minimum wall time [s] of ``reps`` calls after one warm-up, and the last result."""
-    times, out = timings(fn, reps)
-    return statistics.median(times), min(times), out
+def median_time(fn, reps: int) -> tuple[float, float, float, object]:
+    """Median and minimum wall time, median CPU time [s] of ``reps`` calls after one warm-up, and
+    the last result."""
+    wall, cpu, out = timings_cpu(fn, reps)
+    return statistics.median(wall), min(wall), statistics.median(cpu), out
 
 
 class StageClock:
@@ -131,7 +133,9 @@ def main() -> None:
             lumped = dataclasses.replace(stack, family=stack.model.kind)
             opts = OptimizeOptions(t_ref_k={"": t_ref}, buffer_layers=100, max_idt_s=cfg.machine.max_idt_s,
                                    weights=Weights(), warm_start=False, compare_sequential=False)
-            t_stack, t_min, s_stack = median_time(lambda: run_optimize(ws, cfg, "bench", stack, opts), args.repeat)
+            load_before = load()
+            t_stack, t_min, c_stack, s_stack = median_time(lambda: run_optimize(ws, cfg, "bench", stack, opts),
+                                                           args.repeat)
             clock.reset()
             t0 = time.perf_counter()
             run_optimize(ws, cfg, "bench", stack, opts)
@@ -141,25 +145,29 @@ def main() -> None:
             profile = ", ".join(f"{k} {v * 1e3:.0f}" for k, v in spent.items())
             t_lumped = None
             if not args.no_lumped:
-                t_lumped, _, _ = median_time(lambda: run_optimize(ws, cfg, "bench", lumped, opts), args.repeat)
-            rows.append((name, t_stack, t_min, t_lumped))
+                t_lumped, _, _, _ = median_time(lambda: run_optimize(ws, cfg, "bench", lumped, opts), args.repeat)
+            rows.append((name, t_stack, t_min, c_stack, t_lumped, f"{load_before} .. {load()}"))
             goal = GOALS_S.get(name)
-            print(f"{name}: stack median {t_stack * 1e3:.0f} ms (min {t_min * 1e3:.0f}; {s_stack['plan_status']}, "
+            print(f"{name}: stack median {t_stack * 1e3:.0f} ms (min {t_min * 1e3:.0f}, CPU median {c_stack * 1e3:.0f}; "
+                  f"load {load_before}; {s_stack['plan_status']}, "
                   f"{s_stack['layers_outside_1pct']} layers outside, dwell {s_stack['total_idt_min']:.4f} min)"
-                  + (f", goal {goal * 1e3:.0f} ms: x{t_stack / goal:.2f}" if goal else "")
+                  + (f", goal {goal * 1e3:.0f} ms: x{t_stack / goal:.2f} (CPU x{c_stack / goal:.2f})" if goal else "")
                   + (f"; lumped {t_lumped * 1e3:.0f} ms" if t_lumped else ""), flush=True)
             print(f"  one run {one * 1e3:.0f} ms [ms]: {profile}; IPOPT's function evaluations {clock.ipopt_fn * 1e3:.0f} "
                   f"of its {spent.get('ipopt', 0.0) * 1e3:.0f}; IPOPT iterations per outer solve {clock.iterations}", flush=True)
     print(f"load average {load()} at the end")
     print()
-    print("| case | stack end to end, median [ms] | min [ms] | issue 14's goal [ms] | median / goal | lumped [ms] | stack / lumped |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
-    for name, ts, tm, tl in rows:
+    print("| case | stack end to end, median [ms] | min [ms] | CPU median [ms] | load average (1, 5, 15 min) | "
+          "issue 14's goal [ms] | median / goal | CPU / goal | lumped [ms] | stack / lumped |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for name, ts, tm, tc, tl, ld in rows:
         goal = GOALS_S.get(name)
-        ratio = "" if goal is None else f"{ts / goal:.2f} ({'met' if ts <= goal else 'missed'})"
+        ratio = "" if goal is None else f"{ts / goal:.2f} ({'met' if ts <= goal else f'missed by x{ts / goal:.2f}'})"
+        cpu_ratio = "" if goal is None else f"{tc / goal:.2f}"
         lumped = "-" if tl is None else f"{tl * 1e3:.0f}"
         vs = "-" if tl is None else f"{ts / tl:.1f}"
-        print(f"| {name} | {ts * 1e3:.0f} | {tm * 1e3:.0f} | {'' if goal is None else f'{goal * 1e3:.0f}'} | {ratio} | {lumped} | {vs} |")
+        print(f"| {name} | {ts * 1e3:.0f} | {tm * 1e3:.0f} | {tc * 1e3:.0f} | {ld} | "
+              f"{'' if goal is None else f'{goal * 1e3:.0f}'} | {ratio} | {cpu_ratio} | {lumped} | {vs} |")
 
 
 if __name__ == "__main__":

@@ -35,16 +35,60 @@ def plate(n_layers=(150, 120), t_ref=(800.0, 780.0), buffer=40) -> sp.StackPlate
     return sp.StackPlate(systems, te, other, act, np.array(t_ref), buffer, MAT.recoat_s, 2.0)
 
 
-def test_assembled_derivatives_are_casadis():
-    """grad_f, jac_g and hess_lag (upper triangle) of StackProblem equal CasADi's own derivatives
-    of its objective and constraints, at a random point of a two-part plate."""
+def plain_nlp(pl: sp.StackPlate, coef: np.ndarray, x0: np.ndarray, weights: Weights):
+    """The stack NLP written plainly in CasADi SX, cell by cell, from the module's objective and
+    the layer-map coefficients: (z, f, g) in StackProblem's scaled decisions (powers part-major,
+    dwells, then each part's states layer by layer), g in kelvin."""
     import casadi as ca
 
-    pl = plate()
+    from planner.ocp.problem import DPOWER_UNIT_W, ENERGY_UNIT_J, IDT_SCALE_S, T_SCALE_K, TRACK_UNIT
+
     n_p, n_l = pl.shape
+    nn = pl.n_nodes
+    su, sd = ca.SX.sym("u", n_p, n_l), ca.SX.sym("d", n_l)
+    sx = [ca.SX.sym(f"x{q}", nn, n_l - 1) for q in range(n_p)]
+    P, tau, X = 140.0 + 60.0 * su, IDT_SCALE_S * sd, [T_SCALE_K * v for v in sx]
+    f, g = 0, []
+    c = coef.reshape(-1, n_p, n_l - 1)
+    for q in range(n_p):
+        x = ca.DM(x0[q])
+        for k in range(n_l - 1):
+            cc = c[:, q, k]
+            B = ca.reshape(ca.DM(cc[: nn * nn]), nn, nn)
+            b0, bu = cc[nn * nn: nn * nn + nn] * T_SCALE_K, cc[nn * nn + nn: nn * nn + 2 * nn] * T_SCALE_K
+            o = nn * nn + 2 * nn
+            V = ca.reshape(ca.DM(cc[o: o + nn * nn]), nn, nn)
+            rate = cc[o + nn * nn: o + nn * nn + nn] / IDT_SCALE_S
+            x_inf = cc[o + nn * nn + nn:] * T_SCALE_K
+            modal = ca.mtimes(B, x) + b0 + bu * (P[q, k] - 140.0) / 60.0  # W (pre-dwell state - x_inf)
+            g.append(x_inf + ca.mtimes(V, ca.exp(-rate * tau[k]) * modal) - X[q][:, k])
+            x = X[q][:, k]
+            if pl.active[q, k + 1]:
+                err = (x[0] - pl.t_ref_k[q]) / pl.t_ref_k[q] / TRACK_UNIT
+                f += weights.track * (err**2 if k + 1 >= pl.buffer_layers else ca.fmax(err, 0) ** 2)
+                if pl.active[q, k]:
+                    f += weights.dpower * ((P[q, k + 1] - P[q, k]) / DPOWER_UNIT_W) ** 2
+        f += weights.energy * sum(P[q, k] * pl.exposure_s[q, k] for k in np.nonzero(pl.active[q])[0]) / ENERGY_UNIT_J
+    f += weights.idt * ca.sum1(tau)
+    z = ca.vertcat(ca.vec(su.T), sd, *[ca.vec(v) for v in sx])
+    return z, f, ca.vertcat(*g)
+
+
+def test_assembled_derivatives_are_casadis():
+    """StackProblem's objective, defects, grad_f, jac_g and hess_lag (upper triangle), evaluated
+    in numpy, equal CasADi's own derivatives of the plain formulation (:func:`plain_nlp`) at a
+    random point of a two-part plate whose second part stops early, with a buffer."""
+    import casadi as ca
+
+    from planner.ocp.problem import T_SCALE_K
+
+    pl = plate((40, 31), (800.0, 780.0), buffer=10)
+    n_p, n_l = pl.shape
+    weights = Weights()
     prob = sp.StackProblem(n_p, n_l, LAYOUT.n_nodes)
     ref = pl.simulate(np.full(pl.shape, 150.0), t_ref=True, max_idt_s=600.0)
     coef = sp.cell_coefficients(pl, ref, 140.0, 60.0, pl.pauses(np.full(pl.shape, 150.0)))
+    x0 = np.array([ref.states_k[j][0] for j in range(n_p)])
     rng = np.random.default_rng(5)
     w = sp.initial_guess(pl, ref, np.full(pl.shape, 150.0), BOUNDS)
     w = w + 0.01 * rng.standard_normal(w.size)
@@ -65,24 +109,35 @@ def test_assembled_derivatives_are_casadis():
         return Wrap()
 
     prob._solver = spy
-    prob.solve(pl, coef, BOUNDS, Weights(), np.array([ref.states_k[j][0] for j in range(n_p)]), w)
+    prob.solve(pl, coef, BOUNDS, weights, x0, w)
     p = np.asarray(captured["p"], float)
-    nlp = prob._nlp
-    x, pp = nlp["x"], nlp["p"]
-    f, g = nlp["f"], nlp["g"]
-    lam = ca.MX.sym("lam", g.numel())
-    sigma = ca.MX.sym("sigma")
-    auto = ca.Function("auto", [x, pp, sigma, lam],
-                       [ca.gradient(f, x), ca.jacobian(g, x), ca.triu(ca.hessian(sigma * f + ca.dot(lam, g), x)[0])])
+    z, f, g = plain_nlp(pl, coef, x0, weights)
+    g = g / T_SCALE_K  # StackProblem's defects are scaled
+    lam = ca.SX.sym("lam", g.numel())
+    sigma = ca.SX.sym("sigma")
+    auto = ca.Function("auto", [z, sigma, lam], [f, g, ca.gradient(f, z), ca.jacobian(g, z),
+                                                  ca.triu(ca.hessian(sigma * f + ca.dot(lam, g), z)[0])])
     lam_v = rng.standard_normal(g.numel())
-    a_grad, a_jac, a_hess = (np.asarray(ca.DM(v).full()) for v in auto(w, p, 0.7, lam_v))
+    a_f, a_g, a_grad, a_jac, a_hess = (np.asarray(ca.DM(v).full()) for v in auto(w, 0.7, lam_v))
     opts = prob._opts
-    _, h_grad = opts["grad_f"](w, p)
-    _, h_jac = opts["jac_g"](w, p)
+    h_f, h_grad = opts["grad_f"](w, p)
+    h_g, h_jac = opts["jac_g"](w, p)
     h_hess = opts["hess_lag"](w, p, 0.7, lam_v)
+    nlp = ca.Function("nlp", [prob._nlp["x"], prob._nlp["p"]], [prob._nlp["f"], prob._nlp["g"]])(w, p)
+    for mine in (h_f, nlp[0]):
+        assert float(mine) == pytest.approx(float(a_f.ravel()[0]), rel=1e-12)
+    for mine in (h_g, nlp[1]):
+        assert np.allclose(np.asarray(ca.DM(mine).full()).ravel(), a_g.ravel(), rtol=1e-10, atol=1e-12)
     assert np.allclose(np.asarray(ca.DM(h_grad).full()).ravel(), a_grad.ravel(), rtol=1e-9, atol=1e-9)
     assert np.allclose(np.asarray(ca.DM(h_jac).full()), a_jac, rtol=1e-9, atol=1e-9)
     assert np.allclose(np.asarray(ca.DM(h_hess).full()), a_hess, rtol=1e-8, atol=1e-8)
+    # the sparsities IPOPT is given hold every nonzero of CasADi's
+    for mine, auto_v in ((h_jac, a_jac), (h_hess, a_hess)):
+        pattern = np.zeros(auto_v.shape, bool)
+        sp_ = ca.DM(mine).sparsity()
+        r, c = sp_.get_triplet()
+        pattern[r, c] = True
+        assert not np.any((auto_v != 0) & ~pattern)
 
 
 def test_plan_is_the_exact_models_and_tracks():
@@ -117,13 +172,13 @@ def test_power_change_pauses():
 
 
 def test_optimum_is_a_plain_casadi_formulations():
-    """StackProblem (hand-assembled derivatives, blocked cell functions, the plan's IPOPT options)
+    """StackProblem (derivatives assembled in numpy over the cells, the plan's IPOPT options)
     ends where IPOPT ends on the same NLP written plainly in CasADi from the module's objective
     and the same layer-map coefficients, with CasADi's own derivatives and default options: a
     two-part plate whose second part stops early (idle cells), with a buffer."""
     import casadi as ca
 
-    from planner.ocp.problem import DPOWER_UNIT_W, ENERGY_UNIT_J, IDT_SCALE_S, T_SCALE_K, TRACK_UNIT
+    from planner.ocp.problem import IDT_SCALE_S, T_SCALE_K
 
     pl = plate((30, 24), (600.0, 590.0), buffer=8)
     n_p, n_l = pl.shape
@@ -139,33 +194,8 @@ def test_optimum_is_a_plain_casadi_formulations():
 
     # The plain NLP in physical powers [W], dwells [s] and node temperatures [K], of decisions
     # scaled to O(1) as IPOPT needs them.
-    su, sd = ca.SX.sym("u", n_p, n_l), ca.SX.sym("d", n_l)
-    sx = [ca.SX.sym(f"x{q}", nn, n_l - 1) for q in range(n_p)]
-    P, tau, X = 140.0 + 60.0 * su, IDT_SCALE_S * sd, [T_SCALE_K * v for v in sx]
-    f, g = 0, []
-    c = coef.reshape(-1, n_p, n_l - 1)
-    for q in range(n_p):
-        x = ca.DM(x0[q])
-        for k in range(n_l - 1):
-            cc = c[:, q, k]
-            B = ca.reshape(ca.DM(cc[: nn * nn]), nn, nn)
-            b0, bu = cc[nn * nn: nn * nn + nn] * T_SCALE_K, cc[nn * nn + nn: nn * nn + 2 * nn] * T_SCALE_K
-            o = nn * nn + 2 * nn
-            V = ca.reshape(ca.DM(cc[o: o + nn * nn]), nn, nn)
-            rate = cc[o + nn * nn: o + nn * nn + nn] / IDT_SCALE_S
-            x_inf = cc[o + nn * nn + nn:] * T_SCALE_K
-            modal = ca.mtimes(B, x) + b0 + bu * (P[q, k] - 140.0) / 60.0  # W (pre-dwell state - x_inf)
-            g.append(x_inf + ca.mtimes(V, ca.exp(-rate * tau[k]) * modal) - X[q][:, k])
-            x = X[q][:, k]
-            if pl.active[q, k + 1]:
-                err = (x[0] - pl.t_ref_k[q]) / pl.t_ref_k[q] / TRACK_UNIT
-                f += weights.track * (err**2 if k + 1 >= pl.buffer_layers else ca.fmax(err, 0) ** 2)
-                if pl.active[q, k]:
-                    f += weights.dpower * ((P[q, k + 1] - P[q, k]) / DPOWER_UNIT_W) ** 2
-        f += weights.energy * sum(P[q, k] * pl.exposure_s[q, k] for k in np.nonzero(pl.active[q])[0]) / ENERGY_UNIT_J
-    f += weights.idt * ca.sum1(tau)
-    z = ca.vertcat(ca.vec(su.T), sd, *[ca.vec(v) for v in sx])
-    solver = ca.nlpsol("plain", "ipopt", {"x": z, "f": f, "g": ca.vertcat(*g)},
+    z, f, g = plain_nlp(pl, coef, x0, weights)
+    solver = ca.nlpsol("plain", "ipopt", {"x": z, "f": f, "g": g},
                        {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-10, "ipopt.sb": "yes"})
     n_u = n_p * n_l
     lb = np.concatenate([np.zeros(n_u), np.zeros(n_l), np.full(n_p * nn * (n_l - 1), 0.1)])
@@ -179,7 +209,7 @@ def test_optimum_is_a_plain_casadi_formulations():
     assert float(res["f"]) == pytest.approx(mine["objective"], rel=1e-9)
     w = mine["w"]
     # The same objective and dynamics: the plain NLP at StackProblem's solution.
-    at_mine = ca.Function("at", [z], [f, ca.vertcat(*g)])(w)
+    at_mine = ca.Function("at", [z], [f, g])(w)
     assert float(at_mine[0]) == pytest.approx(mine["objective"], rel=1e-10)
     assert np.max(np.abs(np.asarray(at_mine[1]))) < 1e-5  # K
     # The same optimum. This small hot plate is flat in its powers (solutions 0.5..1 W apart

@@ -119,185 +119,252 @@ def cell_coefficients(plate: StackPlate, ref: st.PlateTrajectory, power_min_w: f
     return out.reshape(_n_coef(nn), -1)
 
 
-@lru_cache(maxsize=4)
-def _cell_functions(nn: int):
-    """One cell's next state (scaled) from its state x (nn), power u, dwell d and coefficients c
-    (:func:`cell_coefficients`), its derivatives, and lam^T times its second derivatives.
+class _Pattern:
+    """A sparse matrix of known structure filled from triplets (rows, cols, signs) whose values
+    come in a fixed order: the CasADi sparsity, and the scatter of the values (duplicates summed)
+    into its column-major nonzeros."""
 
-    The cell is affine in x and u; only the dwell enters through exp(-lambda d), so the only
-    second derivatives are d-d, d-x and d-u (checked here, once, on CasADi's AD). In the modes
-    of the dwell (B = W A) a cell takes ~300 operations with its Jacobian, not ~560.
+    def __init__(self, ca, rows, cols, shape, sign=None):
+        keys = np.asarray(cols, np.int64) * shape[0] + np.asarray(rows, np.int64)
+        uniq, self._inv = np.unique(keys, return_inverse=True)
+        self.nnz = len(uniq)
+        colind = np.searchsorted(uniq // shape[0], np.arange(shape[1] + 1))
+        self.sparsity = ca.Sparsity(shape[0], shape[1], colind.tolist(), (uniq % shape[0]).tolist())
+        self._sign = None if sign is None else np.asarray(sign, float)
+        self._unique = self.nnz == len(keys)
+
+    def fill(self, vals, out) -> None:
+        v = vals if self._sign is None else vals * self._sign
+        if self._unique:
+            out[self._inv] = v
+        else:
+            out[:] = np.bincount(self._inv, weights=v, minlength=self.nnz)
+
+
+class _Cells:
+    """The NLP's functions evaluated in numpy, vectorised over the cells: objective, defects, and
+    the derivatives IPOPT needs (gradient, Jacobian, upper triangle of the Lagrangian's Hessian).
+
+    Cell j = (part q, layer k) maps its state x (the part's x0 for k = 0, else X[:, j - 1]),
+    power u and dwell d to ``x_inf + V (e * z)`` with ``z = B x + b0 + bu u`` and ``e = exp(-rate
+    d)`` (:func:`cell_coefficients`); the defect is that minus X[:, j]. Affine in x and u, so its
+    only second derivatives are in the dwell: d-d ``lam' V (rate^2 e z)``, d-x ``c' B`` and d-u
+    ``c' bu`` with ``c = -rate e (V' lam)``.
     """
-    import casadi as ca
 
-    x = ca.SX.sym("x", nn)
-    u, d = ca.SX.sym("u"), ca.SX.sym("d")
-    c = ca.SX.sym("c", _n_coef(nn))
-    lam = ca.SX.sym("lam", nn)
-    i = 0
+    def __init__(self, ca, n_p: int, n_l: int, nn: int):
+        m = n_l - 1
+        self.n_p, self.n_l, self.nn, self.m = n_p, n_l, nn, m
+        n_cells, n_s = n_p * n_l, n_p * m
+        self.n_s = n_s
+        self.o_d, self.o_x = n_cells, n_cells + n_l
+        self.n_w = self.o_x + n_s * nn
+        self.n_g = n_s * nn
+        sizes = [nn * n_p, _n_coef(nn) * n_s, n_s, n_s, n_s, n_s, n_cells, 2]
+        self.p_split = np.cumsum([0] + sizes)
+        self.n_par = int(self.p_split[-1])
+        qq, kk = np.repeat(np.arange(n_p), m), np.tile(np.arange(m), n_p)
+        self.u_idx, self.d_idx = qq * n_l + kk, self.o_d + kk
+        self.kk, self.qq = kk, qq
+        self.sel = np.nonzero(kk >= 1)[0]  # cells whose state before is a variable (not x0)
+        j = np.arange(n_s)
+        i_n = np.arange(nn)
+        rows_blk = j[:, None] * nn + i_n[None, :]  # (n_s, nn) defect rows
+        sel = self.sel
+        # Jacobian triplets in the order of the values: dx (sel cells, (i, l) row-major), du, dd, -1.
+        jr = np.broadcast_to(rows_blk[sel][:, :, None], (len(sel), nn, nn))
+        jc = np.broadcast_to((self.o_x + (sel - 1) * nn)[:, None, None] + i_n[None, None, :], (len(sel), nn, nn))
+        self.jac = _Pattern(ca, np.concatenate([jr.ravel(), rows_blk.ravel(), rows_blk.ravel(), rows_blk.ravel()]),
+                            np.concatenate([jc.ravel(), np.repeat(self.u_idx, nn), np.repeat(self.d_idx, nn),
+                                            self.o_x + rows_blk.ravel()]), (self.n_g, self.n_w))
+        self._jac_vals = np.empty(len(sel) * nn * nn + 3 * n_s * nn)
+        self._jac_vals[len(sel) * nn * nn + 2 * n_s * nn:] = -1.0
+        # Hessian of the Lagrangian, upper triangle: d-d, d-x (state before), d-u, the power
+        # steps' tridiagonal block, the tracked tops' diagonal.
+        cell = qq * n_l + kk
+        hr = [self.d_idx, np.repeat(self.d_idx[sel], nn), self.u_idx, cell + 1, cell, cell, self.o_x + j * nn]
+        hc = [self.d_idx, (self.o_x + (sel[:, None] - 1) * nn + i_n[None, :]).ravel(), self.d_idx, cell + 1, cell,
+              cell + 1, self.o_x + j * nn]
+        self.hess = _Pattern(ca, np.minimum(np.concatenate(hr), np.concatenate(hc)),
+                             np.maximum(np.concatenate(hr), np.concatenate(hc)), (self.n_w, self.n_w))
+        self._key = self._p_key = None
 
-    def take(m):
-        nonlocal i
-        v = c[i: i + m]
-        i += m
-        return v
+    def _params(self, p):
+        """The parameters parsed, as owned arrays (p is the caller's buffer), kept for the last p."""
+        key = p.tobytes()
+        if self._p_key != key:
+            self._p_key, self._p_val = key, self._parse(np.array(p))
+        return self._p_val
 
-    B = ca.reshape(take(nn * nn), nn, nn)
-    b0, bu = take(nn), take(nn)
-    V = ca.reshape(take(nn * nn), nn, nn)
-    rate, x_inf = take(nn), take(nn)
-    nxt = x_inf + ca.mtimes(V, ca.exp(-rate * d) * (ca.mtimes(B, x) + b0 + bu * u))
-    z = ca.vertcat(x, u, d)
-    jac = ca.jacobian(nxt, z)
-    hess = ca.hessian(ca.dot(lam, nxt), z)[0]
-    for a in range(nn + 1):
-        for b in range(nn + 1):
-            if hess.sparsity().has_nz(a, b) and not hess[a, b].is_zero():
-                raise AssertionError("stack cell: a second derivative other than in the dwell")
-    return {
-        "nxt": ca.Function("cell_nxt", [x, u, d, c], [nxt]),
-        "jac": ca.Function("cell_jac", [x, u, d, c], [nxt, ca.reshape(jac[:, :nn], -1, 1), jac[:, nn], jac[:, nn + 1]]),
-        "hess": ca.Function("cell_hess", [x, u, d, c, lam], [hess[nn + 1, nn + 1], hess[:nn, nn + 1], hess[nn, nn + 1]]),
-    }
+    def _parse(self, p):
+        nn, n_s = self.nn, self.n_s
+        x0, coef, track_a, track_w, buffer_w, dpower_w, energy_w, const = (
+            p[a:b] for a, b in zip(self.p_split[:-1], self.p_split[1:]))
+        c = coef.reshape(n_s, _n_coef(nn))
+        o = 0
+        blocks = []
+        for size in (nn * nn, nn, nn, nn * nn, nn, nn):
+            blocks.append(c[:, o:o + size])
+            o += size
+        B = np.ascontiguousarray(blocks[0].reshape(n_s, nn, nn).transpose(0, 2, 1))  # column-major per cell
+        V = np.ascontiguousarray(blocks[3].reshape(n_s, nn, nn).transpose(0, 2, 1))
+        return (x0.reshape(self.n_p, nn), B, blocks[1], blocks[2], V, blocks[4], blocks[5], track_a, track_w, buffer_w,
+                dpower_w, energy_w, const)
+
+    def _cells(self, w, p):
+        """The cells' states before, powers, dwells and intermediate terms at (w, p), cached for
+        the last point (IPOPT asks several functions at each)."""
+        x0, B, b0, bu, V, rate, x_inf, *obj = self._params(p)
+        key = (w.tobytes(), self._p_key)
+        if self._key == key:
+            return self._val
+        nn = self.nn
+        X = w[self.o_x:].reshape(self.n_s, nn).copy()  # w is the caller's buffer: kept values are copies
+        xc = np.empty_like(X)
+        xc[self.sel] = X[self.sel - 1]
+        first = self.kk == 0
+        xc[first] = x0[self.qq[first]]
+        u, d = w[self.u_idx], w[self.d_idx]
+        e = np.exp(-rate * d[:, None])
+        z = np.einsum("jil,jl->ji", B, xc) + b0 + bu * u[:, None]
+        ez = e * z
+        nxt = x_inf + np.einsum("jil,jl->ji", V, ez)
+        self._key, self._val = key, (X, B, bu, V, rate, e, z, ez, nxt, u, d, obj)
+        return self._val
+
+    def objective(self, w, p) -> tuple[float, np.ndarray]:
+        X, *_, obj = self._cells(w, p)
+        track_a, track_w, buffer_w, dpower_w, energy_w, const = obj
+        n_l, m = self.n_l, self.m
+        uu = w[:self.o_d]
+        err = track_a * X[:, 0] - 1.0 / TRACK_UNIT
+        over = np.maximum(err, 0.0)
+        step = uu[self.u_idx + 1] - uu[self.u_idx]
+        f = (track_w @ (err * err) + buffer_w @ (over * over) + const[1] * np.sum(w[self.o_d:self.o_x])
+             + energy_w @ uu + dpower_w @ (step * step) + const[0])
+        return float(f), err, over, step
+
+    def gradient(self, w, p, out) -> float:
+        X, *_, obj = self._cells(w, p)
+        track_a, track_w, buffer_w, dpower_w, energy_w, const = obj
+        f, err, over, step = self.objective(w, p)
+        push = 2 * dpower_w * step
+        out[:] = 0.0
+        out[:self.o_d] = energy_w
+        gu = out[:self.o_d]
+        gu[self.u_idx + 1] += push  # each u index appears at most once per term: no duplicates
+        gu[self.u_idx] -= push
+        out[self.o_d:self.o_x] = const[1]
+        out[self.o_x::self.nn] = 2 * track_a * (track_w * err + buffer_w * over)
+        return f
+
+    def defects(self, w, p, out) -> None:
+        X, *_, nxt, u, d, obj = self._cells(w, p)
+        out[:] = (nxt - X).ravel()
+
+    def jacobian(self, w, p, g_out, jac_out) -> None:
+        X, B, bu, V, rate, e, z, ez, nxt, u, d, obj = self._cells(w, p)
+        g_out[:] = (nxt - X).ravel()
+        nn, sel = self.nn, self.sel
+        vals = self._jac_vals
+        n_dx = len(sel) * nn * nn
+        Ve = V * e[:, None, :]
+        vals[:n_dx] = (Ve @ B)[sel].ravel()
+        vals[n_dx:n_dx + self.n_s * nn] = np.einsum("jil,jl->ji", Ve, bu).ravel()
+        vals[n_dx + self.n_s * nn:n_dx + 2 * self.n_s * nn] = -np.einsum("jil,jl->ji", V, rate * ez).ravel()
+        self.jac.fill(vals, jac_out)
+
+    def hessian(self, w, p, sigma: float, lam, out) -> None:
+        X, B, bu, V, rate, e, z, ez, nxt, u, d, obj = self._cells(w, p)
+        track_a, track_w, buffer_w, dpower_w, energy_w, const = obj
+        nn, sel = self.nn, self.sel
+        lv = np.einsum("jil,ji->jl", V, lam.reshape(self.n_s, nn))  # V' lam per cell
+        h_dd = np.einsum("jl,jl->j", lv, rate * rate * ez)
+        c = -rate * e * lv
+        h_dx = np.einsum("jl,jlk->jk", c[sel], B[sel]).ravel()
+        h_du = np.einsum("jl,jl->j", c, bu)
+        err = track_a * X[:, 0] - 1.0 / TRACK_UNIT
+        h_step = 2 * sigma * dpower_w
+        top = 2 * sigma * track_a * track_a * (track_w + buffer_w * (err > 0))
+        self.hess.fill(np.concatenate([h_dd, h_dx, h_du, h_step, h_step, -h_step, top]), out)
 
 
-# Cells per SX block function: CasADi's map over single cells spent more on each call than on
-# its ~500 operations; blocks of cells are one SX function each (planner.ocp.problem does the same).
-_CELL_BLOCK = 32
+class _CellCallback:
+    """One of :class:`_Cells`' functions as a CasADi Callback on its raw buffers (no DM copies)."""
 
+    def __new__(cls, ca, name: str, cells: _Cells, kind: str):
+        class Cb(ca.Callback):
+            def __init__(self):
+                ca.Callback.__init__(self)
+                n_in = 4 if kind == "hess" else 2
+                self._ins = [ca.Sparsity.dense(cells.n_w, 1), ca.Sparsity.dense(cells.n_par, 1),
+                             ca.Sparsity.dense(1, 1), ca.Sparsity.dense(cells.n_g, 1)][:n_in]
+                self._outs = {"f": [ca.Sparsity.dense(1, 1)], "g": [ca.Sparsity.dense(cells.n_g, 1)],
+                              "grad": [ca.Sparsity.dense(1, 1), ca.Sparsity.dense(cells.n_w, 1)],
+                              "jac": [ca.Sparsity.dense(cells.n_g, 1), cells.jac.sparsity],
+                              "hess": [cells.hess.sparsity]}[kind]
+                self.construct(name, {})
 
-@lru_cache(maxsize=16)
-def _cell_block(fn):
-    """``fn`` (one cell's, columns per argument) over _CELL_BLOCK cells as one SX function."""
-    import casadi as ca
+            def get_n_in(self):
+                return len(self._ins)
 
-    ins = [ca.SX.sym(fn.name_in(k), fn.size1_in(k), _CELL_BLOCK * fn.size2_in(k)) for k in range(fn.n_in())]
-    outs = fn.map(_CELL_BLOCK)(*ins)
-    return ca.Function(f"{fn.name()}_block", ins, list(outs) if isinstance(outs, (list, tuple)) else [outs])
+            def get_n_out(self):
+                return len(self._outs)
 
+            def get_sparsity_in(self, i):
+                return self._ins[i]
 
-def _over_cells(fn, args, n_cells: int) -> list:
-    """``fn`` mapped over n_cells cells (arguments and results one column per cell, MX), in
-    blocks of _CELL_BLOCK cells (the last padded with zeros, which every cell function takes)."""
-    import casadi as ca
+            def get_sparsity_out(self, i):
+                return self._outs[i]
 
-    n_blocks = -(-n_cells // _CELL_BLOCK)
-    pad = n_blocks * _CELL_BLOCK - n_cells
-    padded = [ca.horzcat(a, ca.DM.zeros(a.size1(), pad)) if pad else a for a in args]
-    outs = _cell_block(fn).map(n_blocks)(*padded)
-    outs = list(outs) if isinstance(outs, (list, tuple)) else [outs]
-    return [o[:, :n_cells] if pad else o for o in outs]
+            def has_eval_buffer(self):
+                return True
+
+            def eval_buffer(self, arg, res):
+                a = [np.frombuffer(v, dtype=np.float64) for v in arg]
+                r = [np.frombuffer(v, dtype=np.float64) for v in res]
+                if kind == "f":
+                    r[0][0] = cells.objective(a[0], a[1])[0]
+                elif kind == "g":
+                    cells.defects(a[0], a[1], r[0])
+                elif kind == "grad":
+                    r[0][0] = cells.gradient(a[0], a[1], r[1])
+                elif kind == "jac":
+                    cells.jacobian(a[0], a[1], r[0], r[1])
+                else:
+                    cells.hessian(a[0], a[1], float(a[2][0]), a[3], r[0])
+                return 0
+
+        return Cb()
 
 
 class StackProblem:
     """The NLP for a plate of a given shape, built once; :meth:`solve` takes the data.
 
-    As in :class:`planner.ocp.problem.PlateProblem`, the derivatives IPOPT needs are assembled
-    here: each defect depends on its cell's state, power and dwell and on the next state, so one
-    cell's derivatives (CasADi AD, :func:`_cell_functions`) mapped over the cells fill
-    sparsities known in advance. CasADi's own Hessian of the whole expanded graph took seconds
-    to build for the totem's 7000 variables.
+    The functions IPOPT calls are evaluated in numpy over all cells at once (:class:`_Cells`,
+    CasADi Callbacks on their raw buffers): each defect depends on its cell's state, power and
+    dwell and on the next state, so the Jacobian and the Lagrangian's Hessian have sparsities
+    known in advance and one vectorised pass fills them. CasADi's own Hessian of the whole
+    expanded graph took seconds to build for the totem's 7000 variables, and its SX virtual
+    machine over the cells ~5 ms per IPOPT iteration (docs/benchmarks.md).
     """
 
     def __init__(self, n_parts: int, n_layers: int, nn: int, max_iter: int = 300):
         import casadi as ca
-
-        from planner.ocp.problem import _sparse
 
         t0 = time.perf_counter()
         if n_layers < 2:
             raise PlannerError("optimize needs at least 2 layers")
         self.shape = (n_parts, n_layers)
         self.nn = nn
-        n_p, n_l = n_parts, n_layers
-        m = n_l - 1
-        n_cells = n_p * n_l
-        n_s = n_p * m  # states (each nn wide) and defect blocks
-        self.n_u, self.n_d, self.n_x = n_cells, n_l, n_s * nn
-        o_d, o_x = n_cells, n_cells + n_l
-        n_w = o_x + n_s * nn
-        w = ca.MX.sym("w", n_w)
-        u, d = w[:o_d], w[o_d:o_x]
-        X = ca.reshape(w[o_x:], nn, n_s)  # column j: part j // m, the state before layer j % m + 1
-        x0 = ca.MX.sym("x0", nn, n_p)
-        coef = ca.MX.sym("coef", _n_coef(nn), n_s)
-        # per state j: tracking factor 1 / T_ref / 1 % (0 if untracked), tracking weight, buffer
-        # (one-sided) weight, power-step weight into layer k+1; per cell: energy weight per unit u.
-        track_a, track_w, buffer_w, dpower_w = (ca.MX.sym(n, n_s) for n in ("track_a", "track_w", "buffer_w", "dpower_w"))
-        energy_w = ca.MX.sym("energy_w", n_cells)
-        const = ca.MX.sym("const", 2)  # objective constant, dwell weight per scaled unit
-        pars = [ca.reshape(x0, -1, 1), ca.reshape(coef, -1, 1), track_a, track_w, buffer_w, dpower_w, energy_w, const]
-        p = ca.vertcat(*pars)
-
-        x_cell = ca.horzcat(*[ca.horzcat(x0[:, q], X[:, q * m: q * m + m - 1]) for q in range(n_p)])
-        u_cell = ca.vertcat(*[u[q * n_l: q * n_l + m] for q in range(n_p)])
-        u_next = ca.vertcat(*[u[q * n_l + 1: q * n_l + n_l] for q in range(n_p)])
-        d_cell = ca.repmat(d[:m], n_p, 1)
-        fns = _cell_functions(nn)
-        lam_g = ca.MX.sym("lam_g", n_s * nn)
-        sigma = ca.MX.sym("sigma")
-        args = (x_cell, u_cell.T, d_cell.T, coef)
-        nxt, = _over_cells(fns["nxt"], args, n_s)
-        nxt_j, dx, du, dd = _over_cells(fns["jac"], args, n_s)
-        h_dd, h_dx, h_du = _over_cells(fns["hess"], (*args, ca.reshape(lam_g, nn, n_s)), n_s)
-
-        top = X[0, :].T
-        err = track_a * top - 1.0 / TRACK_UNIT
-        over = ca.fmax(err, 0)
-        step = u_next - u_cell
-        objective = (ca.dot(track_w, err * err) + ca.dot(buffer_w, over * over) + const[1] * ca.sum1(d)
-                     + ca.dot(energy_w, u) + ca.dot(dpower_w, step * step) + const[0])
-        push = 2 * dpower_w * step
-        grad_u = energy_w + ca.vertcat(*[ca.vertcat(0, push[q * m: (q + 1) * m]) - ca.vertcat(push[q * m: (q + 1) * m], 0)
-                                         for q in range(n_p)])
-        grad_top = 2 * track_a * (track_w * err + buffer_w * over)
-        grad_x = ca.reshape(ca.vertcat(grad_top.T, ca.MX.zeros(nn - 1, n_s)), -1, 1)
-        grad = ca.vertcat(grad_u, const[1] * ca.DM.ones(n_l), grad_x)
-
-        # Index maps of cell j = (part q, layer k): its power, dwell, and states before and after.
-        qq, kk = np.repeat(np.arange(n_p), m), np.tile(np.arange(m), n_p)
-        j = np.arange(n_s)
-        u_idx, d_idx = qq * n_l + kk, o_d + kk
-        sel = np.nonzero(kk >= 1)[0]  # cells whose state before is a variable (not x0)
-        i_n = np.arange(nn)
-        rows_blk = (j[:, None] * nn + i_n[None, :]).ravel()  # defect rows, cell-major
-        # dF/dx of cell j, column-major (entry (i, l) at l * nn + i), at row j nn + i and the
-        # column of X[l, j - 1].
-        ii, ll = np.meshgrid(i_n, i_n, indexing="xy")  # ii varies fastest: column-major order
-        jr = (sel[:, None] * nn + ii.ravel()[None, :]).ravel()
-        jc = (o_x + (sel[:, None] - 1) * nn + ll.ravel()[None, :]).ravel()
-        jac = _sparse(
-            ca,
-            np.concatenate([jr, rows_blk, rows_blk, rows_blk]),
-            np.concatenate([jc, np.repeat(u_idx, nn), np.repeat(d_idx, nn), o_x + rows_blk]),
-            ca.vertcat(ca.reshape(dx[:, sel.tolist()], -1, 1), ca.reshape(du, -1, 1), ca.reshape(dd, -1, 1),
-                       -ca.DM.ones(n_s * nn)),
-            (n_s * nn, n_w),
-        )
-        # Hessian of the Lagrangian, upper triangle: the cells' d-d, d-x (the state before) and
-        # d-u terms; the objective's tracking (diagonal on the top nodes) and power steps
-        # (tridiagonal in u).
-        hr, hc, hv, hs = [], [], [], []
-
-        def add(r, c, v, sign=None):
-            hr.append(np.minimum(r, c))
-            hc.append(np.maximum(r, c))
-            hv.append(v)
-            hs.append(np.ones(len(r)) if sign is None else sign)
-
-        add(d_idx, d_idx, ca.reshape(h_dd, -1, 1))
-        add(np.repeat(d_idx[sel], nn), (o_x + (sel[:, None] - 1) * nn + i_n[None, :]).ravel(),
-            ca.reshape(h_dx[:, sel.tolist()], -1, 1))
-        add(u_idx, d_idx, ca.reshape(h_du, -1, 1))
-        cell = qq * n_l + kk
-        h_step = 2 * sigma * dpower_w
-        for r, cl, sg in ((cell + 1, cell + 1, 1.0), (cell, cell, 1.0), (cell, cell + 1, -1.0)):
-            add(r, cl, h_step, np.full(n_s, sg))
-        hot = ca.if_else(over > 0, 1, 0)
-        add(o_x + j * nn, o_x + j * nn, 2 * sigma * track_a * track_a * (track_w + buffer_w * hot))
-        hess = _sparse(ca, np.concatenate(hr), np.concatenate(hc), ca.vertcat(*hv), (n_w, n_w), np.concatenate(hs))
-
-        g = ca.reshape(nxt - X, -1, 1)
+        cells = _Cells(ca, n_parts, n_layers, nn)
+        self._cells_eval = cells
+        self.n_u, self.n_d, self.n_x = n_parts * n_layers, n_layers, cells.n_s * nn
+        w = ca.MX.sym("w", cells.n_w)
+        p = ca.MX.sym("p", cells.n_par)
+        self._callbacks = {k: _CellCallback(ca, f"stack_{k}", cells, k) for k in ("f", "g", "grad", "jac", "hess")}
+        sigma, lam_g = ca.MX.sym("sigma"), ca.MX.sym("lam_g", cells.n_g)
+        cb = self._callbacks
         self._opts = {
             "ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False, "ipopt.max_iter": max_iter,
             "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-6, "ipopt.mu_strategy": "adaptive", "calc_lam_p": False,
@@ -305,13 +372,13 @@ class StackProblem:
             # iterates, 5..20 % less CPU per solve (totem, pyramid, 4 totems; docs/benchmarks.md).
             "ipopt.mumps_pivot_order": 0, "ipopt.min_refinement_steps": 0,
             "no_nlp_grad": True,
-            "grad_f": ca.Function("stack_grad_f", [w, p], [objective, grad]),
-            "jac_g": ca.Function("stack_jac_g", [w, p], [ca.reshape(nxt_j - X, -1, 1), jac]),
-            "hess_lag": ca.Function("stack_hess_l", [w, p, sigma, lam_g], [hess]),
+            "grad_f": ca.Function("stack_grad_f", [w, p], cb["grad"](w, p)),
+            "jac_g": ca.Function("stack_jac_g", [w, p], cb["jac"](w, p)),
+            "hess_lag": ca.Function("stack_hess_l", [w, p, sigma, lam_g], [cb["hess"](w, p, sigma, lam_g)]),
         }
-        self._nlp = {"x": w, "p": p, "f": objective, "g": g}
+        self._nlp = {"x": w, "p": p, "f": cb["f"](w, p), "g": cb["g"](w, p)}
         self._solvers = {}
-        self.n_g = n_s * nn
+        self.n_g = cells.n_g
         self._solver(None)
         self.build_s = time.perf_counter() - t0
 

@@ -49,6 +49,15 @@ import numpy as np
 from planner.errors import PlannerError
 from planner.thermal.model import ThermalConstants
 
+def _kernel():
+    """The compiled per-layer physics (:mod:`planner.thermal.stackkernel`), imported on first use:
+    numba and the cached machine code take ~0.3 s to load, which commands that never evaluate
+    the stack model need not pay."""
+    from planner.thermal import stackkernel
+
+    return stackkernel
+
+
 # Dummy diagonal for a node that holds no layer yet: it relaxes to the plate in about a second
 # and holds no heat, so it does not change the part; it keeps K invertible.
 _EMPTY_RATE = 1.0
@@ -243,7 +252,7 @@ class StackMaps:
         """V exp(-lambda t) W per layer, (n, nn, nn), for durations t_s [s] of shape (n,) or scalar."""
         t = np.broadcast_to(np.asarray(t_s, dtype=float), (len(self),))
         decay = np.exp(-self.rates_per_s * t[:, None])
-        return np.einsum("nij,nj,njk->nik", self.modes_v, decay, self.modes_w)
+        return (self.modes_v * decay[:, None, :]) @ self.modes_w
 
 
 STEFAN_BOLTZMANN_W_PER_M2_K4 = 5.670374419e-8
@@ -252,8 +261,7 @@ STEFAN_BOLTZMANN_W_PER_M2_K4 = 5.670374419e-8
 def radiation_w_per_m2_k(emissivity: float, t_k, ambient_k: float):
     """Radiation from a face at t_k [K] to surroundings at ambient_k [K] as a conductance per
     area [W/(m^2 K)]: eps sigma (T^2 + T_e^2)(T + T_e), exact at t_k (the secant of T^4)."""
-    t = np.asarray(t_k, dtype=float)
-    return emissivity * STEFAN_BOLTZMANN_W_PER_M2_K4 * (t * t + ambient_k**2) * (t + ambient_k)
+    return _kernel().radiation(float(emissivity), np.asarray(t_k, dtype=float), float(ambient_k))
 
 
 def node_layers(layout: StackLayout, thickness_m: np.ndarray) -> np.ndarray:
@@ -310,8 +318,7 @@ def powder_contact(age_s, params: StackParams):
     semi-infinite medium of effusivity e = sqrt(k rho c) loses e / sqrt(pi t) per kelvin after
     a time t in contact.
     """
-    t = np.asarray(age_s, dtype=float) + POWDER_CONTACT_S
-    return params.powder_effusivity_w_s05_per_m2_k / np.sqrt(math.pi * t)
+    return _kernel().powder_contact(np.asarray(age_s, dtype=float), float(params.powder_effusivity_w_s05_per_m2_k))
 
 
 def side_exposure(system: StackSystem, fused_at_s) -> np.ndarray:
@@ -333,50 +340,27 @@ def _side_sum(s, node_start, fused_at_s, params: StackParams, rows=None) -> np.n
     """Each node's sum of side face times :func:`powder_contact` at the layers' ages, (...,
     len(rows), nn), at the layers ``rows`` (default: every layer; layer i counts layers 0..i,
     fused at fused_at_s (n,) [s]); s: side faces [m^2], (n,) or (..., n) for several parts on
-    one plate's clock."""
-    start = np.asarray(fused_at_s, dtype=float)
+    one plate's clock (:func:`planner.thermal.stackkernel.side_row`, row by row)."""
+    start = np.ascontiguousarray(fused_at_s, dtype=float)
     s = np.asarray(s, dtype=float)
     rows = np.arange(s.shape[-1]) if rows is None else np.asarray(rows)
-    nn = len(node_start)
-    out = np.zeros(s.shape[:-1] + (len(rows), nn))
-    if rows.size == 0:
-        return out
-    ns = np.asarray(node_start)
-    if rows.size == 1:  # one row, as the sequential simulation asks: by depth, one run per node
-        i = int(rows[0])
-        by_depth = s[..., i::-1] * powder_contact(start[i] - start[i::-1], params)
-        held = int(np.searchsorted(ns, i, side="right"))  # nodes with a layer at this row
-        out[..., 0, :held] = np.add.reduceat(by_depth, ns[:held], axis=-1)
-        return out
-    cols = int(rows.max()) + 1  # no row counts a layer fused after it
-    j = np.arange(cols)
-    chunk = max(1, 1_000_000 // cols)
-    for r0 in range(0, len(rows), chunk):
-        i = rows[r0:r0 + chunk]
-        age = np.maximum(start[i][:, None] - start[None, :cols], 0.0)
-        contrib = np.where(j[None, :] <= i[:, None], s[..., None, :cols] * powder_contact(age, params), 0.0)
-        # Summed from the newest layer down (tail[j]: layers j.. of the row), so each node's
-        # layers are one run and the top nodes' sums are not differences of the bulk's.
-        tail = np.zeros(contrib.shape[:-1] + (cols + 1,))
-        tail[..., :cols] = np.cumsum(contrib[..., ::-1], axis=-1)[..., ::-1]
-        # Node k of row i holds the layers i - depth, depth in [ns[k], ns[k + 1]) (the bulk: all below).
-        lo = np.clip(i[:, None] + 1 - np.append(ns[1:], cols + i.max() + 1)[None, :], 0, cols)
-        hi = np.clip(i[:, None] + 1 - ns[None, :], 0, cols)
-        r = np.arange(len(i))[:, None]
-        out[..., r0:r0 + len(i), :] = tail[..., r, lo] - tail[..., r, hi]
-    return out
+    flat = np.ascontiguousarray(s.reshape(-1, s.shape[-1]))
+    out = _kernel().side_rows(flat, np.ascontiguousarray(node_start, dtype=np.int64), start,
+                              np.ascontiguousarray(rows, dtype=np.int64), float(params.powder_effusivity_w_s05_per_m2_k))
+    return out.reshape(s.shape[:-1] + out.shape[1:])
 
 
 def _with_losses(system: StackSystem, K, q, g_side, g_rad):
     """Copies of K and q (one layer's, or every layer's on a leading axis) with the powder's loss
     g_side (..., nn) [W/K] toward the plate's temperature and the top's radiation g_rad (...)
-    [W/K] toward the chamber's added: the one place both losses enter the system."""
+    [W/K] toward the chamber's added (:func:`planner.thermal.stackkernel.add_losses`)."""
     K, q = np.array(K, dtype=float), np.array(q, dtype=float)
     nn = system.n_nodes
-    K[..., np.arange(nn), np.arange(nn)] += g_side
-    q += g_side * system.plate_k
-    K[..., 0, 0] += g_rad
-    q[..., 0] += g_rad * system.ambient_k
+    flat_k, flat_q = K.reshape(-1, nn, nn), q.reshape(-1, nn)
+    gs = np.broadcast_to(np.asarray(g_side, float), q.shape).reshape(-1, nn)
+    gr = np.broadcast_to(np.asarray(g_rad, float), q.shape[:-1]).reshape(-1)
+    _kernel().add_losses_batch(flat_k, flat_q, np.ascontiguousarray(gs), np.ascontiguousarray(gr),
+                               float(system.plate_k), float(system.ambient_k))
     return K, q
 
 
@@ -450,20 +434,17 @@ def stack_system(stack: PartStack, params: StackParams, mat: ThermalConstants, l
 
 def _modes(K, q, capacity, absorbed):
     """Eigen-decomposition of C^-1 K (stacked (..., nn, nn)) and the asymptotes: (V, W, rates,
-    x_inf, gain) with C^-1 K = V diag(rates) W, x_inf = K^-1 q, gain = K^-1 absorbed."""
-    root = np.sqrt(capacity)
-    d = 1.0 / root  # C^-1/2
-    sym = d[..., :, None] * K * d[..., None, :]
-    rates, Q = np.linalg.eigh(sym)
-    V = d[..., :, None] * Q
-    Qt = np.swapaxes(Q, -1, -2)
-    W = Qt * root[..., None, :]
-    # K^-1 = C^-1/2 Q diag(1 / rates) Q^T C^-1/2 = V diag(1 / rates) Q^T C^-1/2: no second factorisation.
-    rhs = np.empty(q.shape + (2,))
-    rhs[..., 0] = q * d
-    rhs[..., 1] = absorbed * d
-    both = V @ ((Qt @ rhs) / rates[..., :, None])
-    return V, W, rates, both[..., 0], both[..., 1]
+    x_inf, gain) with C^-1 K = V diag(rates) W, x_inf = K^-1 q, gain = K^-1 absorbed
+    (:func:`planner.thermal.stackkernel.modes`, layer by layer)."""
+    q = np.asarray(q, float)
+    shape, nn = q.shape[:-1], q.shape[-1]
+    out = _kernel().modes_batch(np.ascontiguousarray(np.broadcast_to(K, shape + (nn, nn))).reshape(-1, nn, nn),
+                                np.ascontiguousarray(q).reshape(-1, nn),
+                                np.ascontiguousarray(np.broadcast_to(capacity, shape + (nn,))).reshape(-1, nn),
+                                np.ascontiguousarray(absorbed, dtype=float))
+    V, W, rates, x_inf, gain = out
+    return (V.reshape(shape + (nn, nn)), W.reshape(shape + (nn, nn)), rates.reshape(shape + (nn,)),
+            x_inf.reshape(shape + (nn,)), gain.reshape(shape + (nn,)))
 
 
 def loaded_system(system: StackSystem, top_k, fused_at_s, exposure_m2_s05=None) -> tuple[np.ndarray, np.ndarray]:
@@ -528,12 +509,12 @@ def layer_maps(maps: StackMaps, exposure_s, off_s, idt_s, pause_s=0.0) -> StackL
     # Pause: x_p = x_inf + pp (x - x_inf); then x_s = M x_p + m. Exposure: x_e = x_inf + P g +
     # pe (x_s - x_inf - P g); laser off: x_o = x_inf + po (x_e - x_inf). Together:
     # x_o = po pe M pp x + [po pe (M (I - pp) x_inf + m - x_inf) + x_inf] + P [po (I - pe) g].
-    pope = np.einsum("nij,njk->nik", po, pe)
-    mpp = np.einsum("nij,njk->nik", maps.remap, pp)
-    a_pre = np.einsum("nij,njk->nik", pope, mpp)
+    pope = po @ pe
+    mpp = maps.remap @ pp
+    a_pre = pope @ mpp
     c_pre = mv(pope, mv(maps.remap - mpp, xi) + maps.remap_offset_k - xi) + xi
-    g_pre = mv(np.einsum("nij,njk->nik", po, eye - pe), g)
-    a_full = np.einsum("nij,njk->nik", pd, a_pre)
+    g_pre = mv(po @ (eye - pe), g)
+    a_full = pd @ a_pre
     c_full = mv(pd, c_pre - xi) + xi
     g_full = mv(pd, g_pre)
     return StackLayerMaps(a_pre, c_pre, g_pre, a_full, c_full, g_full)
@@ -573,13 +554,6 @@ def simulate_maps(maps: StackMaps, power_w, exposure_s, off_s, idt_s, x0, pause_
     return StackTrajectory(states[:n, 0].copy(), pre, states)
 
 
-def _phase(V, W, rates, x_inf, x, t):
-    """The state after t [s] of one phase from x, toward x_inf, with modes V, W, rates; arrays
-    with a leading axis of parts ((..., nn, nn), (..., nn)), t scalar or (...)."""
-    decay = np.exp(-rates * np.asarray(t, dtype=float)[..., None])
-    return x_inf + (V @ (decay * (W @ (x - x_inf)[..., None])[..., 0])[..., None])[..., 0]
-
-
 # Dwells are searched on this grid [s] (then refined); beyond its end a layer counts as
 # unreachable within any dwell a machine allows.
 _DWELL_GRID_S = np.concatenate([[0.0], np.geomspace(1e-3, 1e5, 97)])
@@ -587,29 +561,10 @@ _DWELL_GRID_S = np.concatenate([[0.0], np.geomspace(1e-3, 1e5, 97)])
 
 def dwell_to_reach(V0, coef, rates, y_inf, y_target) -> float:
     """The first dwell t >= 0 [s] at which y(t) = y_inf + sum_m V0_m coef_m exp(-rates_m t)
-    falls to y_target [K]; 0 if y(0) <= y_target, inf if it never does (numpy, one layer)."""
-    a = V0 * coef
-    y = y_inf + np.exp(-np.outer(_DWELL_GRID_S, rates)) @ a
-    if y[0] <= y_target:
-        return 0.0
-    below = np.nonzero(y <= y_target)[0]
-    if below.size == 0:
-        return math.inf
-    j = int(below[0])
-    lo, hi = _DWELL_GRID_S[j - 1], _DWELL_GRID_S[j]
-    f_lo, f_hi = y[j - 1] - y_target, y[j] - y_target
-    for _ in range(60):  # regula falsi with bisection safeguard, on a bracket of one grid step
-        t = lo - f_lo * (hi - lo) / (f_hi - f_lo) if f_hi != f_lo else 0.5 * (lo + hi)
-        if not lo < t < hi:
-            t = 0.5 * (lo + hi)
-        f = y_inf + float(np.exp(-rates * t) @ a) - y_target
-        if abs(f) < 1e-9 or hi - lo < 1e-9:
-            return float(t)
-        if f > 0:
-            lo, f_lo = t, f
-        else:
-            hi, f_hi = t, f
-    return float(0.5 * (lo + hi))
+    falls to y_target [K]; 0 if y(0) <= y_target, inf if it never does (one layer;
+    :func:`planner.thermal.stackkernel.dwell_to_reach`)."""
+    return float(_kernel().dwell_to_reach(np.asarray(V0, float), np.asarray(coef, float), np.asarray(rates, float),
+                                          float(y_inf), float(y_target)))
 
 
 def power_change_pauses(power_w, pause_s: float, active=None, tol_w: float = 1e-9) -> np.ndarray:
@@ -647,10 +602,9 @@ class PlateStepper:
 
     Each layer is :meth:`expose` (pause, the new layer, exposure, the rest of the scan and the
     recoat: the radiation at the top's temperature when the layer starts, the powder at the
-    layers' true ages) then :meth:`dwell`. Parts with the same parameters and node depths (every
-    part of one model's plate) step together: one eigen-decomposition per layer for all of them.
-    states_k: (n_parts, nn) [K]; fused_at_s (n_layers,): when each plate layer started [s];
-    layer: the next plate layer (0-based).
+    layers' true ages) then :meth:`dwell`, each one call of the compiled kernel
+    (:mod:`planner.thermal.stackkernel`) for all parts. states_k: (n_parts, nn) [K]; fused_at_s
+    (n_layers,): when each plate layer started [s]; layer: the next plate layer (0-based).
     """
 
     def __init__(self, systems: list[StackSystem], recoat_s: float, n_layers: int, x0=None):
@@ -670,17 +624,20 @@ class PlateStepper:
                 out[j, :len(v)] = v
             return out
 
-        self._k0, self._q0, self._cap, self._remap, self._remap_offset = (
-            stacked(k, sh) for k, sh in (("conductance", (nn, nn)), ("source", (nn,)), ("capacity", (nn,)),
-                                         ("remap", (nn, nn)), ("remap_offset_k", (nn,))))
-        self._top_a, self._side_a = stacked("top_area_m2", ()), stacked("side_area_m2", ())
-        groups: dict = {}
-        for j, s in enumerate(systems):
-            groups.setdefault((s.params, tuple(s.node_start), s.plate_k, s.ambient_k, tuple(s.absorbed)), []).append(j)
-        self._groups = [(systems[js[0]], np.array(js),
-                         slice(js[0], js[-1] + 1) if js == list(range(js[0], js[-1] + 1)) else np.array(js))
-                        for js in groups.values()]
-        self._steps: list = []  # (parts, V, W, rates, x_inf) of the layer in progress (its dwell's)
+        per_layer = (("conductance", (nn, nn)), ("source", (nn,)), ("capacity", (nn,)), ("remap", (nn, nn)),
+                     ("remap_offset_k", (nn,)), ("top_area_m2", ()), ("side_area_m2", ()))
+        # the kernel's arguments after the schedule's: the stacked systems, then the parameters per part
+        self._system_args = tuple(stacked(k, sh) for k, sh in per_layer) + (
+            np.array([s.node_start for s in systems], dtype=np.int64),
+            np.array([s.params.powder_effusivity_w_s05_per_m2_k for s in systems], float),
+            np.array([s.params.emissivity for s in systems], float),
+            np.array([s.plate_k for s in systems], float),
+            np.array([s.ambient_k for s in systems], float),
+            np.array([s.absorbed for s in systems], float))
+        # the laser-off modes of the layer in progress (its dwell's), and which parts it exposed
+        self._V, self._W = np.empty((n_parts, nn, nn)), np.empty((n_parts, nn, nn))
+        self._rates, self._x_inf = np.empty((n_parts, nn)), np.empty((n_parts, nn))
+        self._active = np.zeros(n_parts, dtype=bool)
         self._laser_s = 0.0
 
     def expose(self, power_w, exposure_s, other_laser_s, active, pause_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -688,56 +645,31 @@ class PlateStepper:
         exposure_s, other_laser_s, active: (n_parts,) [W, s, s, bool]; pause_s [s] before the
         exposure. Returns (ILT before, temperature after the recoat) [K], (n_parts,), NaN where
         a part has no layer."""
-        i = self.layer
-        act = np.asarray(active, dtype=bool)
-        p, te, oth = (np.asarray(v, dtype=float) for v in (power_w, exposure_s, other_laser_s))
         n_parts = len(self.systems)
-        ilt, pre = np.full(n_parts, np.nan), np.full(n_parts, np.nan)
-        self.fused_at_s[i] = self.clock_s
-        self._steps = []
-        x_all = self.states_k
-        for sys_, members, whole in self._groups:
-            on = act[members]
-            n_on = int(np.count_nonzero(on))
-            if n_on == 0:
-                continue
-            J = whole if n_on == len(members) else members[on]  # a slice (a view, no copies) when it can
-            x = x_all[J]
-            ilt[J] = x[:, 0]
-            g_side = _side_sum(self._side_a[J], sys_.node_start, self.fused_at_s, sys_.params, [i])[:, 0]
-            g_rad = radiation_w_per_m2_k(sys_.params.emissivity, x[:, 0], sys_.ambient_k) * self._top_a[J, i]
-            K, q = _with_losses(sys_, self._k0[J, i], self._q0[J, i], g_side, g_rad)
-            V, W, rates, x_inf, gain = _modes(K, q, self._cap[J, i], sys_.absorbed)
-            if pause_s > 0.0:
-                x = _phase(V, W, rates, x_inf, x, pause_s)
-            x = (self._remap[J, i] @ x[..., None])[..., 0] + self._remap_offset[J, i]
-            x = _phase(V, W, rates, x_inf + p[J, None] * gain, x, te[J])
-            x = _phase(V, W, rates, x_inf, x, oth[J] + self.recoat_s)
-            pre[J] = x[:, 0]
-            x_all[J] = x
-            self._steps.append((J, members[on], V, W, rates, x_inf))
-        self._laser_s = float(pause_s) + float(np.where(act, te + oth, 0.0).max(initial=0.0)) + self.recoat_s
+        self._active = np.array(active, dtype=bool).reshape(n_parts)
+        ilt, pre = np.empty(n_parts), np.empty(n_parts)
+        as_f = [np.ascontiguousarray(np.broadcast_to(np.asarray(v, float), (n_parts,))) for v in
+                (power_w, exposure_s, other_laser_s)]
+        self._laser_s = _kernel().expose(self.layer, self.states_k, self.fused_at_s, self.clock_s, *as_f, self._active,
+                                         float(pause_s), self.recoat_s, *self._system_args, self._V, self._W,
+                                         self._rates, self._x_inf, ilt, pre)
         return ilt, pre
 
     def dwell_needed_s(self, t_ref_k) -> np.ndarray:
         """Each exposed part's dwell [s] to fall to its T_ref (t_ref_k (n_parts,) [K]) from the
         end of the recoat: 0 if it is there, inf if it never gets there; NaN without a layer."""
-        need = np.full(len(self.systems), np.nan)
-        t_ref = np.asarray(t_ref_k, dtype=float)
-        for J, parts, V, W, rates, x_inf in self._steps:
-            coef = (W @ (self.states_k[J] - x_inf)[..., None])[..., 0]
-            for a, j in enumerate(parts):
-                need[j] = dwell_to_reach(V[a, 0], coef[a], rates[a], x_inf[a, 0], float(t_ref[j]))
+        need = np.empty(len(self.systems))
+        t_ref = np.ascontiguousarray(np.broadcast_to(np.asarray(t_ref_k, float), need.shape))
+        _kernel().needs(self.states_k, self._active, self._V, self._W, self._rates, self._x_inf, t_ref, need)
         return need
 
     def dwell(self, idt_s: float) -> None:
         """The layer's dwell [s] with the laser off; the next layer starts after it."""
         d = float(idt_s)
-        if d > 0.0:
-            for J, _, V, W, rates, x_inf in self._steps:
-                self.states_k[J] = _phase(V, W, rates, x_inf, self.states_k[J], d)
+        _kernel().dwell(self.states_k, self._active, self._V, self._W, self._rates, self._x_inf, d)
         self.clock_s += self._laser_s + d
-        self._steps, self._laser_s = [], 0.0
+        self._active[:] = False
+        self._laser_s = 0.0
         self.layer += 1
 
     def to_json_dict(self) -> dict:
@@ -746,19 +678,20 @@ class PlateStepper:
                 "clock_s": self.clock_s, "layer": self.layer}
 
     def restore(self, data: dict) -> None:
-        self.states_k = np.asarray(data["states_k"], float).reshape(self.states_k.shape)
+        self.states_k = np.asarray(data["states_k"], float).reshape(self.states_k.shape).copy()
         self.layer = int(data["layer"])
         self.fused_at_s[:] = 0.0
         self.fused_at_s[: self.layer] = data["fused_at_s"]
         self.clock_s = float(data["clock_s"])
-        self._steps, self._laser_s = [], 0.0
+        self._active[:] = False
+        self._laser_s = 0.0
 
 
 def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_s, recoat_s: float, active,
                    idt_s=None, t_ref_k=None, max_idt_s: float = math.inf, x0=None, pause_s=None) -> PlateTrajectory:
-    """Forward simulation of every part of a plate layer by layer (:class:`PlateStepper`), with
-    each layer's radiation at its top temperature when the layer starts and the powder loss at
-    the layers' true ages.
+    """Forward simulation of every part of a plate layer by layer (:class:`PlateStepper`'s
+    kernel, in one compiled loop), with each layer's radiation at its top temperature when the
+    layer starts and the powder loss at the layers' true ages.
 
     power_w, exposure_s, other_laser_s, active: (n_layers, n_parts) [W, s, s, bool]; a part's
     layer i is plate layer i. The dwell is plate-wide: ``idt_s`` (n_layers,) [s] given, or,
@@ -767,27 +700,25 @@ def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_
     pause_s (n_layers,) [s]: the machine's pause before a layer's exposure, after its ILT is
     read (a power change: :func:`power_change_pauses`); it counts in the layers' time.
     """
-    p, te, oth = (np.asarray(v, dtype=float) for v in (power_w, exposure_s, other_laser_s))
-    act = np.asarray(active, dtype=bool)
+    act = np.ascontiguousarray(np.asarray(active, dtype=bool))
     n_layers, n_parts = act.shape
+
+    def table(v):
+        return np.ascontiguousarray(np.broadcast_to(np.asarray(v, dtype=float), (n_layers, n_parts)))
+
     stepper = PlateStepper(systems, recoat_s, n_layers, x0)
-    ilt = np.full((n_layers, n_parts), np.nan)
-    pre = np.full((n_layers, n_parts), np.nan)
+    ilt = np.empty((n_layers, n_parts))
+    pre = np.empty((n_layers, n_parts))
     need = np.full((n_layers, n_parts), np.nan)
     dwell = np.zeros(n_layers)
-    pauses = np.zeros(n_layers) if pause_s is None else np.broadcast_to(np.asarray(pause_s, dtype=float), (n_layers,))
-    given = None if idt_s is None else np.asarray(idt_s, dtype=float)
+    pauses = np.zeros(n_layers) if pause_s is None else np.ascontiguousarray(
+        np.broadcast_to(np.asarray(pause_s, dtype=float), (n_layers,)))
+    given = idt_s is not None
+    idt = np.ascontiguousarray(np.broadcast_to(np.asarray(idt_s, dtype=float), (n_layers,))) if given else dwell
+    t_ref = np.ascontiguousarray(np.broadcast_to(np.asarray(t_ref_k, dtype=float), (n_parts,))) if t_ref_k is not None \
+        else np.zeros(n_parts)
     history = np.empty((n_parts, n_layers + 1, systems[0].n_nodes))
-    for i in range(n_layers):
-        history[:, i] = stepper.states_k
-        ilt[i], pre[i] = stepper.expose(p[i], te[i], oth[i], act[i], float(pauses[i]))
-        if t_ref_k is not None:
-            need[i] = stepper.dwell_needed_s(t_ref_k)
-        if given is not None:
-            d = float(given[i])
-        else:
-            d = min(max((v for v in need[i] if np.isfinite(v) or v == math.inf), default=0.0), max_idt_s)
-        dwell[i] = d
-        stepper.dwell(d)
-    history[:, n_layers] = stepper.states_k
+    _kernel().simulate(stepper.states_k, table(power_w), table(exposure_s), table(other_laser_s), act, pauses,
+                       stepper.recoat_s, *stepper._system_args, idt, given, t_ref, t_ref_k is not None,
+                       float(max_idt_s), history, ilt, pre, need, dwell, stepper.fused_at_s)
     return PlateTrajectory(ilt, pre, need, dwell, stepper.fused_at_s, list(history))
