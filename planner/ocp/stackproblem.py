@@ -64,6 +64,18 @@ class StackPlate:
     def n_nodes(self) -> int:
         return self.systems[0].n_nodes
 
+    def switched(self, bounds: Bounds) -> st.PlateTrajectory:
+        """The switched rule on the exact model: after the buffer each part's power brings its
+        temperature after the recoat to T_ref within the window, the plate dwells to cool every
+        part to its T_ref (none with ``bounds.no_dwell``); in the buffer P_low (the plan's
+        objective only keeps it from overheating there). No pauses of power changes."""
+        T = np.transpose
+        n_l = self.shape[1]
+        return st.simulate_plate(self.systems, np.zeros((n_l, self.shape[0])), T(self.exposure_s),
+                                 T(self.other_laser_s), self.recoat_s, T(self.active), t_ref_k=self.t_ref_k,
+                                 max_idt_s=0.0 if bounds.no_dwell else bounds.max_idt_s,
+                                 power_window_w=(bounds.power_min_w, bounds.power_max_w), rule_from=self.buffer_layers)
+
     def simulate(self, power_w, idt_s=None, t_ref=False, max_idt_s=math.inf) -> st.PlateTrajectory:
         """The exact model's trajectory under a schedule (power (P, N) [W], dwell (N,) [s]), or in
         the cooling mode toward T_ref with ``t_ref=True``."""
@@ -520,7 +532,10 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
     radiation, the powder's ages and the pauses the NLP assumed are its plan's own, i.e. the
     exact model's. The plan is then simulated exactly (:meth:`StackPlate.simulate`) once.
 
-    Starts from the given schedule, else the cooling mode at nominal power. ``time_limit_s``
+    Starts from the given schedule, else from Algorithm 1's switched rule run on the model
+    (:meth:`StackPlate.switched`; with the power fixed, the cooling mode at nominal power): its
+    trajectory is the first reference, taken without the machine's pauses as the rule ran.
+    ``time_limit_s``
     bounds all solves together; a solve that fails after one that succeeded leaves the plan of
     the one that succeeded. Returns the last (successful) solve's result with ``traj`` (the exact simulation of the plan), ``start`` (the start's
     exact trajectory), ``outer`` (solves made) and ``drift_k`` (the largest difference between
@@ -528,7 +543,11 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
     """
     n_p, n_l = plate.shape
     problem = cached_stack_problem(n_p, n_l, plate.n_nodes, max_iter)
-    if start_power_w is None:
+    swept = start_power_w is None and not bounds.fix_power
+    if swept:
+        ref = plate.switched(bounds)
+        power = ref.power_w.T.copy()
+    elif start_power_w is None:
         power = np.full((n_p, n_l), bounds.power_nominal_w)
         ref = plate.simulate(power, t_ref=not bounds.no_dwell, max_idt_s=bounds.max_idt_s,
                              idt_s=np.zeros(n_l) if bounds.no_dwell else None)
@@ -550,7 +569,7 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
     best = None  # the last solve that succeeded: a later one that fails (its time ran out) falls back to it
     t_start = time.perf_counter()
     for outer in range(1, max_outer + 1):
-        pauses = plate.pauses(power)
+        pauses = plate.pauses(power) if outer > 1 or not swept else np.zeros(n_l)
         coef = cell_coefficients(plate, ref, bounds.power_min_w, span, pauses)
         left = None if time_limit_s is None else max(time_limit_s - (time.perf_counter() - t_start), 1e-3)
         sol = problem.solve(plate, coef, bounds, weights, x0, w0, lam_g, lam_x, left, hold)

@@ -391,10 +391,9 @@ def _solve_stack(workspace: Workspace, table: LayerTable, plate: Plate, data: Pl
     sol = Solution(res["power_w"], res["idt_s"], ilt, res["objective"], res["status"], res["success"], res["iterations"],
                    res["solve_s"], res["build_s"], res["w"], res["lam_x"], res["lam_g"],
                    solver=f"ipopt (stack model, {res['outer']} solve(s), NLP vs model {res['drift_k']:.2f} K)")
-    # The paper's rule on the same model: nominal power, the cooling mode's dwell (the plan's start
-    # when it had no previous plan).
+    # The paper's rule on the same model: nominal power, the cooling mode's dwell.
     power = np.full(plate.shape, cfg.process.power_nominal_w)
-    rule = res["start"] if start is None else sp.simulate(
+    rule = sp.simulate(
         power, t_ref=not opts.power_only, max_idt_s=opts.max_idt_s, idt_s=np.zeros(plate.shape[1]) if opts.power_only else None)
     rule_idt = rule.idt_s.copy()
     rule_ilt = np.where(plate.active, rule.ilt_k.T, data.ilt0_k[0])

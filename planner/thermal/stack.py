@@ -594,6 +594,7 @@ class PlateTrajectory:
     idt_s: np.ndarray
     fused_at_s: np.ndarray
     states_k: list
+    power_w: np.ndarray | None = None  # (n_layers, n_parts) [W]: the powers simulated
 
 
 class PlateStepper:
@@ -652,7 +653,7 @@ class PlateStepper:
                 (power_w, exposure_s, other_laser_s)]
         self._laser_s = _kernel().expose(self.layer, self.states_k, self.fused_at_s, self.clock_s, *as_f, self._active,
                                          float(pause_s), self.recoat_s, *self._system_args, self._V, self._W,
-                                         self._rates, self._x_inf, ilt, pre)
+                                         self._rates, self._x_inf, ilt, pre, False, self._x_inf)
         return ilt, pre
 
     def dwell_needed_s(self, t_ref_k) -> np.ndarray:
@@ -688,7 +689,8 @@ class PlateStepper:
 
 
 def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_s, recoat_s: float, active,
-                   idt_s=None, t_ref_k=None, max_idt_s: float = math.inf, x0=None, pause_s=None) -> PlateTrajectory:
+                   idt_s=None, t_ref_k=None, max_idt_s: float = math.inf, x0=None, pause_s=None,
+                   power_window_w=None, rule_from: int = 0) -> PlateTrajectory:
     """Forward simulation of every part of a plate layer by layer (:class:`PlateStepper`'s
     kernel, in one compiled loop), with each layer's radiation at its top temperature when the
     layer starts and the powder loss at the layers' true ages.
@@ -699,6 +701,11 @@ def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_
     every part is at or below its T_ref, at most ``max_idt_s``. x0: (n_parts, nn) start states.
     pause_s (n_layers,) [s]: the machine's pause before a layer's exposure, after its ILT is
     read (a power change: :func:`power_change_pauses`); it counts in the layers' time.
+    power_window_w (P_low, P_high) [W], with ``t_ref_k`` and without ``idt_s``: the powers are
+    chosen layer by layer (``power_w`` is ignored; :attr:`PlateTrajectory.power_w` says them),
+    each part's bringing its temperature after the recoat to its T_ref within the window (from
+    plate layer ``rule_from`` on, P_low before it), and the plate dwells as in the cooling mode:
+    Algorithm 1's switched rule run on this model.
     """
     act = np.ascontiguousarray(np.asarray(active, dtype=bool))
     n_layers, n_parts = act.shape
@@ -718,7 +725,11 @@ def simulate_plate(systems: list[StackSystem], power_w, exposure_s, other_laser_
     t_ref = np.ascontiguousarray(np.broadcast_to(np.asarray(t_ref_k, dtype=float), (n_parts,))) if t_ref_k is not None \
         else np.zeros(n_parts)
     history = np.empty((n_parts, n_layers + 1, systems[0].n_nodes))
-    _kernel().simulate(stepper.states_k, table(power_w), table(exposure_s), table(other_laser_s), act, pauses,
+    sweep = power_window_w is not None and t_ref_k is not None and not given
+    lo, hi = (float(v) for v in power_window_w) if sweep else (0.0, 0.0)
+    power = table(0.0 if sweep else power_w).copy()
+    _kernel().simulate(stepper.states_k, power, table(exposure_s), table(other_laser_s), act, pauses,
                        stepper.recoat_s, *stepper._system_args, idt, given, t_ref, t_ref_k is not None,
-                       float(max_idt_s), history, ilt, pre, need, dwell, stepper.fused_at_s)
-    return PlateTrajectory(ilt, pre, need, dwell, stepper.fused_at_s, list(history))
+                       float(max_idt_s), history, ilt, pre, need, dwell, stepper.fused_at_s, sweep, lo, hi,
+                       int(rule_from))
+    return PlateTrajectory(ilt, pre, need, dwell, stepper.fused_at_s, list(history), power)

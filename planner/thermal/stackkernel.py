@@ -193,13 +193,15 @@ def dwell_to_reach(v0, coef, rates, y_inf, y_target):
 @njit(**_opts)
 def expose(i, x, fused_at_s, clock_s, power_w, exposure_s, other_s, active, pause_s, recoat_s, k0, q0, capacity,
            remap, remap_offset, top_m2, side_m2, node_start, effusivity, emissivity, plate_k, ambient_k, absorbed,
-           V, W, rates, x_inf, ilt, pre):
+           V, W, rates, x_inf, ilt, pre, with_gain, gain_k_per_w):
     """Plate layer i up to its dwell for every part (x (P, nn) [K] in place): the ILT read, the
     pause, the new layer, exposure, the rest of the scan and the recoat, the radiation at the
     top's temperature at the layer's start and the powder at the layers' ages. Per part the
     stacked system arrays (P, n_layers, ...) and parameters (P,); V, W, rates, x_inf (P, ...)
     receive the layer's laser-off modes (the dwell's); ilt, pre (P,) the readings (NaN without
-    a layer). Returns the layer's time before the dwell [s]."""
+    a layer); with ``with_gain``, gain_k_per_w (P, nn) the state's answer to the layer's power
+    (the layer's maps do not depend on it, so the state is affine in it). Returns the layer's
+    time before the dwell [s]."""
     n_p, nn = x.shape
     fused_at_s[i] = clock_s
     g_side = np.empty(nn)
@@ -235,6 +237,11 @@ def expose(i, x, fused_at_s, clock_s, power_w, exposure_s, other_s, active, paus
         phase(V[j], W[j], rates[j], x_inf[j], power_w[j] * gain, xj, exposure_s[j])
         phase(V[j], W[j], rates[j], x_inf[j], shift, xj, other_s[j] + recoat_s)
         pre[j] = xj[0]
+        if with_gain:  # the same two phases from 0 toward gain, then toward 0: (P_off (I - P_exp)) gain
+            dj = gain_k_per_w[j]
+            dj[:] = 0.0
+            phase(V[j], W[j], rates[j], shift, gain, dj, exposure_s[j])
+            phase(V[j], W[j], rates[j], shift, shift, dj, other_s[j] + recoat_s)
     return pause_s + laser + recoat_s
 
 
@@ -269,21 +276,37 @@ def dwell(x, active, V, W, rates, x_inf, idt_s):
 @njit(**_opts)
 def simulate(x, power_w, exposure_s, other_s, active, pauses_s, recoat_s, k0, q0, capacity, remap, remap_offset,
              top_m2, side_m2, node_start, effusivity, emissivity, plate_k, ambient_k, absorbed, idt_s, given,
-             t_ref_k, with_need, max_idt_s, history, ilt, pre, need, dwell_s, fused_at_s):
+             t_ref_k, with_need, max_idt_s, history, ilt, pre, need, dwell_s, fused_at_s, sweep, power_min_w,
+             power_max_w, sweep_from):
     """Every plate layer: :func:`expose`, each part's need to reach T_ref (``with_need``), then
     the given dwell idt_s[i] (``given``) or the cooling mode's: the longest of the needs, at most
     max_idt_s (0 without needs). Arrays (n_layers, P) for the schedule and the readings, history
-    (P, n_layers + 1, nn)."""
+    (P, n_layers + 1, nn). With ``sweep`` the powers are not given but chosen layer by layer
+    (written into power_w): each part's power brings its temperature after the recoat to its
+    T_ref, within [power_min_w, power_max_w], from layer ``sweep_from`` on (before it: power_min_w),
+    and the plate dwells as in the cooling mode (the switched rule run on the model, without the
+    machine's pauses of power changes)."""
     n_l = active.shape[0]
     n_p, nn = x.shape
     V, W = np.empty((n_p, nn, nn)), np.empty((n_p, nn, nn))
     rates, x_inf = np.empty((n_p, nn)), np.empty((n_p, nn))
+    gain = np.zeros((n_p, nn))
     clock = 0.0
     for i in range(n_l):
         history[:, i] = x
+        if sweep:
+            power_w[i, :] = power_min_w
         laser = expose(i, x, fused_at_s, clock, power_w[i], exposure_s[i], other_s[i], active[i], pauses_s[i],
                        recoat_s, k0, q0, capacity, remap, remap_offset, top_m2, side_m2, node_start, effusivity,
-                       emissivity, plate_k, ambient_k, absorbed, V, W, rates, x_inf, ilt[i], pre[i])
+                       emissivity, plate_k, ambient_k, absorbed, V, W, rates, x_inf, ilt[i], pre[i], sweep, gain)
+        if sweep and i >= sweep_from:
+            for j in range(n_p):
+                if active[i, j] and gain[j, 0] > 0.0:
+                    extra = min(max((t_ref_k[j] - x[j, 0]) / gain[j, 0], 0.0), power_max_w - power_min_w)
+                    power_w[i, j] = power_min_w + extra
+                    for a in range(nn):
+                        x[j, a] += extra * gain[j, a]
+                    pre[i, j] = x[j, 0]
         if with_need:
             needs(x, active[i], V, W, rates, x_inf, t_ref_k, need[i])
         if given:
