@@ -96,8 +96,8 @@ def test_assembled_derivatives_are_casadis():
     captured = {}
     real = prob._solver
 
-    def spy(limit, warm=False):
-        s = real(limit, warm)
+    def spy(limit, warm=False, max_iter=None):
+        s = real(limit, warm, max_iter)
 
         class Wrap:
             def __call__(self, **kw):
@@ -218,3 +218,72 @@ def test_optimum_is_a_plain_casadi_formulations():
     assert np.max(np.abs(60.0 * (w[:n_u] - plain[:n_u]))[on]) < 1.5  # W
     assert np.max(np.abs(IDT_SCALE_S * (w[n_u:n_u + n_l] - plain[n_u:n_u + n_l]))) < 1e-6  # s
     assert np.max(np.abs(T_SCALE_K * (w[n_u + n_l:] - plain[n_u + n_l:]))) < 0.2  # K
+
+
+def test_switched_rule_holds_t_ref_where_its_power_is_inside_the_window():
+    """StackPlate.switched (the plan's start): the same trajectory as the exact simulation of its
+    own powers and dwells (a second path through simulate_plate, no pauses); after the buffer,
+    wherever a part's power is strictly inside the window its temperature after the recoat is its
+    T_ref; P_low in the buffer; the plate dwells only to cool a part to T_ref."""
+    pl = plate()
+    traj = pl.switched(BOUNDS)
+    power = traj.power_w.T
+    T = np.transpose
+    again = st.simulate_plate(pl.systems, T(power), T(pl.exposure_s), T(pl.other_laser_s), pl.recoat_s, T(pl.active),
+                              idt_s=traj.idt_s)
+    on = pl.active.T
+    assert np.allclose(traj.ilt_k[on], again.ilt_k[on], rtol=0, atol=1e-9)
+    assert np.allclose(traj.pre_idt_k[on], again.pre_idt_k[on], rtol=0, atol=1e-9)
+    assert np.all(power[:, : pl.buffer_layers][pl.active[:, : pl.buffer_layers]] == 140.0)
+    inside = pl.active & (power > 140.0 + 1e-6) & (power < 200.0 - 1e-6)
+    inside[:, : pl.buffer_layers] = False
+    assert inside.sum() > 20
+    pre = traj.pre_idt_k.T
+    assert np.allclose(pre[inside], np.broadcast_to(pl.t_ref_k[:, None], pre.shape)[inside], rtol=0, atol=1e-6)
+    excess = np.max(np.where(on, traj.pre_idt_k - pl.t_ref_k[None, :], -np.inf), axis=1)
+    assert np.all(traj.idt_s[excess <= 1e-9] < 1e-6)  # no dwell where every part is at or below T_ref
+    hot = excess > 1e-6
+    assert hot.sum() > 20 and np.all(traj.idt_s[hot] > 0)
+    # the dwell brings the hottest part to its T_ref: the next ILT, where every part goes on
+    nxt = np.max(np.where(on[1:], traj.ilt_k[1:] - pl.t_ref_k[None, :], -np.inf), axis=1)
+    same = np.all(on[1:] == on[:-1], axis=1)
+    assert np.allclose(nxt[hot[:-1] & same], 0.0, atol=1e-6)
+
+
+def test_estimated_multipliers_are_ipopts_at_its_optimum():
+    """_Cells.duals at IPOPT's solution (the adjoint recursion and the reduced gradient) gives
+    IPOPT's own multipliers of the defects, and of the powers and dwells on their bounds."""
+    pl = plate((40, 31), (800.0, 780.0), buffer=10)
+    n_p, n_l = pl.shape
+    prob = sp.StackProblem(n_p, n_l, LAYOUT.n_nodes)
+    power = np.full(pl.shape, 150.0)
+    ref = pl.simulate(power, t_ref=True, max_idt_s=600.0)
+    coef = sp.cell_coefficients(pl, ref, 140.0, 60.0, pl.pauses(power))
+    x0 = np.array([ref.states_k[j][0] for j in range(n_p)])
+    captured = {}
+    real = prob._solver
+
+    def spy(limit, warm=False, max_iter=None):
+        s = real(limit, warm, max_iter)
+
+        class Wrap:
+            def __call__(self, **kw):
+                captured.update(kw)
+                return s(**kw)
+
+            def stats(self):
+                return s.stats()
+        return Wrap()
+
+    prob._solver = spy
+    sol = prob.solve(pl, coef, BOUNDS, Weights(), x0, sp.initial_guess(pl, ref, power, BOUNDS))
+    assert sol["success"]
+    p, lbx, ubx = (np.asarray(captured[k], float) for k in ("p", "lbx", "ubx"))
+    w = np.clip(sol["w"], lbx, ubx)
+    lam_g, lam_x = prob._cells_eval.duals(w, p, lbx, ubx)
+    scale = np.max(np.abs(sol["lam_g"]))
+    assert np.max(np.abs(lam_g - sol["lam_g"])) < 1e-5 * scale
+    n_ud = prob.n_u + prob.n_d
+    bound = (np.abs(sol["lam_x"][:n_ud]) > 1e-3 * scale) & (lbx[:n_ud] < ubx[:n_ud])
+    assert bound.sum() > 10
+    assert np.allclose(lam_x[:n_ud][bound], sol["lam_x"][:n_ud][bound], rtol=1e-3, atol=1e-6 * scale)

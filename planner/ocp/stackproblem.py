@@ -286,6 +286,31 @@ class _Cells:
         vals[n_dx + self.n_s * nn:n_dx + 2 * self.n_s * nn] = -np.einsum("jil,jl->ji", V, rate * ez).ravel()
         self.jac.fill(vals, jac_out)
 
+    def duals(self, w, p, lbx, ubx) -> tuple[np.ndarray, np.ndarray]:
+        """Multipliers for a start w (states on their layer maps): lam_g (n_g,) such that the
+        Lagrangian is stationary in the states (their bounds inactive), by the adjoint recursion
+        lam_j = df/dX_j + (dF_(j+1)/dx)' lam_(j+1) from each part's last layer back, and lam_x
+        (n_w,): the reduced gradient's push on the powers and dwells at a bound (CasADi's signs:
+        grad f + J' lam_g + lam_x = 0 there), 0 elsewhere."""
+        X, B, bu, V, rate, e, z, ez, nxt, u, d, obj = self._cells(w, p)
+        nn, m, n_p = self.nn, self.m, self.n_p
+        grad = np.empty(self.n_w)
+        self.gradient(w, p, grad)
+        Ve = V * e[:, None, :]
+        dx = (Ve @ B).reshape(n_p, m, nn, nn)
+        gx = grad[self.o_x:].reshape(n_p, m, nn)
+        lam = _adjoint(np.ascontiguousarray(dx), np.ascontiguousarray(gx)).reshape(self.n_s, nn)
+        r = grad
+        np.add.at(r, self.u_idx, np.einsum("jil,jl,ji->j", Ve, bu, lam))
+        np.add.at(r, self.d_idx, -np.einsum("jil,jl,ji->j", V, rate * ez, lam))
+        lam_x = np.zeros(self.n_w)
+        lo, hi = w <= lbx + 1e-9, w >= ubx - 1e-9
+        lam_x[lo] = np.minimum(-r[lo], 0.0)
+        lam_x[hi] = np.maximum(-r[hi], 0.0)
+        lam_x[lo & hi] = -r[lo & hi]  # a fixed variable
+        lam_x[self.o_x:] = 0.0
+        return lam.ravel(), lam_x
+
     def hessian(self, w, p, sigma: float, lam, out) -> None:
         X, B, bu, V, rate, e, z, ez, nxt, u, d, obj = self._cells(w, p)
         track_a, track_w, buffer_w, dpower_w, energy_w, const = obj
@@ -299,6 +324,33 @@ class _Cells:
         h_step = 2 * sigma * dpower_w
         top = 2 * sigma * track_a * track_a * (track_w + buffer_w * (err > 0))
         self.hess.fill(np.concatenate([h_dd, h_dx, h_du, h_step, h_step, -h_step, top]), out)
+
+
+def _adjoint(dx, gx):
+    """lam[:, k] = gx[:, k] + dx[:, k + 1]' lam[:, k + 1] from the last k back (each part's states'
+    multipliers), dx (P, m, nn, nn), gx (P, m, nn): a sequential recursion, compiled."""
+    from numba import njit
+
+    global _adjoint_jit
+    if _adjoint_jit is None:
+        @njit(cache=True)
+        def run(dx, gx):
+            n_p, m, nn = gx.shape
+            lam = np.empty_like(gx)
+            for q in range(n_p):
+                lam[q, m - 1] = gx[q, m - 1]
+                for k in range(m - 2, -1, -1):
+                    for j in range(nn):
+                        acc = gx[q, k, j]
+                        for i in range(nn):
+                            acc += dx[q, k + 1, i, j] * lam[q, k + 1, i]
+                        lam[q, k, j] = acc
+            return lam
+        _adjoint_jit = run
+    return _adjoint_jit(dx, gx)
+
+
+_adjoint_jit = None
 
 
 class _CellCallback:
@@ -394,12 +446,14 @@ class StackProblem:
         self._solver(None)
         self.build_s = time.perf_counter() - t0
 
-    def _solver(self, time_limit_s: float | None, warm: bool = False):
+    def _solver(self, time_limit_s: float | None, warm: bool = False, max_iter: int | None = None):
         import casadi as ca
 
-        key = (time_limit_s, warm)
+        key = (time_limit_s, warm, max_iter)
         if key not in self._solvers:
             opts = dict(self._opts)
+            if max_iter is not None:
+                opts["ipopt.max_iter"] = int(max_iter)
             if warm:
                 opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-9,
                              "ipopt.warm_start_mult_bound_push": 1e-9, "ipopt.mu_init": 1e-6})
@@ -409,11 +463,15 @@ class StackProblem:
         return self._solvers[key]
 
     def solve(self, plate: StackPlate, coef: np.ndarray, bounds: Bounds, weights: Weights, x0_states: np.ndarray,
-              w0: np.ndarray, lam_g0=None, lam_x0=None, time_limit_s: float | None = None, hold=None) -> dict:
+              w0: np.ndarray, lam_g0=None, lam_x0=None, time_limit_s: float | None = None, hold=None,
+              estimate_duals: bool = False) -> dict:
         """Solve for coefficients ``coef`` (:func:`cell_coefficients`) from the start states
         x0_states (P, nn) [K] and the initial guess w0 ([u, d, X] scaled). ``hold`` (N,) bool:
         layers whose power should stay the layer before's (their power step weighs HOLD_WEIGHT
-        times more: the coefficients assume no pause there)."""
+        times more: the coefficients assume no pause there). Without multipliers,
+        ``estimate_duals`` starts IPOPT warm from w0 with multipliers estimated there
+        (:meth:`_Cells.duals`) for at most DUAL_START_MAX_ITER iterations; if that does not
+        succeed, it is solved again cold."""
         n_p, n_l = self.shape
         m = n_l - 1
         span = bounds.power_max_w - bounds.power_min_w
@@ -450,11 +508,19 @@ class StackProblem:
         w0 = np.clip(w0, lbx, ubx)
         t0 = time.perf_counter()
         args = dict(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
+        estimated = lam_g0 is None and estimate_duals
+        if estimated:
+            lam_g0, lam_x0 = self._cells_eval.duals(w0, p, lbx, ubx)
         if lam_g0 is not None:
             args.update(lam_g0=lam_g0, lam_x0=lam_x0)
-        solver = self._solver(time_limit_s, warm=lam_g0 is not None)
+        solver = self._solver(time_limit_s, warm=lam_g0 is not None, max_iter=DUAL_START_MAX_ITER if estimated else None)
         res = solver(**args)
         stats = solver.stats()
+        if estimated and not stats.get("success", False):
+            left = None if time_limit_s is None else max(time_limit_s - (time.perf_counter() - t0), 1e-3)
+            solver = self._solver(left)
+            res = solver(**{k: v for k, v in args.items() if k not in ("lam_g0", "lam_x0")})
+            stats = {**solver.stats(), "iter_count": solver.stats().get("iter_count", 0) + stats.get("iter_count", 0)}
         w = np.asarray(res["x"]).ravel()
         # IPOPT's interior point stays a hair inside its bounds (or past them by its tolerance):
         # the plan states powers in the window and dwells >= 0, and no dwell of a microsecond.
@@ -473,6 +539,12 @@ class StackProblem:
         }
 
 
+# IPOPT's iterations from a start with estimated multipliers before it is solved cold instead:
+# from a start near the optimum (the totem's switched rule) the warm solve takes 5, from one
+# whose active set is far off (sphere_bores, a totem + pyramid plate) 70..120, where a cold
+# solve takes ~40 (docs/benchmarks.md).
+DUAL_START_MAX_ITER = 8
+
 # A power step smaller than this [W] is IPOPT's rounding, not a decision: the plan keeps the power
 # (the machine would pause for any change, and a pause that comes and goes with the last digit
 # keeps the outer solves from settling).
@@ -489,10 +561,12 @@ def _snapped(power_w: np.ndarray, bounds: Bounds) -> np.ndarray:
     p = np.array(power_w, dtype=float)
     for lim in (bounds.power_min_w, bounds.power_max_w):
         p[np.abs(p - lim) < POWER_STEP_MIN_W] = lim
-    for k in range(1, p.shape[1]):
-        keep = np.abs(p[:, k] - p[:, k - 1]) < POWER_STEP_MIN_W
-        p[keep, k] = p[keep, k - 1]
-    return np.round(p, 4)
+    rows = p.tolist()  # each layer against the one before as kept: a sequential pass, on floats
+    for row in rows:
+        for k in range(1, len(row)):
+            if abs(row[k] - row[k - 1]) < POWER_STEP_MIN_W:
+                row[k] = row[k - 1]
+    return np.round(np.array(rows, dtype=float).reshape(p.shape), 4)
 
 
 @lru_cache(maxsize=4)
@@ -572,7 +646,7 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
         pauses = plate.pauses(power) if outer > 1 or not swept else np.zeros(n_l)
         coef = cell_coefficients(plate, ref, bounds.power_min_w, span, pauses)
         left = None if time_limit_s is None else max(time_limit_s - (time.perf_counter() - t_start), 1e-3)
-        sol = problem.solve(plate, coef, bounds, weights, x0, w0, lam_g, lam_x, left, hold)
+        sol = problem.solve(plate, coef, bounds, weights, x0, w0, lam_g, lam_x, left, hold, estimate_duals=swept)
         total_solve += sol["solve_s"]
         if not sol["success"] and best is not None:
             history.append((sol["iterations"], None, round(sol["solve_s"], 3)))
