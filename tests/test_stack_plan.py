@@ -74,6 +74,28 @@ def plain_nlp(pl: sp.StackPlate, coef: np.ndarray, x0: np.ndarray, weights: Weig
     return z, f, ca.vertcat(*g)
 
 
+def capture_solver_args(prob: sp.StackProblem) -> dict:
+    """The arguments StackProblem.solve hands IPOPT (p, lbx, ubx, x0...), kept in the returned
+    dict by every later solve of ``prob``."""
+    captured = {}
+    real = prob._solver
+
+    def spy(limit, warm=False, max_iter=None):
+        s = real(limit, warm, max_iter)
+
+        class Wrap:
+            def __call__(self, **kw):
+                captured.update(kw)
+                return s(**kw)
+
+            def stats(self):
+                return s.stats()
+        return Wrap()
+
+    prob._solver = spy
+    return captured
+
+
 def test_assembled_derivatives_are_casadis():
     """StackProblem's objective, defects, grad_f, jac_g and hess_lag (upper triangle), evaluated
     in numpy, equal CasADi's own derivatives of the plain formulation (:func:`plain_nlp`) at a
@@ -93,22 +115,7 @@ def test_assembled_derivatives_are_casadis():
     w = sp.initial_guess(pl, ref, np.full(pl.shape, 150.0), BOUNDS)
     w = w + 0.01 * rng.standard_normal(w.size)
     # the parameter vector solve() would build, taken from a solve's own assembly
-    captured = {}
-    real = prob._solver
-
-    def spy(limit, warm=False, max_iter=None):
-        s = real(limit, warm, max_iter)
-
-        class Wrap:
-            def __call__(self, **kw):
-                captured.update(kw)
-                return s(**kw)
-
-            def stats(self):
-                return s.stats()
-        return Wrap()
-
-    prob._solver = spy
+    captured = capture_solver_args(prob)
     prob.solve(pl, coef, BOUNDS, weights, x0, w)
     p = np.asarray(captured["p"], float)
     z, f, g = plain_nlp(pl, coef, x0, weights)
@@ -260,22 +267,7 @@ def test_estimated_multipliers_are_ipopts_at_its_optimum():
     ref = pl.simulate(power, t_ref=True, max_idt_s=600.0)
     coef = sp.cell_coefficients(pl, ref, 140.0, 60.0, pl.pauses(power))
     x0 = np.array([ref.states_k[j][0] for j in range(n_p)])
-    captured = {}
-    real = prob._solver
-
-    def spy(limit, warm=False, max_iter=None):
-        s = real(limit, warm, max_iter)
-
-        class Wrap:
-            def __call__(self, **kw):
-                captured.update(kw)
-                return s(**kw)
-
-            def stats(self):
-                return s.stats()
-        return Wrap()
-
-    prob._solver = spy
+    captured = capture_solver_args(prob)
     sol = prob.solve(pl, coef, BOUNDS, Weights(), x0, sp.initial_guess(pl, ref, power, BOUNDS))
     assert sol["success"]
     p, lbx, ubx = (np.asarray(captured[k], float) for k in ("p", "lbx", "ubx"))
