@@ -48,6 +48,7 @@ A benchmark prints numbers; it asserts nothing about seconds.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import tempfile
@@ -59,6 +60,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 T_REF_K = 923.15
+STEP_GOAL_MS = 3.0  # issue 14: the stack window's step on a 200-layer window, median
 NOISE_K = 1.5
 
 
@@ -237,19 +239,23 @@ def bench_stack(ctl, first: int, last: int, peers: int, seed: int = 0) -> dict:
     part = ctl.parts[0]
     sp = ctl.sp
     machine = st.PlateStepper(sp.systems, sp.recoat_s, sp.shape[1])
-    rows = {"step_ms": [], "solver_ms": [], "iterations": [], "status": [], "qpoases_ms": [], "bvls_ms": []}
+    rows = {"step_ms": [], "step_cpu_ms": [], "solver_ms": [], "iterations": [], "status": [], "qpoases_ms": [],
+            "bvls_ms": []}
     power = float(ctl.feedforward_w(part, 1))
     last_power = power
     for layer in range(1, last + 1):
         i = layer - 1
         ilt = float(machine.states_k[0, 0]) + float(rng.normal(0.0, NOISE_K))
         if layer >= first:
+            c0 = time.process_time()
             t0 = time.perf_counter()
             ctl._record = {}
             ctl._innovate(layer, {part: ilt})
             ctl.s[part].power_w = last_power
             ctl._solve(layer)
-            rows["step_ms"].append(1e3 * (time.perf_counter() - t0))
+            t1 = time.perf_counter()
+            rows["step_ms"].append(1e3 * (t1 - t0))
+            rows["step_cpu_ms"].append(1e3 * (time.process_time() - c0))
             t = ctl.last_timing
             rows["solver_ms"].append(1e3 * t["solve_s"])
             rows["iterations"].append(t["iterations"])
@@ -314,8 +320,12 @@ def main_stack(args, ws, cfg) -> None:
         last = min(first + args.layers - 1, ctl.sp.shape[1] - 1)
         rows = bench_stack(ctl, first, last, args.peer_layers if args.peer else 0)
         name = f"stack window {ctl.h} layers" + (" (full)" if h == 0 else "")
-        for key in ("step_ms", "solver_ms"):
+        for key in ("step_ms", "step_cpu_ms", "solver_ms"):
             print(f"{name:28s} {key[:-3]:9s} {_stats(rows[key][1:])}")
+        step = float(np.median(rows["step_ms"][1:]))
+        print(f"{'':28s} issue 14's goal: step median <= {STEP_GOAL_MS:g} ms: {step:.2f} ms, x{step / STEP_GOAL_MS:.2f} "
+              f"({'met' if step <= STEP_GOAL_MS else f'missed by x{step / STEP_GOAL_MS:.2f}'}); CPU median "
+              f"{np.median(rows['step_cpu_ms'][1:]):.2f} ms; load average {' / '.join(f'{v:.2f}' for v in os.getloadavg())}")
         ok = sum(s == "Solve_Succeeded" for s in rows["status"])
         it = np.asarray(rows["iterations"])
         print(f"{'':28s} {len(it)} steps ({ok} solved; the first, {rows['step_ms'][0]:.2f} ms, apart), projected "
