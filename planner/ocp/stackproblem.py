@@ -353,6 +353,25 @@ def _adjoint(dx, gx):
 _adjoint_jit = None
 
 
+class _Buffered:
+    """An nlpsol solver called through argument and result arrays bound once
+    (:class:`planner.ocp.problem._Call`: a plan's ~80 000 numbers are not converted one by one),
+    with the call's statistics kept for :meth:`stats`."""
+
+    def __init__(self, solver, cells: "_Cells"):
+        from planner.ocp.problem import _Call
+
+        self._call = _Call(solver, cells.n_w, cells.n_g, cells.n_par)
+        self._stats: dict = {}
+
+    def __call__(self, **args) -> dict:
+        res, self._stats = self._call(**args)
+        return res
+
+    def stats(self) -> dict:
+        return self._stats
+
+
 class _CellCallback:
     """One of :class:`_Cells`' functions as a CasADi Callback on its raw buffers (no DM copies)."""
 
@@ -459,7 +478,7 @@ class StackProblem:
                              "ipopt.warm_start_mult_bound_push": 1e-9, "ipopt.mu_init": 1e-6})
             if time_limit_s is not None:
                 opts["ipopt.max_wall_time"] = float(time_limit_s)
-            self._solvers[key] = ca.nlpsol("stack_plan", "ipopt", self._nlp, opts)
+            self._solvers[key] = _Buffered(ca.nlpsol("stack_plan", "ipopt", self._nlp, opts), self._cells_eval)
         return self._solvers[key]
 
     def solve(self, plate: StackPlate, coef: np.ndarray, bounds: Bounds, weights: Weights, x0_states: np.ndarray,
@@ -534,7 +553,7 @@ class StackProblem:
             "status": stats.get("return_status", "unknown"), "success": bool(stats.get("success", False)),
             "iterations": int(stats.get("iter_count", 0)), "solve_s": time.perf_counter() - t0,
             "function_s": float(sum(v for k, v in stats.items() if k.startswith("t_wall_nlp"))),
-            "objective": float(res["f"]), "w": w, "lam_g": np.asarray(res["lam_g"]).ravel(),
+            "objective": float(np.asarray(res["f"]).ravel()[0]), "w": w, "lam_g": np.asarray(res["lam_g"]).ravel(),
             "lam_x": np.asarray(res["lam_x"]).ravel(),
         }
 
