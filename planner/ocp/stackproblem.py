@@ -363,9 +363,14 @@ class _Buffered:
 
         self._call = _Call(solver, cells.n_w, cells.n_g, cells.n_par)
         self._stats: dict = {}
+        self._totals: dict = {}
 
     def __call__(self, **args) -> dict:
-        res, self._stats = self._call(**args)
+        res, stats = self._call(**args)
+        # the buffer's function counters and timers add up over its calls: this call's share
+        total = {k: v for k, v in stats.items() if k.startswith(("t_wall_nlp", "t_proc_nlp", "n_call_nlp"))}
+        self._stats = {**stats, **{k: v - self._totals.get(k, 0) for k, v in total.items()}}
+        self._totals = total
         return res
 
     def stats(self) -> dict:
