@@ -235,7 +235,8 @@ def _redeliver(main_thread: int) -> None:
 EXIT_CODES = {0: "done", 1: "a bug (a traceback; please report it)", 2: "bad input or usage: the message says which",
               3: "the optimisation failed (no plan written)", 4: "the machine failed during a run (stopped, laser off, "
               "journal intact, resumable)", 130: "stopped by Ctrl-C (a run: after a complete layer, resumable)",
-              143: "stopped by SIGTERM (a run: after a complete layer, resumable)"}
+              143: "stopped by SIGTERM (a run: after a complete layer, resumable)",
+              5: "a task of a layout or study failed (named; the finished ones kept)"}
 
 
 def _fail(message: str, exit_code: int, as_json: bool):
@@ -484,6 +485,69 @@ def _print_plan(console, s: dict) -> None:
         more = " ..." if s["layers_outside_1pct"] > 8 else ""
         console.print(f"[yellow]warning: the plan misses T_ref: {s['layers_outside_1pct']} tracked layer(s) predicted "
                       f"outside the 1 % band by its own model: {shown}{more} (plan.json: outside_layers)[/yellow]")
+
+
+@app.command("layout")
+@_command
+def layout_cmd(
+    parts: Annotated[list[Path], typer.Argument(metavar="PART.stl", help="Mesh file(s) of the part(s) to lay out on one plate.")],
+    orientations: Annotated[int, typer.Option("--orientations", help="Candidate orientations per part spread over the sphere (besides the file's own).")] = 24,
+    rotations: Annotated[Optional[Path], typer.Option("--rotations", help="More candidates: a file with one rotation a line (9 numbers, row by row) or a direction to point up (3).")] = None,
+    plate_size: Annotated[Optional[float], typer.Option("--plate-size", help="Side of the square plate [mm] (default: machine.plate_size_mm).")] = None,
+    spacing: Annotated[float, typer.Option("--spacing", help="Least distance between two parts' footprints [mm].")] = 5.0,
+    t_ref: Annotated[
+        Optional[list[str]], typer.Option("--t-ref", help="Reference ILT with a unit, e.g. 650C; PART=620C for one part.")
+    ] = None,
+    supports: Annotated[str, typer.Option(help="'none' or 'lines' (breakaway line supports under overhangs).")] = "none",
+    units: Annotated[Optional[str], typer.Option(help="Unit of the STL coordinates: mm, cm, m or in (default mm, checked).")] = None,
+    scheduler: Annotated[Optional[str], typer.Option("--scheduler", help="A running Dask scheduler, tcp://HOST:PORT (default: a local cluster).")] = None,
+    workers: Annotated[Optional[int], typer.Option("--workers", help="Worker processes of the local cluster (default: one a core); 0: serial, in this process.")] = None,
+    model: Annotated[
+        Optional[Path], typer.Option(help="Thermal model (default: WORK/model.json, else the built-in 316L model).")
+    ] = None,
+    work: WorkOpt = DEFAULT_WORK,
+    config: ConfigOpt = None,
+    as_json: JsonOpt = False,
+):
+    """Choose each part's orientation and place on the plate for the least build time at T_ref: layout.csv, layout.json."""
+    from planner.layout.stage import LayoutOptions, run_layout
+    from planner.ocp.stage import options_from_config
+    from planner.thermal.modelfile import load_model
+    from planner.workspace import Workspace
+
+    cfg, source = _load(work, config)
+    if plate_size is not None:
+        if not (plate_size > 0 and plate_size < float("inf")):
+            raise PlannerError(f"--plate-size {plate_size:g}: expected the plate's side in mm, > 0")
+        cfg = cfg.replace("machine", plate_size_mm=plate_size)
+    opts = options_from_config(cfg, _t_ref_map(t_ref, cfg.optimize.t_ref_k))
+    lopts = LayoutOptions(orientations=orientations, rotations_file=rotations, spacing_mm=spacing, supports=supports,
+                          units=units, scheduler=scheduler, workers=workers)
+    mfile = load_model(work, model)
+    console = _console()
+    notify = _notifier(console, as_json)
+    with _progress(console, as_json) as progress:
+        summary = run_layout(parts, Workspace(work), cfg, source, mfile, opts, lopts, progress, notify)
+    if not as_json:
+        from rich.table import Table
+
+        table = Table(title=f"layout -> {summary['layout_csv']}", title_justify="left")
+        for col in ("part", "candidate", "up (file frame)", "turn z [deg]", "centre [mm]", "order",
+                    "build alone [h]", "supports [mm³]"):
+            table.add_column(col, justify="left" if col == "part" else "right")
+        for p in summary["parts"]:
+            up = p["rotation"][2]
+            table.add_row(p["part"], f"{p['candidate']} ({p['origin']})", " ".join(f"{v:+.2f}" for v in up),
+                          f"{p['turn_about_z_deg']:g}", f"{p['centre_mm'][0]:.1f}, {p['centre_mm'][1]:.1f}",
+                          str(p["order"]), f"{p['build_time_alone_h']:.3f}", f"{p['support_volume_mm3']:.0f}")
+        console.print(table)
+        console.print(f"plate: {summary['build_time_h']:.3f} h predicted (one after another: "
+                      f"{summary['sequential_build_time_h']:.3f} h), dwell {summary['total_idt_min']:.1f} min, "
+                      f"scan order {','.join(summary['order'])}; {summary['evaluated']} candidates evaluated "
+                      f"({summary['where']}), {summary['cached']} cached, {summary['seconds']:.1f} s")
+        console.print(f"workspace ready: {summary['layers_csv']}; next: planner optimize --work {work} "
+                      f"--order {','.join(summary['order'])}")
+    _emit(as_json, summary)
 
 
 @app.command("fit")
@@ -748,6 +812,11 @@ class _progress:
                 elif self._warned == self.MAX_WARNINGS + 1:
                     self.console.print("[yellow]more warnings: see the journal (planner report)[/yellow]")
         if self._p is None:
+            return
+        if "tasks_done" in info:  # planner.tasks: candidates or builds run as independent tasks
+            k, n, eta = info["tasks_done"], info["tasks_total"], info["eta_s"]
+            self._p.update(self._task, completed=k, total=n,
+                           info=f"tasks done, ETA {int(eta // 60)}:{int(eta % 60):02d}  (last: {info['label']})")
             return
         k, n = info["layer"], info["layers"]
         parts = info["parts"]

@@ -258,36 +258,8 @@ def _optimize(workspace: Workspace, cfg: Config, config_source: str, model: Mode
     diffs = model.constants.differences(ThermalConstants.from_config(cfg))
     if diffs:
         notify(f"model: {model.source} was made with other constants than the config: {'; '.join(diffs)}; using the model's")
-    plate = arrange(table, opts.order)
-    for name in plate.parts:
-        if name not in opts.t_ref_k and "" not in opts.t_ref_k:
-            raise PlannerError(f"--t-ref: no reference temperature for part {name!r}")
-    if opts.buffer_layers >= plate.shape[1] - 1:
-        raise PlannerError(
-            f"--buffer-layers {opts.buffer_layers}: the plate has only {plate.shape[1]} layers; nothing left to plan"
-        )
-    unknown = sorted(p for p in opts.t_ref_k if p and p not in plate.parts)
-    if unknown:
-        raise PlannerError(f"--t-ref {unknown[0]}=...: no part {unknown[0]!r} in layers.csv "
-                           f"(parts: {', '.join(plate.parts)})")
-    from planner.units import check_t_ref_above_plate
-
-    check_t_ref_above_plate(opts.t_ref_k, model.constants.plate_temperature_k,
-                            f"material.plate_temperature_k of the model, {model.source}")
-    data = plate_data(plate, model, cfg, opts)
-    if model.family == "stack":
-        sol, ilt, pre, rule_ilt, rule_power, rule_idt, x0 = _solve_stack(workspace, table, plate, data, model, cfg, opts)
-    else:
-        x0 = _warm_start(workspace, plate, data, cfg) if opts.warm_start else None
-        sol = _solve(plate, data, model, cfg, opts, x0)
-        ilt, pre = resimulate(data, model.constants, sol.power_w, sol.idt_s)
-        drift = float(np.max(np.abs(ilt - sol.ilt_k)[plate.active])) if plate.active.any() else 0.0
-        if drift > 0.05:
-            raise PlannerError(f"optimize: the solution violates the model by {drift:.3g} K; no plan written", exit_code=3)
-        rule = switched_rule(data.coefficients(model.constants), plate.active, data.ilt0_k, data.t_ref_k,
-                             opts.buffer_layers, cfg.process.power_min_w, cfg.process.power_max_w,
-                             cfg.process.power_nominal_w, opts.max_idt_s, opts.idt_only, opts.power_only)
-        rule_ilt, rule_power, rule_idt = rule.ilt_k, rule.power_w, rule.idt_s
+    plate, data = checked_plate(table, model, cfg, opts)
+    sol, ilt, pre, rule_ilt, rule_power, rule_idt, x0 = solve_plate(workspace, table, plate, data, model, cfg, opts)
     m = _metrics(plate, data, cfg, sol.power_w, sol.idt_s, ilt)
     rule_m = _metrics(plate, data, cfg, rule_power, rule_idt, rule_ilt)
     verdict = plan_verdict(plate, data, ilt)
@@ -340,6 +312,73 @@ def _optimize(workspace: Workspace, cfg: Config, config_source: str, model: Mode
     write_artefact(workspace.path(PLAN_CSV), rows.to_csv_text(), meta)
     watch.check("plan.csv and plan.json written whole before it")
     return summary
+
+
+def checked_plate(table: LayerTable, model: ModelFile, cfg: Config, opts: OptimizeOptions) -> tuple[Plate, PlateData]:
+    """The plate of ``table`` in the options' order and its NLP data, after the options are
+    checked against it (a T_ref for every part, layers left after the buffer)."""
+    plate = arrange(table, opts.order)
+    for name in plate.parts:
+        if name not in opts.t_ref_k and "" not in opts.t_ref_k:
+            raise PlannerError(f"--t-ref: no reference temperature for part {name!r}")
+    if opts.buffer_layers >= plate.shape[1] - 1:
+        raise PlannerError(
+            f"--buffer-layers {opts.buffer_layers}: the plate has only {plate.shape[1]} layers; nothing left to plan"
+        )
+    unknown = sorted(p for p in opts.t_ref_k if p and p not in plate.parts)
+    if unknown:
+        raise PlannerError(f"--t-ref {unknown[0]}=...: no part {unknown[0]!r} in layers.csv "
+                           f"(parts: {', '.join(plate.parts)})")
+    from planner.units import check_t_ref_above_plate
+
+    check_t_ref_above_plate(opts.t_ref_k, model.constants.plate_temperature_k,
+                            f"material.plate_temperature_k of the model, {model.source}")
+    return plate, plate_data(plate, model, cfg, opts)
+
+
+def solve_plate(workspace: Workspace | None, table: LayerTable, plate: Plate, data: PlateData, model: ModelFile,
+                cfg: Config, opts: OptimizeOptions):
+    """The plan of the plate by the model's NLP, and the switched rule's on the same model:
+    (solution, plan's ILT (P, N) [K], pre-dwell ILT (P, N) [K], rule's ILT, power (P, N) [W] and
+    dwell (N,) [s], the warm start used or None). ``workspace`` None: no warm start."""
+    if model.family == "stack":
+        return _solve_stack(workspace, table, plate, data, model, cfg, opts)
+    x0 = _warm_start(workspace, plate, data, cfg) if opts.warm_start and workspace is not None else None
+    sol = _solve(plate, data, model, cfg, opts, x0)
+    ilt, pre = resimulate(data, model.constants, sol.power_w, sol.idt_s)
+    drift = float(np.max(np.abs(ilt - sol.ilt_k)[plate.active])) if plate.active.any() else 0.0
+    if drift > 0.05:
+        raise PlannerError(f"optimize: the solution violates the model by {drift:.3g} K; no plan written", exit_code=3)
+    rule = switched_rule(data.coefficients(model.constants), plate.active, data.ilt0_k, data.t_ref_k,
+                         opts.buffer_layers, cfg.process.power_min_w, cfg.process.power_max_w,
+                         cfg.process.power_nominal_w, opts.max_idt_s, opts.idt_only, opts.power_only)
+    return sol, ilt, pre, rule.ilt_k, rule.power_w, rule.idt_s, x0
+
+
+def plan_table(table: LayerTable, model: ModelFile, cfg: Config, opts: OptimizeOptions) -> dict:
+    """The optimize stage's plan of a layer table in memory (no workspace, no warm start): its
+    metrics (as plan.json's summary: build_time_h, total_idt_min, energy_kj, per part ...) and
+    verdict (plan_status, layers_outside_1pct), without the per-layer arrays."""
+    plate, data = checked_plate(table, model, cfg, opts)
+    sol, ilt, *_ = solve_plate(None, table, plate, data, model, cfg, replace(opts, warm_start=False))
+    m = _metrics(plate, data, cfg, sol.power_w, sol.idt_s, ilt)
+    verdict = plan_verdict(plate, data, ilt)
+    out = {k: v for k, v in m.items() if not k.startswith("_")}
+    out.update(plan_status=verdict["plan_status"], layers_outside_1pct=verdict["layers_outside_1pct"],
+               solver_status=sol.status, iterations=sol.iterations, parts_order=list(plate.parts))
+    return out
+
+
+def options_from_config(cfg: Config, t_ref_k: dict[str, float] | None = None, **changes) -> OptimizeOptions:
+    """The options `planner optimize` runs with when given no flag (``t_ref_k`` and ``changes``
+    replace fields)."""
+    o = cfg.optimize
+    weights = Weights(track=o.weight_track, idt=o.weight_idt_per_s, energy=o.weight_energy_per_kj,
+                      dpower=o.weight_dpower)
+    opts = OptimizeOptions(t_ref_k=t_ref_k or {"": o.t_ref_k}, buffer_layers=o.buffer_layers,
+                           max_idt_s=cfg.machine.max_idt_s, weights=weights, time_limit_s=o.time_limit_s,
+                           max_iter=o.max_iter)
+    return replace(opts, **changes)
 
 
 def plan_verdict(plate: Plate, data: PlateData, ilt: np.ndarray, shown: int = 20) -> dict:

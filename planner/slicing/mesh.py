@@ -511,6 +511,24 @@ def moved(part: Part, dx_mm: float, dy_mm: float, note: str | None = None) -> Pa
     )
 
 
+def rotated(part: Part, rotation: np.ndarray, note: str | None = None) -> Part:
+    """The part turned by ``rotation`` (3, 3), a proper rotation about its bounding box's centre,
+    then dropped onto the plate (z = 0) with that centre's x, y where it was (a build
+    orientation: :mod:`planner.layout`). ``translation_mm`` is then the shift after the turn."""
+    import dataclasses
+
+    r = np.asarray(rotation, float)
+    centre = part.bounds_mm.mean(axis=0)
+    turned = part.solid.translate(tuple(-centre)).transform(np.hstack([r, np.zeros((3, 1))]))
+    lo = np.array(turned.bounding_box()[:3])
+    hi = np.array(turned.bounding_box()[3:])
+    shift = np.array([centre[0] - (lo[0] + hi[0]) / 2, centre[1] - (lo[1] + hi[1]) / 2, -lo[2]])
+    solid = turned.translate(tuple(shift))
+    return dataclasses.replace(part, solid=solid, bounds_mm=np.array([lo + shift, hi + shift]),
+                               translation_mm=tuple(float(v) for v in shift),
+                               notes=part.notes + ((note,) if note else ()))
+
+
 def load_companion(path: Path, part: Part, max_memory_fraction: float = 0.5):
     """A mesh in the same frame as ``part`` (e.g. its supports): checked, then moved with it."""
     import manifold3d as m3
