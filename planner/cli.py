@@ -166,6 +166,10 @@ ConfigOpt = Annotated[
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object with the result on stdout.")]
 DEFAULT_WORK = Path("planner-work")
+SchedulerOpt = Annotated[Optional[str], typer.Option(
+    "--scheduler", help="A running Dask scheduler, tcp://HOST:PORT, for the independent tasks (default: a local cluster).")]
+WorkersOpt = Annotated[Optional[int], typer.Option(
+    "--workers", help="Worker processes of the local cluster (default: one a core); 0: one after another, in this process.")]
 
 
 def _console():
@@ -500,8 +504,8 @@ def layout_cmd(
     ] = None,
     supports: Annotated[str, typer.Option(help="'none' or 'lines' (breakaway line supports under overhangs).")] = "none",
     units: Annotated[Optional[str], typer.Option(help="Unit of the STL coordinates: mm, cm, m or in (default mm, checked).")] = None,
-    scheduler: Annotated[Optional[str], typer.Option("--scheduler", help="A running Dask scheduler, tcp://HOST:PORT (default: a local cluster).")] = None,
-    workers: Annotated[Optional[int], typer.Option("--workers", help="Worker processes of the local cluster (default: one a core); 0: serial, in this process.")] = None,
+    scheduler: SchedulerOpt = None,
+    workers: WorkersOpt = None,
     model: Annotated[
         Optional[Path], typer.Option(help="Thermal model (default: WORK/model.json, else the built-in 316L model).")
     ] = None,
@@ -1024,6 +1028,8 @@ def study_supports_cmd(
     part: Annotated[Path, typer.Argument(help="STL of the part, built once without and once with line supports.")],
     t_ref: Annotated[Optional[str], typer.Option("--t-ref", help="Reference ILT with a unit, e.g. 620C (default: config).")] = None,
     seed: Annotated[int, typer.Option(help="Seed of the virtual machine and camera (both builds).")] = 0,
+    scheduler: SchedulerOpt = None,
+    workers: WorkersOpt = None,
     work: WorkOpt = DEFAULT_WORK,
     config: ConfigOpt = None,
     as_json: JsonOpt = False,
@@ -1040,7 +1046,8 @@ def study_supports_cmd(
     console = _console()
     notify = _notifier(console, as_json)
     with _progress(console, as_json) as progress:
-        summary = run_supports_study(part, Workspace(work), cfg, source, t_ref_k, progress, notify, seed)
+        summary = run_supports_study(part, Workspace(work), cfg, source, t_ref_k, progress, notify, seed, scheduler,
+                                     workers)
     if not as_json:
         header, body = table_rows(summary["columns"])
         _print_table(console, f"supports against dwell -> {summary['md']}", header, body, left_columns=1)
@@ -1060,6 +1067,8 @@ def study_control_cmd(
     seed: Annotated[int, typer.Option(help="Seed of the virtual machine and camera (every build).")] = 0,
     seeds: Annotated[int, typer.Option("--seeds", help="Seeds per build, from --seed on: every build runs once per seed, the table gives each and the MPC + online minus switched spread [1].")] = 1,
     supports: Annotated[str, typer.Option(help="'none', 'lines' (generate breakaway line supports) or an STL of the supports; results in WORK/study-control/<part>-supported/.")] = "none",
+    scheduler: SchedulerOpt = None,
+    workers: WorkersOpt = None,
     work: WorkOpt = DEFAULT_WORK,
     config: ConfigOpt = None,
     as_json: JsonOpt = False,
@@ -1076,7 +1085,7 @@ def study_control_cmd(
     notify = _notifier(console, as_json)
     with _progress(console, as_json) as progress:
         summary = run_control_study(part, Workspace(work), cfg, source, t_ref_k, mismatch, mpc_horizon, progress,
-                                    notify, seed, seeds, supports)
+                                    notify, seed, seeds, supports, scheduler, workers)
     if not as_json:
         # The terminal gets the acceptance's numbers; all columns are in the CSV and study.md.
         keep = [summary["header"].index(h) for k in _STUDY_TERMINAL for h in summary["header"] if h.split(" [")[0] == k]

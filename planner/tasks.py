@@ -85,8 +85,9 @@ class Executor:
         if self.serial:
             return "serial, in this process"
         if self.scheduler:
-            n = len(self.client.scheduler_info().get("workers", {})) if self.client else "?"
-            return f"Dask scheduler {self.scheduler} ({n} workers)"
+            if self.client is not None:
+                self._workers_seen = len(self.client.scheduler_info().get("workers", {}))
+            return f"Dask scheduler {self.scheduler} ({getattr(self, '_workers_seen', '?')} workers)"
         n = self.workers or default_workers()
         return f"local Dask cluster of {n} worker process{'es' if n != 1 else ''}"
 
@@ -105,6 +106,7 @@ class Executor:
                 raise PlannerError(f"--scheduler {self.scheduler}: no Dask scheduler answered within "
                                    f"{self.timeout_s:g} s ({detail}); start one with `dask scheduler` "
                                    "or leave --scheduler out for a local cluster") from None
+            self.describe()
             return self
         n = self.workers or default_workers()
         self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,

@@ -61,6 +61,7 @@ def run_layout(paths: list[Path], workspace: Workspace, cfg: Config, config_sour
 
 
 def _layout(paths, workspace, cfg, config_source, model, opts, lopts, progress, notify, watch) -> dict:
+    from planner.slicing.mesh import load_part
     from planner.slicing.stage import PartSpec, unique_ids
 
     t_start = time.perf_counter()
@@ -78,6 +79,10 @@ def _layout(paths, workspace, cfg, config_source, model, opts, lopts, progress, 
         path = Path(path)
         if not path.is_file():
             raise PlannerError(f"{path}: file not found" if not path.exists() else f"{path}: not a file")
+        part = load_part(path, pid, lopts.units, (0.0, 0.0), cfg.slicing.max_memory_fraction,
+                         cfg.machine.plate_size_mm)  # the file's problems, said here once, not by each candidate
+        for note in part.notes:
+            notify(f"{path}: {note}")
         data = path.read_bytes()
         files[pid] = (path, data, sha256_bytes(data))
     specs = [CandidateSpec(pid, k, files[pid][0].name, files[pid][2], files[pid][1], lopts.units, o, lopts.supports,

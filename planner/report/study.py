@@ -35,9 +35,10 @@ CHANGE_ROWS = ("layers_within_1pct", "rise_time_layers", "heating_layers", "cool
 
 
 def run_supports_study(part: Path, workspace: Workspace, cfg: Config, config_source: str, t_ref_k: float | None = None,
-                       progress=lambda info: None, notify=lambda msg: None, seed: int = 0) -> dict:
+                       progress=lambda info: None, notify=lambda msg: None, seed: int = 0,
+                       scheduler: str | None = None, workers: int | None = None) -> dict:
     from planner.runtime.controller import DEFAULT_HEATING_MODEL
-    from planner.runtime.stage import RunOptions, start_run
+    from planner.runtime.stage import RunOptions
     from planner.slicing.stage import PartSpec, run_slice
 
     part = Path(part)
@@ -81,14 +82,51 @@ def run_supports_study(part: Path, workspace: Workspace, cfg: Config, config_sou
             notes.append(f"heating model: none in the workspace and none shipped; identified {heating} from a "
                          f"PRBS excitation run of the unsupported part (run {EXCITE_ID})")
 
-    journals = {}
+    builds = []
     for name, sub in subs.items():
         _drop_run(sub, RUN_ID)
-        notify(f"{name}: closed-loop run at T_ref {t_ref - 273.15:.1f} °C")
-        res = start_run(sub, cfg, config_source,
-                        RunOptions(mode="closed-loop", seed=seed, t_ref_k={"": t_ref}, run_id=RUN_ID), progress, notify)
-        journals[name] = Path(res["journal"])
+        builds.append((f"{name}: closed-loop run at T_ref {t_ref - 273.15:.1f} °C", sub, cfg,
+                       RunOptions(mode="closed-loop", seed=seed, t_ref_k={"": t_ref}, run_id=RUN_ID)))
+    paths = run_builds(builds, config_source, scheduler, workers, progress, notify)
+    journals = dict(zip(subs, paths))
     return study_outputs(base, part, part_id, journals, heating, notes)
+
+
+def _build(root: str, cfg: Config, config_source: str, opts) -> str:
+    """One build of a study on the virtual machine (a task: planner.tasks); its journal's path."""
+    from planner.runtime.stage import start_run
+
+    return str(start_run(Workspace(Path(root)), cfg, config_source, opts, lambda info: None, lambda msg: None)["journal"])
+
+
+def run_builds(builds: list[tuple], config_source: str, scheduler: str | None = None, workers: int | None = None,
+               progress=lambda info: None, notify=lambda msg: None) -> list[Path]:
+    """The builds (label, sub-workspace, config, RunOptions), each an independent task
+    (:mod:`planner.tasks`: a local Dask cluster by default, ``workers=0`` one after another
+    here, with each layer's progress); their journals in the order given. Each build is seeded
+    by its RunOptions, so where it ran changes nothing in it. A build that fails is named in one
+    line; the others finish and are kept, and the study is not tabulated."""
+    from planner.runtime.stage import start_run
+    from planner.tasks import Executor, Task, TaskFailure
+
+    if workers == 0 and scheduler is None:
+        out = []
+        for label, sub, cfg, opts in builds:
+            notify(label)
+            out.append(Path(start_run(sub, cfg, config_source, opts, progress, notify)["journal"]))
+        return out
+    executor = Executor(scheduler, workers)
+    with executor:
+        notify(f"{len(builds)} builds on {executor.describe()}")
+        res = executor.run([Task(label, _build, (str(sub.root.resolve()), cfg, config_source, opts))
+                            for label, sub, cfg, opts in builds], progress=progress)
+    failed = [r for r in res if isinstance(r, TaskFailure)]
+    for f in failed:
+        notify(f.line())
+    if failed:
+        raise PlannerError(f"study: {len(failed)} of {len(builds)} builds failed ({failed[0].line()}); the "
+                           f"{len(builds) - len(failed)} finished runs are kept; no study table written", exit_code=5)
+    return [Path(r) for r in res]
 
 
 def study_outputs(base: Path, part: Path, part_id: str, journals: dict[str, Path], heating: str,
@@ -230,7 +268,8 @@ def mismatch_config(cfg: Config, mismatch_rel: float) -> Config:
 
 def run_control_study(part: Path, workspace: Workspace, cfg: Config, config_source: str, t_ref_k: float | None = None,
                       mismatch_rel: float = DEFAULT_MISMATCH, horizon: int = 200, progress=lambda info: None,
-                      notify=lambda msg: None, seed: int = 0, seeds: int = 1, supports: str = "none") -> dict:
+                      notify=lambda msg: None, seed: int = 0, seeds: int = 1, supports: str = "none",
+                      scheduler: str | None = None, workers: int | None = None) -> dict:
     """Switched vs switched + MPC vs switched + MPC + online model on ``part``, on the virtual
     machine as configured ("nominal") and with the mismatch of :func:`mismatch_config`; every
     run at the same T_ref [K]. Each of the six builds runs once per seed ``seed``,
@@ -242,7 +281,7 @@ def run_control_study(part: Path, workspace: Workspace, cfg: Config, config_sour
     than 0.3: :func:`control_folder`); run ids ``<case>-<controller>`` for the first seed and
     ``<case>-<controller>-seed<N>`` for the others."""
     from planner.runtime.controller import DEFAULT_HEATING_MODEL
-    from planner.runtime.stage import RunOptions, start_run
+    from planner.runtime.stage import RunOptions
     from planner.slicing.stage import PartSpec, run_slice
 
     part = Path(part)
@@ -291,17 +330,17 @@ def run_control_study(part: Path, workspace: Workspace, cfg: Config, config_sour
                  f"{mv.absorptivity:g} (the model is not refitted)")
     if seeds > 1:
         notes.append(f"{seeds} seeds ({seed}..{seed + seeds - 1}); the figure shows seed {seed}")
-    journals: dict[tuple[str, str, int], Path] = {}
+    keys, builds = [], []
     for s in range(seed, seed + seeds):
         for case, case_cfg in cases.items():
             for name, legend, fields in CONTROLLERS:
                 rid = f"{case}-{name}" + (f"-seed{s}" if s != seed else "")
                 _drop_run(sub, rid)
-                notify(f"{case}: {legend}, T_ref {t_ref - 273.15:.1f} °C" + (f", seed {s}" if seeds > 1 else ""))
-                res = start_run(sub, case_cfg, config_source,
-                                RunOptions(mode="closed-loop", seed=s, t_ref_k={"": t_ref}, run_id=rid,
-                                           mpc_horizon=horizon, **fields), progress, notify)
-                journals[(case, name, s)] = Path(res["journal"])
+                keys.append((case, name, s))
+                builds.append((f"{case}: {legend}, T_ref {t_ref - 273.15:.1f} °C" + (f", seed {s}" if seeds > 1 else ""),
+                               sub, case_cfg, RunOptions(mode="closed-loop", seed=s, t_ref_k={"": t_ref}, run_id=rid,
+                                                         mpc_horizon=horizon, **fields)))
+    journals = dict(zip(keys, run_builds(builds, config_source, scheduler, workers, progress, notify)))
     return control_outputs(base, part, part_id, journals, t_ref, mismatch_rel, horizon, notes)
 
 
