@@ -269,3 +269,14 @@ def test_a_failed_candidate_is_named_the_others_cached_and_a_rerun_does_only_it(
     assert res.exit_code == 0, res.output
     s = json.loads(res.output.splitlines()[-1])
     assert s["evaluated"] == 1 and s["cached"] == 7
+
+
+@pytest.mark.slow
+def test_the_report_draws_the_front_and_the_plate(serial):
+    _, _, work, s = serial
+    res = runner.invoke(app, ["report", "--work", str(work), "--json"])
+    assert res.exit_code == 0, res.output
+    report = json.loads(res.output.splitlines()[-1])
+    fig = next(f for f in report["figures"] if f["name"] == "layout")
+    assert fig["panels"] == ["front", "plate"] and (work / "report" / "layout.png").stat().st_size > 10_000
+    assert "layout.png" in (work / "report" / "report.html").read_text()

@@ -170,3 +170,21 @@ def test_the_terminal_table_keeps_its_labels_whole(tmp_path):
     for word in ("nominal", "mismatch", "switched", "mpc-online"):
         assert f" {word} " in out, out
     assert "…" not in out.split("control study ->")[1].split("MPC + online model vs switched")[0]
+
+
+@pytest.mark.slow
+def test_the_same_study_one_after_another_in_process_as_on_the_local_cluster(study, tmp_path):
+    """The fixture's six builds ran as tasks on the default local Dask cluster; run here one after
+    another, every column of study.csv is the same but the MPC step's wall times."""
+    summary, cfg = study
+    stl = _small_pyramid(tmp_path, 6.0, 4.53)
+    serial = run_control_study(stl, Workspace(tmp_path / "w"), cfg, "defaults", t_ref_k=T_REF_K, mismatch_rel=0.3,
+                               horizon=60, workers=0)
+
+    def table(path):
+        with open(path, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        return [{k: v for k, v in r.items() if not k.startswith("mpc_step_")} for r in rows]
+
+    assert table(serial["csv"]) == table(summary["csv"])
+    assert len(table(serial["csv"])) == 6

@@ -800,3 +800,71 @@ def control_figure(runs: dict[tuple[str, str], PartRun], legends: dict[str, str]
                "and the online model, on the virtual machine as configured and on the mismatch machine: ILT "
                "(rolling mean of 8 layers), power and dwell per layer.")
     return _save(fig, path, path.stem, title, caption)
+
+
+# -- planner layout ----------------------------------------------------------------------------
+
+
+def layout_figure(rows: list[dict], layout: dict, path: Path) -> FigureInfo:
+    """``planner layout``'s choice: per part, every planned candidate's predicted build time alone
+    [h] against its support volume [mm^3] with the Pareto front and the chosen one (left), and the
+    plate seen from above with each chosen footprint, its scan order and its place (right).
+    ``rows``: layout.csv's rows (text, as read); ``layout``: layout.json's "layout"."""
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Polygon, Rectangle
+
+    w, h = WIDTH_IN, 5.2
+    fig = Figure(figsize=(w, h), dpi=DPI)
+    front_ax, plate_ax = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.25, 1.0]})
+    fig.subplots_adjust(left=LEFT_IN / w, right=0.97, top=1 - TOP_IN / h, bottom=0.75 / h, wspace=0.28)
+    front_ax.set_label("front")
+    plate_ax.set_label("plate")
+    parts = [p["part"] for p in layout["parts"]]
+    colors = {p: (SPARE_COLORS + tuple(RUN_COLORS.values()))[i % 12] for i, p in enumerate(parts)}
+    for pid in parts:
+        mine = [r for r in rows if r["part"] == pid and r["status"] == "ok"]
+        t = np.array([float(r["build_time_h"]) for r in mine])
+        v = np.array([float(r["support_volume_mm3"]) for r in mine])
+        front = np.array([r["pareto"] == "true" for r in mine])
+        chosen = np.array([r["chosen"] == "true" for r in mine])
+        c = colors[pid]
+        front_ax.scatter(t, v, s=14, color=c, alpha=0.45, linewidths=0)
+        order = np.argsort(t[front])
+        front_ax.plot(t[front][order], v[front][order], "-o", color=c, markersize=4, linewidth=1.1,
+                      label=f"{pid}: front ({int(front.sum())} of {len(mine)})")
+        front_ax.scatter(t[chosen], v[chosen], s=140, marker="*", color=c, edgecolors="black", linewidths=0.6,
+                         zorder=5)
+    front_ax.scatter([], [], s=110, marker="*", color="white", edgecolors="black", label="chosen")
+    front_ax.set_xlabel("predicted build time alone [h]", fontsize=9)
+    _ylabel(front_ax, "support volume [mm³]")
+    front_ax.grid(True, color="0.88", linewidth=0.6)
+    front_ax.tick_params(labelsize=8)
+    front_ax.legend(fontsize=7.5, frameon=False, loc="best")
+
+    half = layout["plate_size_mm"] / 2
+    plate_ax.add_patch(Rectangle((-half, -half), 2 * half, 2 * half, fill=False, edgecolor="0.3", linewidth=1.0))
+    for p in layout["parts"]:
+        poly = np.array(p["footprint_mm"])
+        plate_ax.add_patch(Polygon(poly, closed=True, facecolor=colors[p["part"]], alpha=0.55,
+                                   edgecolor="black", linewidth=0.7))
+        cx, cy = p["centre_mm"]
+        plate_ax.text(cx, cy, f"{p['order']}: {p['part']}", ha="center", va="center", fontsize=7.5)
+    pts = np.concatenate([np.array(p["footprint_mm"]) for p in layout["parts"]])
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    pad = max(0.15 * float((hi - lo).max()), 5.0)
+    span = float((hi - lo).max()) / 2 + pad
+    mid = (lo + hi) / 2
+    plate_ax.set_xlim(max(mid[0] - span, -half - 1), min(mid[0] + span, half + 1))
+    plate_ax.set_ylim(max(mid[1] - span, -half - 1), min(mid[1] + span, half + 1))
+    plate_ax.set_aspect("equal")
+    plate_ax.set_xlabel("x [mm]", fontsize=9)
+    _ylabel(plate_ax, "y [mm]")
+    plate_ax.tick_params(labelsize=8)
+    plate_ax.grid(True, color="0.88", linewidth=0.6)
+    _title(fig, "Layout: candidates and the chosen plate",
+           f"plate {layout['build_time_h']:.3f} h predicted (one after another {layout['sequential_build_time_h']:.3f} h); "
+           f"scan order {', '.join(layout['order'])}; spacing {layout['spacing_mm']:g} mm")
+    return _save(fig, path, "layout", "Layout",
+                 "Left: every planned candidate orientation of each part, its predicted build time alone against "
+                 "its support volume, the Pareto front joined and the chosen one starred. Right: the plate from "
+                 "above (zoomed to the parts), each part's footprint where it is placed, numbered in scan order.")

@@ -43,7 +43,9 @@ def run_report(workspace: Workspace, cfg: Config, runs: list[str] | None = None,
                out: Path | None = None) -> dict:
     """Write the report; return the ``--json`` summary (files, figure manifest, table, notes)."""
     t0 = time.perf_counter()
-    paths = resolve_runs(workspace, runs, all_runs)
+    layout_only = not runs and not all_runs and workspace.path("layout.json").exists() and not any(
+        workspace.path("runs").glob("*/journal*"))
+    paths = [] if layout_only else resolve_runs(workspace, runs, all_runs)
     cache: dict = {}
     loaded, skipped = [], []
     for p in paths:
@@ -55,7 +57,7 @@ def run_report(workspace: Workspace, cfg: Config, runs: list[str] | None = None,
             skipped.append(f"skipped: {exc}")  # --all reports what it can read
     notes = skipped + [n for r in loaded for n in r.notes]
     loaded = [r for r in loaded if r.parts]
-    if not loaded:
+    if not loaded and not layout_only:
         names = ", ".join(p.parent.name for p in paths)
         raise PlannerError(f"no finished layer in run(s) {names}: nothing to report")
     out_dir = Path(out) if out is not None else workspace.path("report")
@@ -137,6 +139,7 @@ def _write_report(workspace: Workspace, cfg: Config, loaded: list, out_dir: Path
             name = f"compare_{safe_name(part)}.png" if multi else "compare.png"
             figs.append(F.comparison_figure(prs, _secs(ref) if ref else None, out_dir / name))
     figs += _plan_figures(workspace, loaded, out_dir, notes)
+    figs += _layout_figures(workspace, out_dir, notes)
     fit_figs, fit_summary = _fit_figures(workspace, cfg, loaded, out_dir, notes)
     figs += fit_figs
 
@@ -270,6 +273,23 @@ def _plan_figures(workspace: Workspace, loaded: list[Run], out_dir: Path, notes:
 
 
 # -- the fit ------------------------------------------------------------------------------------
+
+
+def _layout_figures(workspace: Workspace, out_dir: Path, notes: list[str]) -> list[F.FigureInfo]:
+    """`planner layout`'s candidates and plate, when the workspace has layout.csv + layout.json."""
+    import csv
+
+    path = workspace.path("layout.json")
+    if not path.exists():
+        return []
+    try:
+        layout = json.loads(path.read_text(encoding="utf-8"))["layout"]
+        with open(workspace.path("layout.csv"), newline="", encoding="utf-8") as fh:
+            rows = list(csv.DictReader(fh))
+    except (OSError, KeyError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        notes.append(f"{path}: not readable with its layout.csv ({exc.__class__.__name__}); no layout figure")
+        return []
+    return [F.layout_figure(rows, layout, out_dir / "layout.png")]
 
 
 def _fit_figures(workspace: Workspace, cfg: Config, loaded: list[Run], out_dir: Path,
