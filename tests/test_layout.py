@@ -202,6 +202,8 @@ def test_a_rerun_evaluates_nothing_and_writes_the_same_layout(serial):
     assert res.exit_code == 0, res.output
     again = json.loads(res.output.splitlines()[-1])
     assert again["cached"] == 8 and again["evaluated"] == 0
+    # the plate's plans in each scan order are cached too
+    assert len(list((work / "layout-cache").glob("plate-*.json"))) == len(s["orders"]) >= 2
     assert (work / "layout.csv").read_bytes() == before
 
 

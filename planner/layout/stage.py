@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+import planner
 from planner.config import Config
 from planner.errors import PlannerError
 from planner.layout.candidate import FIGURES, CandidateSpec, evaluate
@@ -119,7 +120,7 @@ def _layout(paths, workspace, cfg, config_source, model, opts, lopts, progress, 
         places, chosen = _placed(ids, table, chosen, cfg, lopts)
         parts = _plate_parts(ids, specs, chosen, places, files, lopts, cfg)
         orders = _orders(ids, table, chosen)
-        plate_results = _plan_orders(parts, orders, cfg, model, opts, lopts, executor, progress)
+        plate_results = _plan_orders(workspace, parts, orders, cfg, model, opts, executor, progress)
     best = min(range(len(orders)), key=lambda k: (plate_results[k]["build_time_h"], k))
     for row in table:
         row["chosen"] = row["candidate"] == chosen[row["part"]] if row["status"] == "ok" else False
@@ -263,15 +264,34 @@ def plan_order(table, model: ModelFile, cfg: Config, opts: OptimizeOptions) -> d
     return plan_table(table, model, cfg, opts)
 
 
-def _plan_orders(parts, orders, cfg, model, opts, lopts, executor: Executor, progress) -> list[dict]:
+def _plate_key(table, model: ModelFile, cfg: Config, opts: OptimizeOptions) -> str:
+    """SHA-256 of a plate plan's inputs: the layer table, the model, the config, the options."""
+    import hashlib
+
+    body = json.dumps({"planner": planner.__version__, "table": table.to_csv_text(), "model": model.data,
+                       "config": cfg.to_dict(), "options": repr(opts)}, sort_keys=True, default=str)
+    return hashlib.sha256(body.encode()).hexdigest()
+
+
+def _plan_orders(workspace, parts, orders, cfg, model, opts, executor: Executor, progress) -> list[dict]:
     from planner.slicing.slicer import slice_plate
 
     plate = [v[0] for v in parts.values()]
     supports = {pid: v[3] for pid, v in parts.items() if v[3] is not None}
     table = slice_plate(plate, cfg, supports).table
-    tasks = [Task(f"the plate in scan order {','.join(o)}", plan_order, (table, model, cfg, replace(opts, order=o)))
-             for o in orders]
-    out = executor.run(tasks, progress=progress)
+    cache = workspace.path(CACHE_DIR)
+    keys = [_plate_key(table, model, cfg, replace(opts, order=o)) for o in orders]
+    out = [_cached(cache / f"plate-{k}.json") for k in keys]
+    todo = [i for i, r in enumerate(out) if r is None]
+    tasks = [Task(f"the plate in scan order {','.join(orders[i])}", plan_order,
+                  (table, model, cfg, replace(opts, order=orders[i]))) for i in todo]
+
+    def keep(j: int, result) -> None:
+        if not isinstance(result, TaskFailure):
+            write_text_atomic(cache / f"plate-{keys[todo[j]]}.json", json.dumps(result) + "\n")
+
+    for i, r in zip(todo, executor.run(tasks, keep, progress)):
+        out[i] = r
     failed = [r for r in out if isinstance(r, TaskFailure)]
     if len(failed) == len(out):
         raise PlannerError(f"layout: the plate of the chosen candidates could not be planned ({failed[0].line()}); "
