@@ -109,7 +109,7 @@ class Executor:
             self.describe()
             return self
         n = self.workers or default_workers()
-        self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+        self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                                      host="127.0.0.1", silence_logs=logging.CRITICAL)
         self.client = Client(self._cluster, set_as_default=False)
         return self

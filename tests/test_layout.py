@@ -148,7 +148,7 @@ def serial(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("layout")
     parts = _parts(tmp)
     work = _workspace(tmp / "serial")
-    res = _layout(work, parts, "--workers", "0", "--supports", "lines")
+    res = _layout(work, parts, "--workers", "0", "--supports", "lines", "--t-ref", "cup=590C")
     assert res.exit_code == 0, res.output
     return tmp, parts, work, json.loads(res.output.splitlines()[-1])
 
@@ -187,7 +187,7 @@ def test_every_candidate_is_ranked_and_the_chosen_plate_is_laid_out(serial):
         assert np.isclose(mapped[:, 2].min(), 0.0, atol=1e-6)
     # the workspace is ready: optimize plans the same plate to the layout's figures
     res = runner.invoke(app, ["optimize", "--work", str(work), "--order", ",".join(s["order"]), "--t-ref", "600C",
-                              "--json"])
+                              "--t-ref", "cup=590C", "--json"])
     assert res.exit_code == 0, res.output
     plan = json.loads(res.output.splitlines()[-1])
     assert np.isclose(plan["build_time_h"], s["build_time_h"], rtol=1e-3)
@@ -198,7 +198,7 @@ def test_every_candidate_is_ranked_and_the_chosen_plate_is_laid_out(serial):
 def test_a_rerun_evaluates_nothing_and_writes_the_same_layout(serial):
     _, parts, work, s = serial
     before = (work / "layout.csv").read_bytes()
-    res = _layout(work, parts, "--workers", "0", "--supports", "lines")
+    res = _layout(work, parts, "--workers", "0", "--supports", "lines", "--t-ref", "cup=590C")
     assert res.exit_code == 0, res.output
     again = json.loads(res.output.splitlines()[-1])
     assert again["cached"] == 8 and again["evaluated"] == 0
@@ -212,14 +212,14 @@ def test_the_same_layout_csv_on_a_local_cluster_and_on_a_scheduler(serial):
     from distributed import LocalCluster
 
     tmp, parts, work, _ = serial
-    res = _layout(_workspace(tmp / "default"), parts, "--supports", "lines")  # the default local cluster
+    res = _layout(_workspace(tmp / "default"), parts, "--supports", "lines", "--t-ref", "cup=590C")  # default cluster
     assert res.exit_code == 0, res.output
     assert json.loads(res.output.splitlines()[-1])["where"].startswith("local Dask cluster")
     assert (tmp / "default" / "layout.csv").read_bytes() == (work / "layout.csv").read_bytes()
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
                       host="127.0.0.1") as cluster:
-        res = _layout(_workspace(tmp / "cluster"), parts, "--supports", "lines", "--scheduler",
-                      cluster.scheduler_address)
+        res = _layout(_workspace(tmp / "cluster"), parts, "--supports", "lines", "--t-ref", "cup=590C",
+                      "--scheduler", cluster.scheduler_address)
     assert res.exit_code == 0, res.output
     assert json.loads(res.output.splitlines()[-1])["where"] == f"Dask scheduler {cluster.scheduler_address} (2 workers)"
     assert (tmp / "cluster" / "layout.csv").read_bytes() == (work / "layout.csv").read_bytes()
@@ -243,6 +243,8 @@ def test_bad_input_is_one_line_and_writes_no_layout(tmp_path):
                          "orientations", work)
     res = _layout(work, [parts[0], parts[0]], "--workers", "0", "--plate-size", "12")
     _one_line_error(res, "the parts do not all fit on the 12 mm plate", work)
+    res = _layout(work, parts, "--workers", "0", "--t-ref", "bolt=620C")
+    _one_line_error(res, "--t-ref bolt=...: no part 'bolt' to lay out (parts: box, cup)", work)
     res = _layout(work, parts, "--scheduler", "tcp://127.0.0.1:9")
     _one_line_error(res, "--scheduler tcp://127.0.0.1:9: no Dask scheduler answered", work)
 

@@ -86,8 +86,13 @@ def _layout(paths, workspace, cfg, config_source, model, opts, lopts, progress, 
             notify(f"{path}: {note}")
         data = path.read_bytes()
         files[pid] = (path, data, sha256_bytes(data))
+    unknown = sorted(p for p in opts.t_ref_k if p and p not in ids)
+    if unknown:
+        raise PlannerError(f"--t-ref {unknown[0]}=...: no part {unknown[0]!r} to lay out (parts: {', '.join(ids)})")
+    # each candidate is planned alone, with its own T_ref (and its cache key holds no other part's)
+    own = {pid: replace(opts, t_ref_k={k: v for k, v in opts.t_ref_k.items() if k in ("", pid)}) for pid in ids}
     specs = [CandidateSpec(pid, k, files[pid][0].name, files[pid][2], files[pid][1], lopts.units, o, lopts.supports,
-                           cfg, model, opts)
+                           cfg, model, own[pid])
              for pid in ids for k, o in enumerate(orientations)]
 
     cache = workspace.ensure().path(CACHE_DIR)
