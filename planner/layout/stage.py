@@ -86,6 +86,9 @@ def _layout(paths, workspace, cfg, config_source, model, opts, lopts, progress, 
             notify(f"{path}: {note}")
         data = path.read_bytes()
         files[pid] = (path, data, sha256_bytes(data))
+    # No wall-clock limit on the layout's solves (IPOPT's iteration limit bounds them): one would
+    # make the result depend on the machine's load (docs/layout.md, "Running on Dask").
+    opts = replace(opts, time_limit_s=None)
     unknown = sorted(p for p in opts.t_ref_k if p and p not in ids)
     if unknown:
         raise PlannerError(f"--t-ref {unknown[0]}=...: no part {unknown[0]!r} to lay out (parts: {', '.join(ids)})")
