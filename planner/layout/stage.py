@@ -124,7 +124,7 @@ def _layout(paths, workspace, cfg, config_source, model, opts, lopts, progress, 
                                f"{len(specs) - len(failed)} finished are cached in {cache}, a rerun evaluates only "
                                "the rest; no layout written", exit_code=EXIT_TASK_FAILED)
         table = _ranked(specs, results)
-        chosen = _choose(ids, table, files)
+        chosen = _choose(ids, table, files, cfg.machine.plate_size_mm)
         places, chosen = _placed(ids, table, chosen, cfg, lopts)
         parts = _plate_parts(ids, specs, chosen, places, files, lopts, cfg)
         orders = _orders(ids, table, chosen)
@@ -171,7 +171,7 @@ def _ranked(specs: list[CandidateSpec], results: list[dict]) -> list[dict]:
     return rows
 
 
-def _choose(ids: list[str], table: list[dict], files: dict) -> dict[str, int]:
+def _choose(ids: list[str], table: list[dict], files: dict, plate_mm: float) -> dict[str, int]:
     chosen = {}
     for pid in ids:
         mine = [r for r in table if r["part"] == pid]
@@ -179,7 +179,7 @@ def _choose(ids: list[str], table: list[dict], files: dict) -> dict[str, int]:
         if not ok:
             path = files[pid][0]
             if all(r["status"] == "too large" for r in mine):
-                raise PlannerError(f"{path}: part {pid} is larger than the {mine[0]['message'].split(' the ')[-1]} "
+                raise PlannerError(f"{path}: part {pid} is larger than the {plate_mm:g} mm plate (machine.plate_size_mm) "
                                    f"in every one of its {len(mine)} orientations (the smallest: "
                                    f"{_smallest(mine)}); a larger plate or a smaller part")
             first = next(r for r in mine if r["status"] != "ok" and r["status"] != "too large")
