@@ -43,6 +43,8 @@ _VALUE_NAMES = {
     "power": "W", "power_min": "W", "power_max": "W", "idt": "S", "static_idt": "S", "max_idt": "S",
     "time_limit": "S", "heartbeat": "S", "latency_pause": "S", "latency_call": "S", "mpc_budget": "S",
     "mpc_max_offset": "W", "mismatch": "FRACTION",
+    "orientations": "N", "rotations": "FILE", "plate_size": "MM", "spacing": "MM", "scheduler": "ADDRESS",
+    "workers": "N",
 }
 
 
@@ -502,7 +504,7 @@ def layout_cmd(
     t_ref: Annotated[
         Optional[list[str]], typer.Option("--t-ref", help="Reference ILT with a unit, e.g. 650C; PART=620C for one part.")
     ] = None,
-    supports: Annotated[str, typer.Option(help="'none' or 'lines' (breakaway line supports under overhangs).")] = "none",
+    supports: Annotated[str, typer.Option(metavar="none|lines", help="'none' or 'lines' (breakaway line supports under overhangs).")] = "none",
     units: Annotated[Optional[str], typer.Option(help="Unit of the STL coordinates: mm, cm, m or in (default mm, checked).")] = None,
     scheduler: SchedulerOpt = None,
     workers: WorkersOpt = None,
