@@ -793,7 +793,7 @@ class _progress:
             return
         if "tasks_done" in info:  # planner.tasks: candidates or builds run as independent tasks
             k, n, eta = info["tasks_done"], info["tasks_total"], info["eta_s"]
-            self._p.update(self._task, completed=k, total=n,
+            self._progress.update(self._task, completed=k, total=n,
                            info=f"tasks done, ETA {int(eta // 60)}:{int(eta % 60):02d}  (last: {info['label']})")
             return
         k, n = info["layer"], info["layers"]
