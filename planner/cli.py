@@ -646,9 +646,9 @@ def predict_cmd(
             console.print(f"[yellow]warning: {summary['unserved_layers']} layers lie outside the areas the fit can "
                           f"serve (first: {first}); their G is bounded by the fitted layers' (see the note column)[/yellow]")
         if summary["supports_uncalibrated"]:
-            console.print(f"[yellow]warning: {', '.join(summary['supports_uncalibrated'])} rest(s) on supports that the "
-                          "model has no heat path for (support_joint_w_per_m2_k not fitted): the ILT there is likely "
-                          "predicted too hot; fit a log of a supported build too[/yellow]")
+            from planner.thermal.stack import uncalibrated_supports_warning
+
+            console.print(f"[yellow]warning: {uncalibrated_supports_warning(summary['supports_uncalibrated'])}[/yellow]")
         console.print(
             f"dwell needed to cool every layer to {t_ref_k - 273.15:.1f} °C: {summary['idt_needed_min']:.1f} min "
             f"({summary['layers_needing_dwell']} layers); build {summary['build_time_cooled_min'] / 60:.2f} h"

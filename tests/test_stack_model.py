@@ -181,6 +181,7 @@ class _Table:
         self.z_mm = (np.arange(n) + 0.5) * stk.thickness_m * 1e3
         self.exposure_s = exposure
         self.total_exposure_s = exposure
+        self.support_area_mm2 = np.zeros(n)
 
     def of_part(self, p):
         return self

@@ -274,13 +274,11 @@ def _optimize(workspace: Workspace, cfg: Config, config_source: str, model: Mode
     if diffs:
         notify(f"model: {model.source} was made with other constants than the config: {'; '.join(diffs)}; using the model's")
     plate, data = checked_plate(table, model, cfg, opts)
-    from planner.thermal.stack import parts_on_uncalibrated_supports
+    from planner.thermal.stack import parts_on_uncalibrated_supports, uncalibrated_supports_warning
 
     on_supports = parts_on_uncalibrated_supports(model.planning, table)
     if on_supports:
-        notify(f"model: {', '.join(on_supports)} rest(s) on supports, and {model.source} has no heat path through "
-               "them calibrated (support_joint_w_per_m2_k): the plan's ILT there is likely too hot; fit a log of a "
-               "supported build too (planner fit A.csv B.csv --table ... --table ...)")
+        notify(f"model: {model.source}: {uncalibrated_supports_warning(on_supports)}")
     sol, ilt, pre, rule_ilt, rule_power, rule_idt, x0 = solve_plate(workspace, table, plate, data, model, cfg, opts)
     m = _metrics(plate, data, cfg, sol.power_w, sol.idt_s, ilt)
     rule_m = _metrics(plate, data, cfg, rule_power, rule_idt, rule_ilt)

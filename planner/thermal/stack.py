@@ -270,8 +270,7 @@ class PartStack:
         z = np.asarray(t.z_mm, dtype=float)[order] * 1e-3
         area = np.asarray(t.area_mm2, dtype=float)[order] * 1e-6
         perim = np.asarray(t.contour_mm, dtype=float)[order] * 1e-3
-        support = getattr(t, "support_area_mm2", None)  # tables built by hand may have no supports
-        joints = None if support is None else support_joints_m2(np.asarray(support, dtype=float)[order] * 1e-6)
+        joints = support_joints_m2(np.asarray(t.support_area_mm2, dtype=float)[order] * 1e-6)
         return cls(area, perim, layer_thickness_m(z), joints)
 
 
@@ -308,6 +307,13 @@ def parts_on_uncalibrated_supports(planning, table) -> list[str]:
     if isinstance(planning, StackModel) and planning.params.support_joint_w_per_m2_k > 0.0:
         return []
     return [p for p in table.parts if PartStack.from_table(table, p).supported]
+
+
+def uncalibrated_supports_warning(parts: list[str]) -> str:
+    """The one line predict and optimize show for :func:`parts_on_uncalibrated_supports`."""
+    return (f"{', '.join(parts)} rest(s) on supports that the model has no heat path for (support_joint_w_per_m2_k "
+            "not fitted): the ILT there is likely predicted too hot; fit a log of a supported build too "
+            "(planner fit A.csv B.csv --table A_LAYERS.csv --table B_LAYERS.csv)")
 
 
 def layer_thickness_m(z_m: np.ndarray) -> np.ndarray:
