@@ -299,13 +299,17 @@ def closed_diff(plan_log: str, noplan_log: str) -> dict:
     di = [abs(float(a[k]["idt_s"]) - float(b[k]["idt_s"])) for k in both]
     dt_ = [abs(_num(a[k]["ilt_k"]) - _num(b[k]["ilt_k"])) for k in both]
     dt_ = [d for d in dt_ if math.isfinite(d)]
+    # One part per workspace here: a layer's dwell is the row's (a plate's would repeat on every part).
+    buffer_idt = [sum(float(r[k]["idt_s"]) for k in both if k[1] <= BUFFER_LAYERS) / 60 for r in (a, b)]
     return {"layers": len(both), "max_dpower_w": max(dp, default=0.0), "layers_dpower": sum(d > 1e-3 for d in dp),
-            "max_didt_s": max(di, default=0.0), "max_dilt_k": max(dt_, default=0.0)}
+            "max_didt_s": max(di, default=0.0), "max_dilt_k": max(dt_, default=0.0),
+            "buffer_idt_min": buffer_idt[0], "noplan_buffer_idt_min": buffer_idt[1]}
 
 
 def closed_metrics(run: dict) -> dict:
     m = next(iter(run["parts"].values()))
     return {"layers": run["layers"], "layers_within_1pct": m["layers_within_1pct"], "total_idt_min": run["total_idt_min"],
+            "pause_min": run.get("pause_min"), "build_time_h": run.get("build_time_h"),
             "max_ilt_k": m["max_ilt_k"], "rise_time_layers": m["rise_time_layers"], "finished": run["finished"]}
 
 
@@ -648,14 +652,18 @@ def render(res: dict) -> str:
                "feed-forward, and in a workspace with the same layers.csv and no plan. Max ILT over all layers, "
                "buffer included. Max |dP|: the largest per-layer power difference between the two builds (0: the plan "
                "changed nothing). Acceptance: with the plan no fewer layers within 1 % and no more dwell; the totem's "
-               f"max ILT at most {CL_TOTEM_OVERSHOOT_PCT:g} % above T_ref.")
+               f"max ILT at most {CL_TOTEM_OVERSHOOT_PCT:g} % above T_ref. Beside the dwell (the acceptance's "
+               "figure): the dwell in the 100 buffer layers, the machine's power-change pauses (`pause_min`: the "
+               "part waits in them as in a dwell, and the run without a plan changes power on more layers) and "
+               "the build time.")
     out.append("")
     rows = []
     cl_within, cl_dwell, cl_n, totem_over = 0, 0, 0, None
+    cl_wait, cl_build, cl_after = 0, 0, 0
     for key in parts:
         a, b = res["plan"].get(key, {}).get("closed_plan"), res["noplan"].get(key)
         if not a or not b:
-            rows.append([PARTS[key][3], "failed"] + [""] * 8)
+            rows.append([PARTS[key][3], "failed"] + [""] * 11)
             continue
         tref = t_ref_k(key)
         dn = a["layers_within_1pct"] - b["layers_within_1pct"]
@@ -672,14 +680,28 @@ def render(res: dict) -> str:
             totem_over = over_a
         diff = res.get("closed_diff", {}).get(key)
         dp = f"{diff['max_dpower_w']:.3f} ({diff['layers_dpower']} layers)" if diff else "-"
+        buf = f"{diff['buffer_idt_min']:.2f} / {diff['noplan_buffer_idt_min']:.2f}" if diff and "buffer_idt_min" in diff else "-"
+        if diff and "buffer_idt_min" in diff:
+            cl_after += (a["total_idt_min"] - diff["buffer_idt_min"]) <= (b["total_idt_min"] - diff["noplan_buffer_idt_min"]) + 1e-9
+        pauses = wait_v = build = "-"
+        if a.get("pause_min") is not None and b.get("pause_min") is not None:
+            pauses = f"{a['pause_min']:.2f} / {b['pause_min']:.2f}"
+            dw = (a["total_idt_min"] + a["pause_min"]) - (b["total_idt_min"] + b["pause_min"])
+            cl_wait += dw <= 1e-9
+            wait_v = f"{dw:+.2f}"
+        if a.get("build_time_h") is not None and b.get("build_time_h") is not None:
+            dbuild = 60 * (a["build_time_h"] - b["build_time_h"])
+            cl_build += dbuild <= 1e-9
+            build = f"{a['build_time_h']:.4f} / {b['build_time_h']:.4f} ({dbuild:+.2f} min)"
         rows.append([PARTS[key][3], f"{PARTS[key][2]:g}",
                      f"{a['layers_within_1pct']} / {b['layers_within_1pct']} of {a['layers']}",
-                     f"{a['total_idt_min']:.2f} / {b['total_idt_min']:.2f}",
+                     f"{a['total_idt_min']:.2f} / {b['total_idt_min']:.2f}", buf, pauses, wait_v, build,
                      f"{a['max_ilt_k'] - 273.15:.1f} ({over_a:+.1f} %) / {b['max_ilt_k'] - 273.15:.1f} ({over_b:+.1f} %)",
                      dp, within_v, dwell_v, over_v])
     out += _table(["part", "T_ref [C]", "within 1 %: plan / no plan", "dwell [min]: plan / no plan",
-                   "max ILT [C] (above T_ref): plan / no plan", "max abs dP [W]", "within: no fewer", "dwell: no more",
-                   "totem max ILT <= +3 %"], rows)
+                   "of it in the buffer [min]", "power-change pauses [min]", "dwell + pauses: plan - no plan [min]",
+                   "build time [h]: plan / no plan", "max ILT [C] (above T_ref): plan / no plan", "max abs dP [W]",
+                   "within: no fewer", "dwell: no more", "totem max ILT <= +3 %"], rows)
     out.append("")
     same = {k: d for k, d in res.get("closed_diff", {}).items() if d["max_dpower_w"] < 0.01 and d["max_didt_s"] < 1e-3}
     if same:
@@ -690,7 +712,9 @@ def render(res: dict) -> str:
         out.append("")
     glance.append(["3. closed loop with the plan: no fewer layers within 1 %", f"{cl_within} / {cl_n}",
                    f"the plan changed nothing on {len(same)} of {cl_n}" if same else ""])
-    glance.append(["3. closed loop with the plan: no more dwell", f"{cl_dwell} / {cl_n}", ""])
+    glance.append(["3. closed loop with the plan: no more dwell", f"{cl_dwell} / {cl_n}",
+                   f"after the buffer: no more dwell on {cl_after} / {cl_n}; dwell + power-change pauses no more on "
+                   f"{cl_wait} / {cl_n}; build time no longer on {cl_build} / {cl_n} (not the acceptance's figure)"])
     if totem_over is not None:
         glance.append(["3. totem's max ILT (buffer included) <= T_ref + 3 %", f"{int(totem_over <= CL_TOTEM_OVERSHOOT_PCT)} / 1",
                        f"{totem_over:+.1f} %" + (f", missed by {totem_over - CL_TOTEM_OVERSHOOT_PCT:.1f} pp"

@@ -825,7 +825,8 @@ def _print_run(console, s: dict) -> None:
                       str(m["heating_layers"]), str(m["cooling_layers"]),
                       f"{m['max_ilt_k'] - 273.15:.1f}" if m["max_ilt_k"] is not None else "-", f"{m['energy_kj']:.1f}")
     console.print(table)
-    console.print(f"total dwell {s['total_idt_min']:.2f} min, energy {s['energy_kj']:.1f} kJ, "
+    pauses = f" (+ {s['pause_min']:.2f} min of power-change pauses)" if s.get("pause_min") else ""
+    console.print(f"total dwell {s['total_idt_min']:.2f} min{pauses}, energy {s['energy_kj']:.1f} kJ, "
                   f"build {s['build_time_h']:.2f} h (simulated)")
     if s.get("blind_layers"):
         lost = f", {s['camera_lost_layers']} of them built on the plan (camera lost)" if s.get("camera_lost_layers") else ""

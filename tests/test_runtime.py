@@ -57,6 +57,21 @@ def test_uncontrolled_run_journal_and_metrics(pyramid_ws):
     assert con.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
 
 
+def test_the_summary_counts_the_power_change_pauses_beside_the_dwell(pyramid_ws):
+    res = run("run", "--closed-loop", "--work", pyramid_ws.root, "--json", "--id", "cl-pauses", "--t-ref", "620C")
+    assert res.exit_code == 0, res.output
+    s = json.loads(res.stdout)
+    with Journal(pyramid_ws.root / "runs" / "cl-pauses" / "journal.sqlite") as j:
+        layers = j.layers()
+    changes = int(np.sum(layers["power_changed"]))
+    assert s["power_changes"] == changes > 10  # the feedback law moves the power on many layers
+    # each change costs the machine's pause, and nothing else passes between two layers
+    assert s["pause_min"] == pytest.approx(changes * Config().machine.controller_pause_s / 60)
+    # the build's time is its layers' exposure and recoat, the dwell and the pauses, nothing more
+    busy = np.sum(layers["t_recoated_s"] - layers["t_start_s"])
+    assert 60 * (s["total_idt_min"] + s["pause_min"]) + busy == pytest.approx(layers["t_end_s"][-1])
+
+
 def test_same_seed_same_journal_other_seed_differs(pyramid_ws):
     cfg = Config()
     a = start_run(pyramid_ws, cfg, "defaults", RunOptions("static-idt", seed=3, static_idt_s=5.0, run_id="s3a"))

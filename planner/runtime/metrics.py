@@ -57,10 +57,15 @@ def run_metrics(journal: Journal) -> dict:
     n = len(layers.get("layer", []))
     total_idt = float(np.sum(layers["idt_s"])) if n else 0.0
     build_s = float(layers["t_end_s"][-1]) if n else 0.0
+    # Between one layer's end (its dwell included) and the next layer's exposure the part waits
+    # as in a dwell: the machine's power-change pauses (and any call latency).
+    pause_s = float(np.sum(np.maximum(layers["t_start_s"][1:] - layers["t_end_s"][:-1], 0.0))) if n > 1 else 0.0
     first = next(iter(out_parts.values()), {})
     summary = {
         "layers": n,
         "total_idt_min": total_idt / 60,
+        "pause_min": pause_s / 60,
+        "power_changes": int(np.sum(layers["power_changed"])) if n else 0,
         "energy_kj": energy,
         "build_time_h": build_s / 3600,
         "heating_layers": int(np.sum(layers["mode"] == "heating")) if n else 0,
