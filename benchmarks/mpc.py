@@ -65,8 +65,8 @@ NOISE_K = 1.5
 
 
 def _controller(ws, cfg, horizon: int, online: bool, solver: str = "newton", model: str = "lumped"):
+    from planner.artefacts.layers import LayerTable
     from planner.runtime import stage as st
-    from planner.slicing.table import LayerTable
 
     table = LayerTable.from_csv(ws.path("layers.csv"))
     ctx = st._context(table, cfg, {p: T_REF_K for p in table.parts}, st._loops(ws, cfg))

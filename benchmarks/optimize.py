@@ -72,9 +72,9 @@ SCIPY_RATIO_GOAL = 20.0
 
 def sliced(folder: Path, name: str, parts: list[tuple[str, float]]):
     """The layer table of these STL files (name, x offset mm), sliced by planner into folder/name."""
+    from planner.artefacts.layers import LayerTable
     from planner.config import Config
     from planner.slicing.stage import PartSpec, run_slice
-    from planner.slicing.table import LayerTable
     from planner.workspace import Workspace
 
     work = folder / name

@@ -21,7 +21,7 @@ from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
 from planner.thermal.fit import fit_log
-from planner.thermal.log import log_geometry
+from planner.thermal.loggeometry import log_geometry
 from planner.thermal.model import ConductanceModel, ThermalConstants, g_from_ilt_pair, layer_map, off_time_s
 from planner.thermal.predict import predict, simulated_log
 from planner.thermal.synthetic import totem_table

@@ -91,7 +91,7 @@ def test_on_camera_loss_plan_builds_the_plan_blind_and_the_summary_counts_the_la
                                                            faults=nan_from(first)))
         assert s["finished"] and s["last_layer"] == 333
         assert s["blind_layers"] == 34 and s["camera_lost_layers"] == 29  # 300..333; the plan's from the 6th
-        from planner.ocp.plan import Plan
+        from planner.artefacts.plan import Plan
 
         plan = Plan.from_csv(ws.path("plan.csv")).of_part("inverted_pyramid")
         with Journal(ws.root / "runs" / "onplan-nan" / "journal.sqlite") as j:

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from planner.artefacts.plan import Plan
 from planner.cli import app
-from planner.ocp.plan import Plan
 from planner.slicing.cli_format import read_cli
 
 runner = CliRunner()

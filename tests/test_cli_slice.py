@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from planner.artefacts.layers import COLUMNS, LayerTable
 from planner.cli import app
-from planner.slicing.table import COLUMNS, LayerTable
 
 runner = CliRunner()
 

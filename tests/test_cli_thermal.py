@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from planner.artefacts.layers import LayerTable
 from planner.cli import app
 from planner.config import Config
-from planner.slicing.table import LayerTable
 from planner.thermal.model import ConductanceModel, ThermalConstants
 from planner.thermal.predict import simulated_log
 

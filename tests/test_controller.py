@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from planner.artefacts.buildlog import BuildLog
 from planner.cli import app
 from planner.runtime.controller import (COOLING, HEATING, ControllerParams, HeatingModel, SwitchedController,
                                         load_heating_model)
 from planner.runtime.identify import identify
-from planner.thermal.log import BuildLog
 
 runner = CliRunner()
 MODEL = HeatingModel(np.array([[0.6]]), np.array([0.5]), np.array([1.0]))

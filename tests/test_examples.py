@@ -303,8 +303,8 @@ def test_sliced_bracket_matches_its_closed_form(sliced):
 def test_bracket_chamfer_gets_line_supports_through_the_cli(tmp_path, examples_dir):
     from typer.testing import CliRunner
 
+    from planner.artefacts.layers import LayerTable
     from planner.cli import app
-    from planner.slicing.table import LayerTable
 
     work = tmp_path / "w"
     done = CliRunner().invoke(app, ["slice", str(examples_dir / "bracket.stl"), "--supports", "lines",
@@ -339,8 +339,8 @@ def test_the_coupon_rests_on_walls_under_its_slab_only(tmp_path, examples_dir):
     under the slab's first layer."""
     from typer.testing import CliRunner
 
+    from planner.artefacts.layers import LayerTable
     from planner.cli import app
-    from planner.slicing.table import LayerTable
 
     res = CliRunner().invoke(app, ["slice", str(examples_dir / "support_coupon.stl"), "--supports", "lines",
                                    "--work", str(tmp_path)])

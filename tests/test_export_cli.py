@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from planner.artefacts.layers import LayerTable
 from planner.cli import app
 from planner.slicing.cli_format import read_cli
-from planner.slicing.table import LayerTable
 
 
 def _shoelace(points):

@@ -7,16 +7,16 @@ import json
 import numpy as np
 import pytest
 
+from planner.artefacts.plan import Plan
 from planner.config import Config
-from planner.ocp.plan import Plan
 from planner.runtime import controller as ctl
 from planner.runtime.controller import (BUFFER, COOLING, HEATING, ControllerParams, HeatingModel, SwitchedController,
                                         load_heating_model)
+from planner.artefacts.layers import LayerTable
 from planner.runtime.journal import Journal
 from planner.runtime.run import Decision
 from planner.runtime.stage import RunOptions, resume_run, start_run
 from planner.slicing.stage import PartSpec, run_slice
-from planner.slicing.table import LayerTable
 from planner.workspace import Workspace
 
 MODEL = HeatingModel(np.array([[0.6]]), np.array([0.5]), np.array([1.0]))  # C B = 0.5 K/W

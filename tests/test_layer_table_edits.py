@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from planner.artefacts.layers import LayerTable
 from planner.cli import app
 from planner.config import Config
 from planner.runtime.journal import Journal
 from planner.runtime.stage import RunOptions, start_run
-from planner.slicing.table import LayerTable
 from planner.workspace import Workspace
 
 runner = CliRunner()

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from planner.artefacts.layers import LayerTable
 from planner.cli import app
 from planner.config import Config
 from planner.errors import PlannerError
 from planner.runtime.machines.external import ExternalMachine
-from planner.slicing.table import LayerTable
 
 runner = CliRunner()
 

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from planner.artefacts.layers import LayerTable
 from planner.cli import app
 from planner.config import Config
 from planner.errors import PlannerError
@@ -21,7 +22,6 @@ from planner.runtime.journal import Journal
 from planner.runtime.machines import protocol as pm
 from planner.runtime.machines.external import ExternalMachine
 from planner.runtime.stage import RunOptions, resume_run, start_run
-from planner.slicing.table import LayerTable
 from planner.workspace import Workspace
 
 runner = CliRunner()

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from planner.artefacts.buildlog import BuildLog
+from planner.artefacts.layers import LayerTable
 from planner.cli import app
-from planner.slicing.table import LayerTable
-from planner.thermal.log import BuildLog
 
 runner = CliRunner()
 

@@ -220,8 +220,8 @@ def test_report_draws_the_model_drift_of_an_online_run(pyramid):
 def test_the_window_is_the_plate_sliced(pyramid):
     """The MPC slices its window's layer coefficients from the plate's (computed once per
     model): they must be the window's own, bias included, also past the last layer."""
+    from planner.artefacts.layers import LayerTable
     from planner.runtime import stage as st
-    from planner.slicing.table import LayerTable
 
     ws, cfg = Workspace(pyramid), Config()
     table = LayerTable.from_csv(ws.path("layers.csv"))
@@ -237,8 +237,8 @@ def test_the_window_is_the_plate_sliced(pyramid):
 
 
 def test_replan_dwell_puts_the_windows_dwells_into_the_plan(pyramid):
+    from planner.artefacts.layers import LayerTable
     from planner.runtime import stage as st
-    from planner.slicing.table import LayerTable
 
     ws, cfg = Workspace(pyramid), Config()
     table = LayerTable.from_csv(ws.path("layers.csv"))
@@ -256,8 +256,8 @@ def test_replan_dwell_puts_the_windows_dwells_into_the_plan(pyramid):
 
 
 def _online_controller(pyramid, horizon=50, model_gain=False):
+    from planner.artefacts.layers import LayerTable
     from planner.runtime import stage as st
-    from planner.slicing.table import LayerTable
 
     ws, cfg = Workspace(pyramid), Config()
     table = LayerTable.from_csv(ws.path("layers.csv"))

@@ -169,10 +169,10 @@ def test_plan_and_fit_beside_the_runs(work, report):
 
 def test_fit_view_draws_what_the_fit_computes(work, report):
     """The fit figure's curves (rebuilt without scipy) equal planner.thermal.fit's on the same log."""
+    from planner.artefacts.buildlog import BuildLog
+    from planner.artefacts.layers import LayerTable
     from planner.report.fitview import fit_view
-    from planner.slicing.table import LayerTable
     from planner.thermal.fit import fit_log
-    from planner.thermal.log import BuildLog
     from planner.thermal.modelfile import read_model
 
     mf = read_model(work / "model.json")
@@ -225,7 +225,7 @@ def test_no_runs_is_one_clear_error(tmp_path):
 
 def test_totem_transitions(examples_dir, tmp_path):
     cli("slice", examples_dir / "totem.stl", "--work", tmp_path)
-    from planner.slicing.table import LayerTable
+    from planner.artefacts.layers import LayerTable
 
     t = LayerTable.from_csv(tmp_path / "layers.csv")
     s = sections(t.layer, t.area_mm2)

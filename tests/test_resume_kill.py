@@ -20,7 +20,7 @@ runner = CliRunner()
 def write_plan(w):
     """A plan.csv for the pyramid that the closed loop acts on: power steps, a dwell in the
     buffer, P_low with a dwell after it (the feed-forward, issue 14)."""
-    from planner.ocp.plan import Plan
+    from planner.artefacts.plan import Plan
 
     k = np.arange(1, 334)
     power = np.select([k <= 60, k <= 100, k <= 180], [170.0, 150.0, 140.0], 165.0)

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from planner.artefacts.buildlog import BuildLog
 from planner.cli import app
 from planner.config import Config
 from planner.runtime.journal import Journal
 from planner.runtime.stage import RunOptions, resume_run, start_run
-from planner.thermal.log import BuildLog
 from planner.workspace import Workspace
 
 runner = CliRunner()

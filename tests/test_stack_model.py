@@ -13,11 +13,11 @@ from hypothesis import strategies as hs
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
+from planner.artefacts.buildlog import BuildLog
 from planner.config import Config
 from planner.errors import PlannerError
 from planner.thermal import stack as st
 from planner.thermal import stackfit as sf
-from planner.thermal.log import BuildLog
 from planner.thermal.model import ThermalConstants
 
 MAT = ThermalConstants.from_config(Config())

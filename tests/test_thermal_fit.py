@@ -10,10 +10,11 @@ import math
 import numpy as np
 import pytest
 
+from planner.artefacts.buildlog import BuildLog
+from planner.artefacts.layers import LayerTable
 from planner.errors import PlannerError
-from planner.slicing.table import LayerTable
 from planner.thermal.fit import fit_log
-from planner.thermal.log import BuildLog, log_geometry
+from planner.thermal.loggeometry import log_geometry
 from planner.thermal.model import (
     ConductanceModel,
     ThermalConstants,

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from planner.artefacts.buildlog import BuildLog
 from planner.errors import PlannerError
-from planner.thermal.log import BuildLog, log_geometry
+from planner.thermal.loggeometry import log_geometry
 from planner.thermal.model import ConductanceModel, ThermalConstants
 from planner.thermal.predict import simulated_log
 from planner.thermal.synthetic import square_layer_table, totem_table
@@ -189,7 +190,7 @@ def test_from_arrays_validates_too():
 
 
 def test_empty_ilt_means_not_measured(tmp_path):
-    from planner.thermal.log import BuildLog
+    from planner.artefacts.buildlog import BuildLog
 
     lines = rows(4)
     lines[0] = "A,1,150,0,"

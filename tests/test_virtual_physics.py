@@ -10,10 +10,10 @@ import math
 import numpy as np
 import pytest
 
+from planner.artefacts.layers import COLUMNS, LayerTable
 from planner.errors import PlannerError
 from planner.runtime.virtual import VirtualParams, VirtualPlate
 from planner.runtime.virtual.openloop import simulate_open_loop
-from planner.slicing.table import COLUMNS, LayerTable
 
 LAYER_MM = 0.03
 

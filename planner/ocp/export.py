@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
+from planner.artefacts.plan import Plan
 from planner.config import Config
 from planner.errors import PlannerError
-from planner.ocp.plan import Plan
 from planner.workspace import Workspace, atomic_files, csv_text
 
 

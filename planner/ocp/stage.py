@@ -6,12 +6,12 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
+from planner.artefacts.layers import LayerTable
+from planner.artefacts.plan import COLUMNS, Plan
 from planner.config import Config
 from planner.errors import PlannerError
-from planner.ocp.plan import COLUMNS, Plan
 from planner.ocp.problem import Bounds, PlateData, Solution, Weights, cached_problem
 from planner.ocp.rule import switched_rule
-from planner.slicing.table import LayerTable
 from planner.thermal import scan_order
 from planner.thermal.affine import next_ilt
 from planner.thermal.model import ThermalConstants, effective_g

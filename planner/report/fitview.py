@@ -19,7 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner.thermal.log import BuildLog, log_geometry
+from planner.artefacts.buildlog import BuildLog
+from planner.thermal.loggeometry import log_geometry
 from planner.thermal.model import MODEL_PARAMS, ConductanceModel, ThermalConstants, g_from_ilt_pair, off_time_s
 from planner.thermal.predict import predict_log_forward
 from planner.thermal.stack import StackModel

@@ -99,7 +99,7 @@ def run_workspace(journal_path: Path) -> Path:
 
 def load_run(journal_path: Path, table_cache: dict | None = None) -> Run:
     """Read a run journal (and its layer table's areas) for the report."""
-    from planner.slicing.table import LayerTable
+    from planner.artefacts.layers import LayerTable
     from planner.workspace import sha256_file
 
     table_cache = {} if table_cache is None else table_cache

@@ -240,8 +240,8 @@ def _plan_against_runs(workspace: Workspace, loaded: list[Run]):
 
 
 def _plan_figures(workspace: Workspace, loaded: list[Run], out_dir: Path, notes: list[str]) -> list[F.FigureInfo]:
-    from planner.ocp.plan import Plan
-    from planner.slicing.table import LayerTable
+    from planner.artefacts.layers import LayerTable
+    from planner.artefacts.plan import Plan
 
     plan_path = workspace.path("plan.csv")
     if not plan_path.exists():
@@ -294,9 +294,9 @@ def _layout_figures(workspace: Workspace, out_dir: Path, notes: list[str]) -> li
 
 def _fit_figures(workspace: Workspace, cfg: Config, loaded: list[Run], out_dir: Path,
                  notes: list[str]) -> tuple[list[F.FigureInfo], dict | None]:
+    from planner.artefacts.buildlog import BuildLog
+    from planner.artefacts.layers import LayerTable
     from planner.report.fitview import fit_view
-    from planner.slicing.table import LayerTable
-    from planner.thermal.log import BuildLog
     from planner.thermal.modelfile import read_model
 
     mpath = workspace.path("model.json")

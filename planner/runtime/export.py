@@ -5,6 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from pathlib import Path
 
+from planner.artefacts.buildlog import UNITS
 from planner.errors import PlannerError
 from planner.runtime.journal import Journal
 from planner.workspace import Workspace, sidecar, write_artefact
@@ -119,6 +120,5 @@ def export_run(workspace: Workspace, run: str | None, out: Path | None) -> dict:
         meta = journal.meta()
     target = out or path.parent / "build_log.csv"
     write_artefact(Path(target), text, sidecar(
-        "build log", {"power_w": "W", "idt_s": "s", "ilt_k": "K", "exposure_s": "s", "pre_idt_k": "K"},
-        run=meta.get("run"), journal=str(path), format="docs/build-log.md"))
+        "build log", UNITS, run=meta.get("run"), journal=str(path), format="docs/build-log.md"))
     return {"build_log": str(target), "run": meta.get("run"), "rows": text.count("\n") - 1}

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from planner.artefacts.buildlog import BuildLog
 from planner.errors import PlannerError
-from planner.thermal.log import BuildLog
 from planner.workspace import Workspace, sha256_file, sidecar, write_text_atomic
 
 HEATING_MODEL_JSON = "heating_model.json"

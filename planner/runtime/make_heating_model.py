@@ -26,11 +26,11 @@ EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "stl" / "inverted_p
 
 
 def build() -> dict:
+    from planner.artefacts.buildlog import BuildLog
     from planner.runtime.export import export_run
     from planner.runtime.identify import identify
     from planner.runtime.stage import RunOptions, start_run
     from planner.slicing.stage import PartSpec, run_slice
-    from planner.thermal.log import BuildLog
     from planner.workspace import Workspace
 
     cfg = Config()

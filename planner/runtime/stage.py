@@ -11,10 +11,11 @@ from pathlib import Path
 import numpy as np
 
 import planner
+from planner.artefacts.layers import LayerTable
 from planner.config import Config
 from planner.errors import PlannerError
-from planner.runtime.export import resolve_run, runs_dir
 from planner.runtime import journal as journal_file
+from planner.runtime.export import resolve_run, runs_dir
 from planner.runtime.journal import Journal
 from planner.runtime.machines.base import MachineError
 from planner.runtime.metrics import mpc_law_layers, run_metrics
@@ -22,7 +23,6 @@ from planner.runtime.options import (DEFAULT_MPC_BUDGET_S, DEFAULT_MPC_HORIZON, 
                                      DEFAULT_MPC_SOLVER, PLAN_MODES, RunOptions)
 from planner.runtime.blind import CameraLoss, CameraLost
 from planner.runtime.run import GracefulStop, Reader, RunContext, StopRequested, run_layers
-from planner.slicing.table import LayerTable
 from planner.workspace import Workspace, sha256_file
 
 def _loops(workspace: Workspace, cfg: Config) -> dict[str, list[list[np.ndarray]]]:
@@ -90,7 +90,7 @@ def _policy(opts: RunOptions, cfg: Config, workspace: Workspace, table: LayerTab
 
 
 def _plan_grid(workspace: Workspace, ctx: RunContext):
-    from planner.ocp.plan import Plan
+    from planner.artefacts.plan import Plan
 
     plan = Plan.from_csv(workspace.require("plan.csv", "planner optimize"))
     n = max(ctx.n_layers.values())

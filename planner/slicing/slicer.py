@@ -7,13 +7,13 @@ from functools import cached_property
 
 import numpy as np
 
+from planner.artefacts.layers import LayerTable
 from planner.config import Config
 from planner.errors import PlannerError
 from planner.slicing.hatching import Hatches, hatch_layers, hatch_totals
 from planner.slicing.mesh import Part
 from planner.slicing.outline import Outline, plane_outline, solid_mesh
 from planner.slicing.sections import Sections, layer_count, mid_planes_mm, section_layers
-from planner.slicing.table import LayerTable
 
 
 @dataclass(frozen=True)

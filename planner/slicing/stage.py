@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
+from planner.artefacts.layers import COLUMNS
 from planner.config import Config
 from planner.errors import PlannerError
-from planner.slicing.table import COLUMNS
 from planner.workspace import Workspace, sha256_file, sidecar, write_artefact
 
 LAYERS_CSV = "layers.csv"

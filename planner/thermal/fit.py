@@ -11,8 +11,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.optimize import least_squares
 
+from planner.artefacts.buildlog import BuildLog
 from planner.errors import PlannerError
-from planner.thermal.log import BuildLog, log_geometry
+from planner.thermal.loggeometry import log_geometry
 from planner.thermal.model import (
     MODEL_PARAMS,
     PARAM_UNITS,

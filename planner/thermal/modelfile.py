@@ -1,18 +1,16 @@
-"""``model.json``: the thermal stage's artefact, and the default model shipped for 316L."""
+"""``model.json`` read into the thermal stage's models (its format: :mod:`planner.artefacts.modeljson`),
+and the default model shipped for 316L."""
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from planner.artefacts.modeljson import MODEL_JSON, model_family, read_model_json
 from planner.errors import PlannerError
 from planner.thermal.model import ConductanceModel, ThermalConstants
 from planner.thermal.stack import StackModel
 
-FAMILIES = ("stack", "constant", "area", "linear")
-
-MODEL_JSON = "model.json"
 DEFAULT_MODEL = Path(__file__).with_name("default_model.json")
 
 
@@ -37,26 +35,16 @@ class ModelFile:
 
 
 def read_model(path: Path) -> ModelFile:
+    """The models of a model.json (the format: :mod:`planner.artefacts.modeljson`)."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise PlannerError(f"{path}: model not found; run `planner fit LOG.csv` first") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise PlannerError(f"{path}: not a readable model file ({exc.__class__.__name__})") from None
-    if not isinstance(data, dict) or not isinstance(data.get("constants"), dict):
-        raise PlannerError(f"{path}: model file has no 'constants' table")
+    data = read_model_json(path)
     model = ConductanceModel.from_json_dict(data, source=str(path))
     _check_conductance(path, model, data.get("fit_area_m2"))
     if data.get("fit_area_m2") is not None:
         model = replace(model, fit_area_m2=(float(data["fit_area_m2"][0]), float(data["fit_area_m2"][1])))
     constants = ThermalConstants.from_json_dict(data["constants"], source=str(path))
     stack = StackModel.from_json_dict(data["stack"], source=str(path)) if data.get("stack") is not None else None
-    family = data.get("family", model.kind)
-    if family not in FAMILIES:
-        raise PlannerError(f"{path}: family {family!r}: expected one of {', '.join(FAMILIES)}")
-    if family == "stack" and stack is None:
-        raise PlannerError(f"{path}: family 'stack' but the file has no 'stack' table; run `planner fit` again")
+    family = model_family(path, data, model.kind)
     return ModelFile(model, constants, str(path), bool(data.get("provisional", False)), data, stack, family)
 
 

@@ -21,8 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from planner.artefacts.buildlog import BuildLog
 from planner.errors import PlannerError
-from planner.thermal.log import BuildLog, LogGeometry
+from planner.thermal.loggeometry import LogGeometry
 from planner.thermal.model import (
     ConductanceModel,
     ThermalConstants,

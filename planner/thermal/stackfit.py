@@ -25,9 +25,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from planner.artefacts.buildlog import BuildLog
 from planner.errors import PlannerError
 from planner.thermal import stack as st
-from planner.thermal.log import BuildLog, log_geometry
+from planner.thermal.loggeometry import log_geometry
 from planner.thermal.model import ThermalConstants
 
 

@@ -8,10 +8,11 @@ from pathlib import Path
 
 import numpy as np
 
+from planner.artefacts.layers import LayerTable
+from planner.artefacts.modeljson import MODEL_JSON
 from planner.config import Config
 from planner.errors import PlannerError
-from planner.slicing.table import LayerTable
-from planner.thermal.modelfile import MODEL_JSON, ModelFile
+from planner.thermal.modelfile import ModelFile
 from planner.workspace import (Workspace, read_sidecar, sha256_file, shown_path, sidecar, write_artefact,
                                write_text_atomic)
 
@@ -32,9 +33,9 @@ def run_fit(log_path: Path | list[Path], workspace: Workspace, cfg: Config, conf
     with ("best": the closest forward prediction of the layers after FIRST). One layer table
     per log (``table_path``; the rest, and by default all, use WORK/layers.csv).
     """
+    from planner.artefacts.buildlog import BuildLog
     from planner.thermal import stack as st
     from planner.thermal.fit import fit_log
-    from planner.thermal.log import BuildLog
     from planner.thermal.model import ThermalConstants
     from planner.thermal.stackfit import fit_stack, part_runs
 
@@ -137,7 +138,7 @@ def run_predict(workspace: Workspace, cfg: Config, config_source: str, model: Mo
     idt = 0.0 if idt_s is None else idt_s
     schedule = f"{power:g} W, {idt:g} s dwell"
     if use_plan:
-        from planner.ocp.plan import Plan
+        from planner.artefacts.plan import Plan
 
         plan = Plan.from_csv(workspace.require("plan.csv", "planner optimize"))
         power, idt = _plan_schedule(plan, table)

@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from planner.slicing.table import LayerTable
+from planner.artefacts.layers import LayerTable
 
 # (z_from_mm, z_to_mm, overhang angle deg)
 TOTEM_SECTIONS: tuple[tuple[float, float, float], ...] = (

@@ -49,9 +49,9 @@ class ServerOptions:
 
 def build_virtual(opts: ServerOptions):
     """The workspace's virtual machine, as ``planner run --machine virtual`` builds it."""
+    from planner.artefacts.layers import LayerTable
     from planner.config import load_config
     from planner.runtime.stage import RunOptions, _loops, make_machine
-    from planner.slicing.table import LayerTable
     from planner.workspace import Workspace
 
     cfg, _ = load_config(opts.work, opts.config)

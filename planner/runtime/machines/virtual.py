@@ -19,11 +19,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from planner.artefacts.layers import LayerTable
 from planner.runtime import camera as cam
 from planner.runtime.machines.base import Capabilities, LayerDone, MachineError, Snapshot
 from planner.runtime.virtual.params import VirtualParams
 from planner.runtime.virtual.plate import PlateState, VirtualPlate
-from planner.slicing.table import LayerTable
 
 
 @dataclass(frozen=True)

@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
+from planner.artefacts.layers import LayerTable
 from planner.runtime.virtual.openloop import OpenLoopRun, simulate_open_loop
 from planner.runtime.virtual.params import VirtualParams
-from planner.slicing.table import LayerTable
 
 EXAMPLES = Path(__file__).resolve().parents[3] / "examples" / "stl"
 # Section boundaries of the totem [layers] (examples/geometry.py: breaks at 10, 15, 20, 25 mm).
@@ -131,9 +131,9 @@ def calibration_fit(run: OpenLoopRun, table: LayerTable, layers=CALIBRATION_FIT_
     For the static 15 s dwell totem build this is the calibration fit of docs/calibration.md,
     read without the camera (the true surface temperature instead of the frames' ROI mean).
     """
+    from planner.artefacts.buildlog import BuildLog
     from planner.config import Config
     from planner.thermal.fit import fit_log
-    from planner.thermal.log import BuildLog
     from planner.thermal.model import ThermalConstants
 
     (part,) = run.ilt_k

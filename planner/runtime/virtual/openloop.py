@@ -13,10 +13,10 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from planner.artefacts.layers import LayerTable
 from planner.errors import PlannerError
 from planner.runtime.virtual.params import VirtualParams
 from planner.runtime.virtual.plate import VirtualPlate
-from planner.slicing.table import LayerTable
 
 
 @dataclass(frozen=True)

@@ -15,10 +15,10 @@ from typing import Mapping, Sequence
 import numpy as np
 from scipy.linalg import lapack
 
+from planner.artefacts.layers import LayerTable
 from planner.errors import PlannerError
 from planner.runtime.virtual.params import STEFAN_BOLTZMANN_W_PER_M2_K4, VirtualParams
 from planner.runtime.virtual.stack import FIELDS, Stack
-from planner.slicing.table import LayerTable
 
 _GAMMA = 2.0 - math.sqrt(2.0)
 _BETA = _GAMMA / 2.0  # TR stage: C + beta h K; the BDF2 stage has the same matrix

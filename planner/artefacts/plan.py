@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from planner.artefacts.table import CsvTable, parse_columns
 from planner.errors import PlannerError
 
 COLUMNS: dict[str, tuple[str, str]] = {
@@ -23,8 +24,12 @@ COLUMNS: dict[str, tuple[str, str]] = {
 
 
 @dataclass(frozen=True)
-class Plan:
+class Plan(CsvTable):
     """Per part and layer, arrays of shape (n_rows,), in layer-table order."""
+
+    COLUMNS = COLUMNS
+    FORMATS = {"power_w": ".4f", "idt_s": ".4f", "ilt_pred_k": ".4f", "exposure_s": ".6f",
+               "layer_time_s": ".4f", "energy_j": ".4f", "pre_idt_pred_k": ".4f"}
 
     part: np.ndarray
     layer: np.ndarray
@@ -36,42 +41,17 @@ class Plan:
     energy_j: np.ndarray
     pre_idt_pred_k: np.ndarray
 
-    def __len__(self) -> int:
-        return len(self.layer)
-
-    def to_csv_text(self) -> str:
-        from planner.workspace import csv_text
-
-        cols = {name: ([str(v) for v in self.part] if name == "part" else getattr(self, name).tolist()) for name in COLUMNS}
-        formats = {"power_w": ".4f", "idt_s": ".4f", "ilt_pred_k": ".4f", "exposure_s": ".6f",
-                   "layer_time_s": ".4f", "energy_j": ".4f", "pre_idt_pred_k": ".4f"}
-        return csv_text(cols, formats)
-
     @staticmethod
     def from_csv(path: Path) -> "Plan":
-        from planner.workspace import read_csv_rows, whole_numbers
+        from planner.workspace import read_csv_rows
 
         header, body = read_csv_rows(path, COLUMNS, "plan", "planner optimize", "planner optimize")
-        data = {}
-        for name in COLUMNS:
-            j = header.index(name)
-            values = [r[j] for r in body]
-            if name == "part":
-                data[name] = np.array(values, dtype=object)
-                continue
-            try:
-                arr = np.array(values, dtype=float)
-            except ValueError:
-                raise PlannerError(f"{path}: column {name} has a non-numeric value") from None
+
+        def check(name, values, arr):
             if not np.all(np.isfinite(arr)):
                 raise PlannerError(f"{path}: column {name} has a missing or infinite value")
-            data[name] = whole_numbers(path, name, values, arr, "planner optimize") if name == "layer" else arr
-        return Plan(**data)
+
+        return Plan(**parse_columns(path, header, body, COLUMNS, {"layer"}, "planner optimize", check))
 
     def of_part(self, part: str) -> "Plan":
-        mask = self.part == part
-        return Plan(**{name: getattr(self, name)[mask] for name in COLUMNS})
-
-    @staticmethod
-    def units() -> dict[str, str]:
-        return {name: unit for name, (unit, _) in COLUMNS.items() if unit}
+        return self.select(self.part == part)

@@ -7,12 +7,13 @@ name); times in s, energies in J.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
+from planner.artefacts.table import CsvTable, parse_columns
 from planner.errors import PlannerError
 
 # name -> (unit, meaning); the order is the CSV's column order.
@@ -40,8 +41,11 @@ _INT = {"layer", "contours", "hatch_vectors", "support_hatch_vectors"}
 
 
 @dataclass(frozen=True)
-class LayerTable:
+class LayerTable(CsvTable):
     """Per-layer geometry and scan figures, all arrays of shape (n_rows,)."""
+
+    COLUMNS = COLUMNS
+    FORMATS = {**{n: ".6f" for n in COLUMNS if n not in _INT and n != "part"}, "z_mm": ".4f", "hatch_angle_deg": ".3f"}
 
     part: np.ndarray
     layer: np.ndarray
@@ -61,9 +65,6 @@ class LayerTable:
     support_exposure_s: np.ndarray
     support_energy_j: np.ndarray
 
-    def __len__(self) -> int:
-        return len(self.layer)
-
     @cached_property
     def _parts(self) -> tuple[str, ...]:
         return tuple(dict.fromkeys(str(p) for p in self.part))
@@ -77,7 +78,7 @@ class LayerTable:
         mask = self.part == part
         if not mask.any():
             raise PlannerError(f"layer table has no part {part!r} (parts: {', '.join(self.parts)})")
-        return LayerTable(**{f.name: getattr(self, f.name)[mask] for f in fields(self)})
+        return self.select(mask)
 
     @property
     def area_m2(self) -> np.ndarray:
@@ -90,50 +91,24 @@ class LayerTable:
 
     @staticmethod
     def concat(tables: list["LayerTable"]) -> "LayerTable":
-        return LayerTable(
-            **{f.name: np.concatenate([getattr(t, f.name) for t in tables]) for f in fields(LayerTable)}
-        )
-
-    def columns(self) -> dict[str, list]:
-        out = {}
-        for name in COLUMNS:
-            arr = getattr(self, name)
-            out[name] = [str(v) for v in arr] if name == "part" else arr.tolist()
-        return out
-
-    def to_csv_text(self) -> str:
-        from planner.workspace import csv_text
-
-        formats = {n: ".6f" for n in COLUMNS if n not in _INT and n != "part"}
-        formats["z_mm"] = ".4f"
-        formats["hatch_angle_deg"] = ".3f"
-        return csv_text(self.columns(), formats)
+        return LayerTable(**{name: np.concatenate([getattr(t, name) for t in tables]) for name in COLUMNS})
 
     @staticmethod
     def from_csv(path: Path) -> "LayerTable":
-        from planner.workspace import read_csv_rows, whole_numbers
+        from planner.workspace import read_csv_rows
 
         header, body = read_csv_rows(path, COLUMNS, "layer table", "planner slice PART.stl", "planner slice")
         # A spreadsheet's padding is not part of a value (part ids cannot start or end with a space).
         header = [c.strip() for c in header]
         body = [[v.strip() for v in r] for r in body]
-        idx = {c: header.index(c) for c in COLUMNS}
-        data = {}
-        for name in COLUMNS:
-            values = [r[idx[name]] for r in body]
-            if name == "part":
-                data[name] = np.array(values, dtype=object)
-                continue
-            try:
-                arr = np.array(values, dtype=float)
-            except ValueError:
-                raise PlannerError(f"{path}: column {name} has a non-numeric value") from None
+
+        def check(name, values, arr):
             bad = np.flatnonzero(~np.isfinite(arr) | ((arr < 0) if name != "hatch_angle_deg" else False))
             if bad.size:
                 raise PlannerError(f"{path}: line {bad[0] + 2}: {name} = {values[bad[0]]}: expected a finite number >= 0 "
                                    "(damaged; rerun `planner slice`)")
-            data[name] = whole_numbers(path, name, values, arr, "planner slice") if name in _INT else arr
-        return LayerTable(**data)._in_order(path)
+
+        return LayerTable(**parse_columns(path, header, body, COLUMNS, _INT, "planner slice", check))._in_order(path)
 
     def _in_order(self, path: Path) -> "LayerTable":
         """The rows by part (in the order the parts first appear) and layer, whatever order the file
@@ -157,7 +132,4 @@ class LayerTable:
         order = np.lexsort((self.layer, rank))
         if np.array_equal(order, np.arange(len(order))):
             return self
-        return LayerTable(**{f.name: getattr(self, f.name)[order] for f in fields(self)})
-
-    def units(self) -> dict[str, str]:
-        return {name: unit for name, (unit, _) in COLUMNS.items() if unit}
+        return self.select(order)
