@@ -20,9 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.artefacts.layers import LayerTable
+from planner.config.virtual import VirtualParams
 from planner.runtime import camera as cam
 from planner.runtime.machines.base import Capabilities, LayerDone, MachineError, Snapshot
-from planner.runtime.virtual.params import VirtualParams
 from planner.runtime.virtual.plate import PlateState, VirtualPlate
 
 

@@ -5,11 +5,11 @@ cross-sections, supports, plate, powder, radiation and temperature-dependent 316
 fitting and control are tested against physics the planner does not assume.
 """
 
-from planner.runtime.virtual.params import VirtualParams
+from planner.config.virtual import VirtualParams
 
 __all__ = ["EnergyBalance", "OpenLoopRun", "PlateState", "VirtualParams", "VirtualPlate", "simulate_open_loop"]
 
-# The simulation (scipy.linalg) is imported on first use: the config's [virtual] section needs
+# The simulation (scipy.linalg) is imported on first use: the config's [virtual] section is
 # only VirtualParams, and every command reads the config (planner slice's start-up).
 _LAZY = {"OpenLoopRun": "openloop", "simulate_open_loop": "openloop", "EnergyBalance": "plate",
          "PlateState": "plate", "VirtualPlate": "plate"}

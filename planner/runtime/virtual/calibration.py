@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from planner.artefacts.layers import LayerTable
+from planner.config.virtual import VirtualParams
 from planner.runtime.virtual.openloop import OpenLoopRun, simulate_open_loop
-from planner.runtime.virtual.params import VirtualParams
 
 EXAMPLES = Path(__file__).resolve().parents[3] / "examples" / "stl"
 # Section boundaries of the totem [layers] (examples/geometry.py: breaks at 10, 15, 20, 25 mm).

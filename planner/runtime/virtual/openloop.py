@@ -14,8 +14,8 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from planner.artefacts.layers import LayerTable
+from planner.config.virtual import VirtualParams
 from planner.errors import PlannerError
-from planner.runtime.virtual.params import VirtualParams
 from planner.runtime.virtual.plate import VirtualPlate
 
 

@@ -16,8 +16,8 @@ import numpy as np
 from scipy.linalg import lapack
 
 from planner.artefacts.layers import LayerTable
+from planner.config.virtual import VirtualParams
 from planner.errors import PlannerError
-from planner.runtime.virtual.params import STEFAN_BOLTZMANN_W_PER_M2_K4, VirtualParams
 from planner.runtime.virtual.stack import FIELDS, Stack
 
 _GAMMA = 2.0 - math.sqrt(2.0)
@@ -26,6 +26,7 @@ _BDF_C = 1.0 / (_GAMMA * (2.0 - _GAMMA))
 # Stage weights of the step's integral: int_0^h F dt = h (W_N F_n + W_G F_gamma + W_1 F_n+1).
 _W_G = 1.0 / (2.0 * (2.0 - _GAMMA))
 _W_1 = (1.0 - _GAMMA) / (2.0 - _GAMMA)
+STEFAN_BOLTZMANN_W_PER_M2_K4 = 5.670374419e-8
 _SIGMA = STEFAN_BOLTZMANN_W_PER_M2_K4
 _MIN_STEP_S = 1e-7  # below this a step is taken whatever it does
 

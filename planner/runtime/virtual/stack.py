@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner.runtime.virtual.params import VirtualParams
+from planner.config.virtual import VirtualParams
 
 # Field order of a node record; also the order in a saved state.
 FIELDS = (

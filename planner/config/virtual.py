@@ -1,4 +1,4 @@
-"""Parameters of the virtual machine's physics (docs/virtual-machine.md, "Parameters").
+"""The ``[virtual]`` section: the virtual machine's physics (docs/virtual-machine.md, "Parameters").
 
 One frozen dataclass, SI units named in every key, so that it maps one to one onto the
 ``[virtual]`` section of the config. Material data are 316L from Kim (1975); the values
@@ -13,8 +13,6 @@ import math
 from dataclasses import dataclass, fields, replace
 
 from planner.errors import PlannerError
-
-STEFAN_BOLTZMANN_W_PER_M2_K4 = 5.670374419e-8
 
 
 @dataclass(frozen=True)
