@@ -9,7 +9,7 @@ and N-1 over the sphere; default config and model, T_ref 650 C, no supports) giv
 candidate's predicted build time alone (layout.csv). Each candidate is then turned as the
 layout turns it, sliced into a workspace of its own (`run_slice`), planned (`run_optimize`)
 and built closed loop (the switched controller driven by that plan, seed 0) on the virtual
-machine; the builds run as tasks on the default local Dask cluster (planner.report.study.run_builds).
+machine; the builds run as tasks on the default local Dask cluster (planner.tools.builds.run_builds).
 Printed per part: predicted and built build time of each candidate, the Spearman rank
 correlation of the two (the issue's goal: >= 0.9) and whether the first-ranked candidate
 built no slower than the best of them.
@@ -42,13 +42,13 @@ def main() -> None:
     from planner.layout.orientations import candidate_orientations
     from planner.layout.stage import LayoutOptions, run_layout
     from planner.ocp.stage import options_from_config, run_optimize
-    from planner.report.study import run_builds
     from planner.runtime.journal import Journal
     from planner.runtime.metrics import run_metrics
     from planner.runtime.stage import RunOptions
     from planner.slicing.mesh import load_part, rotated
     from planner.slicing.stage import PartSpec, run_slice
     from planner.thermal.modelfile import load_model
+    from planner.tools.builds import run_builds
     from planner.workspace import Workspace
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])

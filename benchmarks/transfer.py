@@ -27,7 +27,7 @@ under ``--work`` (default: a temporary folder, removed at the end unless ``--kee
 4. A machine the model does not share: ``[virtual] powder_diffusivity_m2_per_s`` x3 and
    ``absorptivity`` x0.8 (defaults read from ``planner config show``), recalibrated from its own
    calibration builds (totem and support coupon, 150 W, static 15 s; ``planner fit`` of both, as
-   ``python -m planner.thermal.make_default_model`` does for the shipped model), then item 1 again
+   ``python -m planner.tools.make_default_model`` does for the shipped model), then item 1 again
    with that model: MAPE <= 3 %. The shipped model's MAPE on that machine is shown beside it.
 5. ``--study``: ``planner study control PART --seeds 5`` on the totem and the pyramid; its table path.
 

@@ -21,7 +21,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from planner.runtime.virtual import VirtualParams, VirtualPlate  # noqa: E402
-from planner.runtime.virtual.calibration import example_tables  # noqa: E402
+from planner.tools.virtual_calibration import example_tables  # noqa: E402
 
 DWELL_S = 15.0
 SNAPSHOT_S = 0.8

@@ -1009,8 +1009,8 @@ def study_supports_cmd(
     as_json: JsonOpt = False,
 ):
     """Supports against dwell: slice with and without line supports, run both closed-loop, compare."""
-    from planner.report.study import run_supports_study
     from planner.report.tables import table_rows
+    from planner.tools.supports_study import run_supports_study
     from planner.units import parse_t_ref
     from planner.workspace import Workspace
 
@@ -1048,7 +1048,7 @@ def study_control_cmd(
     as_json: JsonOpt = False,
 ):
     """Switched vs switched + MPC vs switched + MPC + online model, on the virtual machine and a mismatched one."""
-    from planner.report.study import run_control_study
+    from planner.tools.control_study import run_control_study
     from planner.units import parse_t_ref
     from planner.workspace import Workspace
 

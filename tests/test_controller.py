@@ -121,7 +121,7 @@ def test_closed_loop_pyramid_end_to_end(tmp_path, examples_dir):
 
 
 def test_shipped_heating_model_is_reproducible():
-    from planner.runtime.make_heating_model import main
+    from planner.tools.make_heating_model import main
 
     assert main(["--check"]) == 0
 

@@ -1,6 +1,6 @@
 """The shipped default model is the output of the calibration build (issue 3 item 5, issue 5 item 6).
 
-Reruns ``python -m planner.thermal.make_default_model`` (the totem at 150 W with a static 15 s
+Reruns ``python -m planner.tools.make_default_model`` (the totem at 150 W with a static 15 s
 dwell on the virtual machine, camera in the loop, ``planner fit --layers 100:300``) in a
 temporary workspace, once per module (~7 s), and compares it with
 planner/thermal/default_model.json the way ``--check`` does. docs/calibration.md.
@@ -13,9 +13,9 @@ import json
 import pytest
 
 from planner.config import Config
-from planner.thermal import make_default_model as mdm
 from planner.thermal.model import ConductanceModel, ThermalConstants
 from planner.thermal.modelfile import DEFAULT_MODEL, read_model
+from planner.tools import make_default_model as mdm
 
 pytestmark = pytest.mark.slow
 

@@ -9,8 +9,8 @@ from typer.testing import CliRunner
 
 from planner.cli import app
 from planner.config import Config
-from planner.report.study import run_control_study
 from planner.runtime.journal import Journal
+from planner.tools.control_study import run_control_study
 from planner.workspace import Workspace
 
 runner = CliRunner()

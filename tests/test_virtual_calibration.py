@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from planner.runtime.virtual import VirtualParams, VirtualPlate
-from planner.runtime.virtual.calibration import (
+from planner.tools.virtual_calibration import (
     T_REF_PYRAMID_K,
     T_REF_TOTEM_K,
     TOTEM_BREAKS,

@@ -1,132 +1,19 @@
-"""`planner study supports PART.stl`: the paper's supported-against-unsupported comparison as one
-command (Kavas et al., "Supported versus unsupported overhangs"; docs/domain.md, "The paper's results").
-
-The part is sliced twice, into two sub-workspaces of WORK/study-supports/: ``unsupported`` (no
-supports) and ``supported`` (generated breakaway line supports, config section [supports]).
-Both are built closed-loop (the switched controller) on the virtual machine at the same T_ref
-and seed, and the trade-off is tabulated (study.md, study.json) and drawn (study.png), with a
-page holding both (study.html).
-
-The heating law needs an identified model: WORK/heating_model.json if there is one (copied into
-both sub-workspaces), else the model shipped with planner, else one identified here from a PRBS
-excitation run of the unsupported part (``runs/excite``), and the summary says which.
-
-Rerunning the study replaces what it wrote before: the two layer tables and the study's own
-runs (ids ``closed-loop`` and ``excite``) in the sub-workspaces.
-"""
+"""The studies' tables, figures and pages, from their run journals: `planner study supports`
+(:func:`study_outputs`) and `planner study control` (:func:`control_outputs`). The studies
+themselves, which slice and build, are recipes that chain stages: planner/tools/supports_study.py
+and planner/tools/control_study.py."""
 
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
-from planner.config import Config
 from planner.errors import PlannerError
-from planner.workspace import Workspace, shown_path, write_text_atomic
+from planner.workspace import shown_path, write_text_atomic
 
-STUDY_DIR = "study-supports"
-VARIANTS = (("unsupported", "none"), ("supported", "lines"))
-RUN_ID = "closed-loop"
-EXCITE_ID = "excite"
 HEADS = {"unsupported": "unsupported", "supported": "supported (line supports)"}
 CHANGE_ROWS = ("layers_within_1pct", "rise_time_layers", "heating_layers", "cooling_layers", "total_idt_min",
                "energy_kj", "build_time_h")
-
-
-def run_supports_study(part: Path, workspace: Workspace, cfg: Config, config_source: str, t_ref_k: float | None = None,
-                       progress=lambda info: None, notify=lambda msg: None, seed: int = 0,
-                       scheduler: str | None = None, workers: int | None = None) -> dict:
-    from planner.runtime.controller import DEFAULT_HEATING_MODEL
-    from planner.runtime.stage import RunOptions
-    from planner.slicing.stage import PartSpec, run_slice
-
-    part = Path(part)
-    if not part.is_file():
-        raise PlannerError(f"{part}: no such STL file")
-    t_ref = cfg.optimize.t_ref_k if t_ref_k is None else float(t_ref_k)
-    base = workspace.ensure().path(STUDY_DIR)
-    notes: list[str] = []
-    subs: dict[str, Workspace] = {}
-    slices = {}
-    for name, supports in VARIANTS:
-        sub = Workspace(base / name).ensure()
-        _copy_config(config_source, sub)
-        notify(f"{name}: slicing {part}" + (" with line supports" if supports == "lines" else ""))
-        slices[name] = run_slice([PartSpec(part)], sub, cfg, config_source, supports=supports,
-                                 notify=lambda m, name=name: notify(f"{name}: {m}"))
-        subs[name] = sub
-    part_id = slices["unsupported"]["parts"][0]["part"]
-    if slices["supported"]["parts"][0]["support_exposure_s"] <= 0:
-        notes.append(f"{part}: no face flatter than supports.overhang_deg = {cfg.supports.overhang_deg:g} deg, so "
-                     "no supports were generated: both builds are the same part")
-
-    # The heating law's model: the workspace's, else the shipped one, else identify one here.
-    mine = workspace.path("heating_model.json")
-    if mine.exists():
-        for sub in subs.values():
-            shutil.copyfile(mine, sub.path("heating_model.json"))
-        heating = shown_path(mine, workspace.root)
-        notes.append(f"heating model: {heating}")
-    else:
-        for sub in subs.values():
-            stale = sub.path("heating_model.json")
-            if stale.exists():
-                stale.unlink()  # an earlier study's copy: this one uses what WORK holds now
-        if DEFAULT_HEATING_MODEL.exists():
-            heating = shown_path(DEFAULT_HEATING_MODEL, workspace.root)
-            notes.append(f"heating model: none in the workspace, used the shipped {DEFAULT_HEATING_MODEL.name}")
-        else:
-            heating = _identify_here(subs, cfg, config_source, seed, progress, notify)
-            heating = shown_path(heating, workspace.root)
-            notes.append(f"heating model: none in the workspace and none shipped; identified {heating} from a "
-                         f"PRBS excitation run of the unsupported part (run {EXCITE_ID})")
-
-    builds = []
-    for name, sub in subs.items():
-        _drop_run(sub, RUN_ID)
-        builds.append((f"{name}: closed-loop run at T_ref {t_ref - 273.15:.1f} °C", sub, cfg,
-                       RunOptions(mode="closed-loop", seed=seed, t_ref_k={"": t_ref}, run_id=RUN_ID)))
-    paths = run_builds(builds, config_source, scheduler, workers, progress, notify)
-    journals = dict(zip(subs, paths))
-    return study_outputs(base, part, part_id, journals, heating, notes)
-
-
-def _build(root: str, cfg: Config, config_source: str, opts) -> str:
-    """One build of a study on the virtual machine (a task: planner.tasks); its journal's path."""
-    from planner.runtime.stage import start_run
-
-    return str(start_run(Workspace(Path(root)), cfg, config_source, opts, lambda info: None, lambda msg: None)["journal"])
-
-
-def run_builds(builds: list[tuple], config_source: str, scheduler: str | None = None, workers: int | None = None,
-               progress=lambda info: None, notify=lambda msg: None) -> list[Path]:
-    """The builds (label, sub-workspace, config, RunOptions), each an independent task
-    (:mod:`planner.tasks`: a local Dask cluster by default, ``workers=0`` one after another
-    here, with each layer's progress); their journals in the order given. Each build is seeded
-    by its RunOptions, so where it ran changes nothing in it. A build that fails is named in one
-    line; the others finish and are kept, and the study is not tabulated."""
-    from planner.runtime.stage import start_run
-    from planner.tasks import Executor, Task, TaskFailure
-
-    if workers == 0 and scheduler is None:
-        out = []
-        for label, sub, cfg, opts in builds:
-            notify(label)
-            out.append(Path(start_run(sub, cfg, config_source, opts, progress, notify)["journal"]))
-        return out
-    executor = Executor(scheduler, workers)
-    with executor:
-        notify(f"{len(builds)} builds on {executor.describe()}")
-        res = executor.run([Task(label, _build, (str(sub.root.resolve()), cfg, config_source, opts))
-                            for label, sub, cfg, opts in builds], progress=progress)
-    failed = [r for r in res if isinstance(r, TaskFailure)]
-    for f in failed:
-        notify(f.line())
-    if failed:
-        raise PlannerError(f"study: {len(failed)} of {len(builds)} builds failed ({failed[0].line()}); the "
-                           f"{len(builds) - len(failed)} finished runs are kept; no study table written", exit_code=5)
-    return [Path(r) for r in res]
 
 
 def study_outputs(base: Path, part: Path, part_id: str, journals: dict[str, Path], heating: str,
@@ -192,52 +79,8 @@ def _change_markdown(change: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _copy_config(config_source: str, sub: Workspace) -> None:
-    """The sub-workspace gets the config the study ran with, so commands run there later agree."""
-    target = sub.path("config.toml")
-    src = Path(config_source)
-    if src.is_file():
-        if src.resolve() != target.resolve():
-            write_text_atomic(target, src.read_text(encoding="utf-8"))
-    elif target.exists():
-        target.unlink()  # an earlier study's copy; this one runs on the built-in defaults
-
-
-def _drop_run(sub: Workspace, run_id: str) -> None:
-    run_dir = sub.path("runs") / run_id
-    if run_dir.is_dir():
-        shutil.rmtree(run_dir)
-
-
-def _identify_here(subs: dict[str, Workspace], cfg: Config, config_source: str, seed: int, progress, notify) -> str:
-    from planner.runtime.export import export_run
-    from planner.runtime.identify import run_identify
-    from planner.runtime.stage import RunOptions, start_run
-
-    sub = subs["unsupported"]
-    _drop_run(sub, EXCITE_ID)
-    notify("no heating model: PRBS excitation run of the unsupported part, then identify")
-    start_run(sub, cfg, config_source, RunOptions(mode="excite", seed=seed, run_id=EXCITE_ID), progress, notify)
-    log = export_run(sub, EXCITE_ID, None)["build_log"]
-    model = run_identify(Path(log), sub, cfg)["heating_model"]
-    shutil.copyfile(model, subs["supported"].path("heating_model.json"))
-    return model
-
-
 # -- `planner study control PART.stl` ---------------------------------------------------------
 
-CONTROL_DIR = "study-control"
-DEFAULT_MISMATCH = 0.3
-
-
-def control_folder(part: Path, supports: str, mismatch_rel: float) -> str:
-    """The study's folder name in WORK/study-control/: the part's stem, "-supported" with
-    supports, "-mismatch-30" (the signed percentage) for another mismatch than the default 30 %
-    (so a study of the colder machine does not overwrite the hotter one's)."""
-    name = part.stem + ("" if supports == "none" else "-supported")
-    if mismatch_rel != DEFAULT_MISMATCH:
-        name += f"-mismatch{100 * mismatch_rel:+.4g}"
-    return name
 CONTROLLERS = (  # run id suffix, legend, RunOptions fields
     ("switched", "switched (Algorithm 1)", {}),
     ("mpc", "switched + MPC", {"mpc": True}),
@@ -254,93 +97,6 @@ CONTROL_COLUMNS = (  # key, CSV column (with its unit)
 # The acceptance's three numbers, as MPC + online model minus switched (over the seeds of --seeds)
 PAIRED = (("layers_within_1pct", "within 1 % [layers]", "{:+.0f}"), ("rise_time_layers", "rise [layers]", "{:+.0f}"),
           ("total_idt_min", "total dwell [min]", "{:+.2f}"))
-
-
-def mismatch_config(cfg: Config, mismatch_rel: float) -> Config:
-    """The virtual machine of the mismatch case: absorptivity higher and powder conductivity
-    lower than the config's by ``mismatch_rel`` (0.3: 30 %; both make the part hotter than the
-    model fitted on the unchanged machine predicts), or the other way round for a negative
-    value (a colder machine)."""
-    v = cfg.virtual
-    return cfg.replace("virtual", powder_conductivity_w_per_m_k=v.powder_conductivity_w_per_m_k * (1 - mismatch_rel),
-                       absorptivity=min(v.absorptivity * (1 + mismatch_rel), 1.0))
-
-
-def run_control_study(part: Path, workspace: Workspace, cfg: Config, config_source: str, t_ref_k: float | None = None,
-                      mismatch_rel: float = DEFAULT_MISMATCH, horizon: int = 200, progress=lambda info: None,
-                      notify=lambda msg: None, seed: int = 0, seeds: int = 1, supports: str = "none",
-                      scheduler: str | None = None, workers: int | None = None) -> dict:
-    """Switched vs switched + MPC vs switched + MPC + online model on ``part``, on the virtual
-    machine as configured ("nominal") and with the mismatch of :func:`mismatch_config`; every
-    run at the same T_ref [K]. Each of the six builds runs once per seed ``seed``,
-    ``seed + 1``, ... (``seeds`` of them: the virtual machine's and camera's noise), so a
-    difference between controllers can be told from the noise of one build. Writes
-    WORK/study-control/<part>/study.{csv,md,json,png} (``<part>-supported/`` with ``supports``
-    other than "none": 'lines' generates breakaway line supports, or an STL of them, as
-    ``planner slice --supports``; ``-mismatch-30`` and the like appended for a mismatch other
-    than 0.3: :func:`control_folder`); run ids ``<case>-<controller>`` for the first seed and
-    ``<case>-<controller>-seed<N>`` for the others."""
-    from planner.runtime.controller import DEFAULT_HEATING_MODEL
-    from planner.runtime.stage import RunOptions
-    from planner.slicing.stage import PartSpec, run_slice
-
-    part = Path(part)
-    if not part.is_file():
-        raise PlannerError(f"{part}: no such STL file")
-    if not -1.0 < mismatch_rel < 1.0:
-        raise PlannerError(f"--mismatch {mismatch_rel:g}: must be a fraction in (-1, 1) (0.3 is 30 %)")
-    RunOptions(mode="closed-loop", seed=seed, mpc=True, mpc_horizon=horizon).validate(cfg.machine.max_idt_s)
-    if seeds < 1:
-        raise PlannerError(f"--seeds {seeds}: must be at least 1 (builds per controller and machine)")
-    t_ref = cfg.optimize.t_ref_k if t_ref_k is None else float(t_ref_k)
-    base = workspace.ensure().path(CONTROL_DIR) / control_folder(part, supports, mismatch_rel)
-    sub = Workspace(base).ensure()
-    _copy_config(config_source, sub)
-    notes: list[str] = []
-    notify(f"slicing {part}" + ("" if supports == "none" else f" with supports ({supports})"))
-    sliced = run_slice([PartSpec(part)], sub, cfg, config_source, supports=supports, notify=notify)
-    part_id = sliced["parts"][0]["part"]
-    if supports != "none":
-        if sliced["parts"][0]["support_exposure_s"] <= 0:
-            notes.append(f"supports {supports}: none were generated (no face flatter than supports.overhang_deg = "
-                         f"{cfg.supports.overhang_deg:g} deg): the part is built alone")
-        else:
-            notes.append(f"supports: {supports} (exposed at their fixed power, counted in exposure time and energy)")
-    mine = workspace.path("heating_model.json")
-    if mine.exists():
-        shutil.copyfile(mine, sub.path("heating_model.json"))
-        notes.append(f"heating model: {mine}")
-    else:
-        if sub.path("heating_model.json").exists():
-            sub.path("heating_model.json").unlink()
-        notes.append(f"heating model: the shipped {DEFAULT_HEATING_MODEL.name}")
-    if workspace.path("model.json").exists():
-        shutil.copyfile(workspace.path("model.json"), sub.path("model.json"))
-        notes.append(f"thermal model: {workspace.path('model.json')}")
-    else:
-        if sub.path("model.json").exists():
-            sub.path("model.json").unlink()
-        notes.append("thermal model: the shipped default_model.json (fitted on the unchanged virtual machine)")
-    v = cfg.virtual
-    cases = {"nominal": cfg, "mismatch": mismatch_config(cfg, mismatch_rel)}
-    mv = cases["mismatch"].virtual
-    notes.append(f"mismatch: virtual.powder_conductivity_w_per_m_k {v.powder_conductivity_w_per_m_k:g} -> "
-                 f"{mv.powder_conductivity_w_per_m_k:g} W/(m K), virtual.absorptivity {v.absorptivity:g} -> "
-                 f"{mv.absorptivity:g} (the model is not refitted)")
-    if seeds > 1:
-        notes.append(f"{seeds} seeds ({seed}..{seed + seeds - 1}); the figure shows seed {seed}")
-    keys, builds = [], []
-    for s in range(seed, seed + seeds):
-        for case, case_cfg in cases.items():
-            for name, legend, fields in CONTROLLERS:
-                rid = f"{case}-{name}" + (f"-seed{s}" if s != seed else "")
-                _drop_run(sub, rid)
-                keys.append((case, name, s))
-                builds.append((f"{case}: {legend}, T_ref {t_ref - 273.15:.1f} °C" + (f", seed {s}" if seeds > 1 else ""),
-                               sub, case_cfg, RunOptions(mode="closed-loop", seed=s, t_ref_k={"": t_ref}, run_id=rid,
-                                                         mpc_horizon=horizon, **fields)))
-    journals = dict(zip(keys, run_builds(builds, config_source, scheduler, workers, progress, notify)))
-    return control_outputs(base, part, part_id, journals, t_ref, mismatch_rel, horizon, notes)
 
 
 def _control_row(case: str, name: str, seed: int, path: Path, part_id: str) -> dict:

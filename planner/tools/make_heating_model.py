@@ -1,7 +1,7 @@
 """Make the shipped heating-law model ``planner/runtime/default_heating_model.json``.
 
-    python -m planner.runtime.make_heating_model            # rewrite the file
-    python -m planner.runtime.make_heating_model --check    # recompute and compare, write nothing
+    python -m planner.tools.make_heating_model            # rewrite the file
+    python -m planner.tools.make_heating_model --check    # recompute and compare, write nothing
 
 What it does, through planner's own stages (as a user would with the CLI): slice the bundled
 inverted pyramid into a temporary workspace, build it on the virtual machine with a PRBS of
@@ -43,7 +43,7 @@ def build() -> dict:
         result = identify(BuildLog.from_csv(log_path))
     return {
         "artefact": "heating model",
-        "how_made": "python -m planner.runtime.make_heating_model: the inverted pyramid example on the virtual "
+        "how_made": "python -m planner.tools.make_heating_model: the inverted pyramid example on the virtual "
                     "machine with a PRBS power in the window (planner run --excite, seed 0, 15 s dwell), then "
                     "planner identify on its build log",
         **result,

@@ -1,8 +1,8 @@
 """Make the default model ``planner/thermal/default_model.json`` from the calibration build.
 
-    python -m planner.thermal.make_default_model            # rerun the calibration build, rewrite the file
-    python -m planner.thermal.make_default_model --check    # rerun it, compare with the file, write nothing
-    python -m planner.thermal.make_default_model --work DIR # keep the calibration workspace in DIR
+    python -m planner.tools.make_default_model            # rerun the calibration build, rewrite the file
+    python -m planner.tools.make_default_model --check    # rerun it, compare with the file, write nothing
+    python -m planner.tools.make_default_model --work DIR # keep the calibration workspace in DIR
 
 The default model is what the paper's reference build gives (issue 3 item 5, issue 5 item 6;
 docs/calibration.md): the converging/diverging totem (examples/stl/totem.stl) at the nominal
@@ -44,8 +44,9 @@ import tempfile
 from pathlib import Path
 
 from planner.config import Config
+from planner.thermal.modelfile import DEFAULT_MODEL
 
-OUT = Path(__file__).with_name("default_model.json")
+OUT = DEFAULT_MODEL  # the shipped file stays beside the model's code
 TOTEM_STL = Path(__file__).resolve().parents[2] / "examples" / "stl" / "totem.stl"
 COUPON_STL = TOTEM_STL.with_name("support_coupon.stl")
 COUPON_PART = "support_coupon"
@@ -58,7 +59,7 @@ TARGET_MAPE_PCT = 3.0  # issue 5, acceptance
 PAPER_MAPE_PCT = {"constant": 2.64, "area": 2.41}  # Kavas et al., real machine
 KINDS = ("constant", "area", "linear")
 KIND_TEXT = {"constant": "constant fit", "area": "alpha/A + beta fit", "linear": "beta + kappa A fit"}
-COMMAND = "python -m planner.thermal.make_default_model"
+COMMAND = "python -m planner.tools.make_default_model"
 RTOL = 1e-6
 
 

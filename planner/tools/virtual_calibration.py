@@ -1,6 +1,6 @@
 """The calibration cases of the virtual machine (docs/virtual-machine.md, "Calibration").
 
-    python -m planner.runtime.virtual.calibration [--out docs/virtual-machine-ilt.png]
+    python -m planner.tools.virtual_calibration [--out docs/virtual-machine-ilt.png]
 
 slices the example parts (examples/stl), runs the four reference builds at constant power,
 prints the numbers the calibration was judged by and draws ILT against layer. The same
@@ -8,7 +8,7 @@ functions are used by tests/test_virtual_calibration.py, so the document, the fi
 tests cannot drift apart. It also fits the planning model to the static 15 s dwell build (the
 calibration build of docs/calibration.md, here without the camera) and draws that fit's
 prediction: the shipped default model comes from the same build with the camera in the loop
-(``python -m planner.thermal.make_default_model``).
+(``python -m planner.tools.make_default_model``).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from planner.artefacts.layers import LayerTable
 from planner.config.virtual import VirtualParams
 from planner.runtime.virtual.openloop import OpenLoopRun, simulate_open_loop
 
-EXAMPLES = Path(__file__).resolve().parents[3] / "examples" / "stl"
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples" / "stl"
 # Section boundaries of the totem [layers] (examples/geometry.py: breaks at 10, 15, 20, 25 mm).
 TOTEM_BREAKS = (333, 500, 667, 833)
 TOTEM_SECTIONS = ("diverging 52 deg", "converging 130 deg", "diverging 50 deg", "converging 120 deg", "diverging 48 deg")
