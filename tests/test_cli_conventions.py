@@ -52,8 +52,11 @@ def test_errors_are_one_json_object_on_stdout_with_json(tmp_path, args, words, c
 
 
 def test_shell_completion_script():
-    proc = _cli("--show-completion", "bash")
-    assert proc.returncode == 0 and "_PLANNER_COMPLETE" in proc.stdout
+    # --show-completion names the shell it is typed in (typer asks the parent process), so it is
+    # typed in bash here, whatever launched the suite (a second command keeps bash from exec-ing it)
+    proc = subprocess.run(["bash", "-c", f"'{sys.executable}' -m planner --show-completion; exit $?"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0 and "_PLANNER_COMPLETE" in proc.stdout, proc.stderr
 
 
 def test_export_cli_names_the_files_it_wrote(tmp_path, examples_dir):
