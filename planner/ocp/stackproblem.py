@@ -470,7 +470,10 @@ class StackProblem:
         self._solver(None)
         self.build_s = time.perf_counter() - t0
 
-    def _solver(self, time_limit_s: float | None, warm: bool = False, max_iter: int | None = None):
+    def _solver(self, time_limit_s: float | None, warm: str | None = None, max_iter: int | None = None):
+        """IPOPT for these options; ``warm``: None (a cold start), "near" (from a point and
+        multipliers close to the optimum: kept at the bounds, a small barrier) or "far" (from a
+        point whose problem has changed: pushed off the bounds, the default barrier)."""
         import casadi as ca
 
         key = (time_limit_s, warm, max_iter)
@@ -478,9 +481,12 @@ class StackProblem:
             opts = dict(self._opts)
             if max_iter is not None:
                 opts["ipopt.max_iter"] = int(max_iter)
-            if warm:
+            if warm == "near":
                 opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-9,
                              "ipopt.warm_start_mult_bound_push": 1e-9, "ipopt.mu_init": 1e-6})
+            elif warm == "far":
+                opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-2,
+                             "ipopt.warm_start_mult_bound_push": 1e-2, "ipopt.mu_init": 0.1})
             if time_limit_s is not None:
                 opts["ipopt.max_wall_time"] = float(time_limit_s)
             self._solvers[key] = _Buffered(ca.nlpsol("stack_plan", "ipopt", self._nlp, opts), self._cells_eval)
@@ -488,14 +494,15 @@ class StackProblem:
 
     def solve(self, plate: StackPlate, coef: np.ndarray, bounds: Bounds, weights: Weights, x0_states: np.ndarray,
               w0: np.ndarray, lam_g0=None, lam_x0=None, time_limit_s: float | None = None, hold=None,
-              estimate_duals: bool = False) -> dict:
+              estimate_duals: bool = False, far: bool = False) -> dict:
         """Solve for coefficients ``coef`` (:func:`cell_coefficients`) from the start states
         x0_states (P, nn) [K] and the initial guess w0 ([u, d, X] scaled). ``hold`` (N,) bool:
         layers whose power should stay the layer before's (their power step weighs HOLD_WEIGHT
         times more: the coefficients assume no pause there). Without multipliers,
         ``estimate_duals`` starts IPOPT warm from w0 with multipliers estimated there
         (:meth:`_Cells.duals`) for at most DUAL_START_MAX_ITER iterations; if that does not
-        succeed, it is solved again cold."""
+        succeed, it is solved again cold. ``far``: the multipliers are of a problem whose
+        coefficients have changed much since (a warm start from the default barrier)."""
         n_p, n_l = self.shape
         m = n_l - 1
         span = bounds.power_max_w - bounds.power_min_w
@@ -537,7 +544,8 @@ class StackProblem:
             lam_g0, lam_x0 = self._cells_eval.duals(w0, p, lbx, ubx)
         if lam_g0 is not None:
             args.update(lam_g0=lam_g0, lam_x0=lam_x0)
-        solver = self._solver(time_limit_s, warm=lam_g0 is not None, max_iter=DUAL_START_MAX_ITER if estimated else None)
+        warm = None if lam_g0 is None else "far" if far else "near"
+        solver = self._solver(time_limit_s, warm=warm, max_iter=DUAL_START_MAX_ITER if estimated else None)
         res = solver(**args)
         stats = solver.stats()
         if estimated and not stats.get("success", False):
@@ -562,6 +570,11 @@ class StackProblem:
             "lam_x": np.asarray(res["lam_x"]).ravel(),
         }
 
+
+# The share of the plate's layers (and at least how many) whose pause may change between two outer
+# solves for the second to start warm near the first's optimum; above it, the warm start begins from IPOPT's default
+# barrier (measured: docs/benchmarks.md, "Plates: the outer solves' warm starts").
+FAR_PAUSE_SHARE, FAR_PAUSE_LAYERS = 0.01, 20
 
 # IPOPT's iterations from a start with estimated multipliers before it is solved cold instead:
 # from a start near the optimum (the totem's switched rule) the warm solve takes 5, from one
@@ -664,13 +677,20 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
     # and forth. From the second solve on, the layers without a pause in the last plan keep their
     # power (hold), so the set of pauses can only shrink and the solves settle.
     hold = None
+    assumed = None  # the pauses the last solve assumed
     best = None  # the last solve that succeeded: a later one that fails (its time ran out) falls back to it
     t_start = time.perf_counter()
     for outer in range(1, max_outer + 1):
         pauses = plate.pauses(power) if outer > 1 or not swept else np.zeros(n_l)
         coef = cell_coefficients(plate, ref, bounds.power_min_w, span, pauses)
         left = None if time_limit_s is None else max(time_limit_s - (time.perf_counter() - t_start), 1e-3)
-        sol = problem.solve(plate, coef, bounds, weights, x0, w0, lam_g, lam_x, left, hold, estimate_duals=swept)
+        # A warm start near its last optimum serves a solve whose pauses barely moved; where many
+        # moved (the first solve's power changes all become pauses), IPOPT from a small barrier
+        # crawls along the bounds (a 4-part plate: 200 iterations without converging).
+        far = assumed is not None and np.count_nonzero(pauses != assumed) > max(FAR_PAUSE_SHARE * n_l, FAR_PAUSE_LAYERS)
+        sol = problem.solve(plate, coef, bounds, weights, x0, w0, lam_g, lam_x, left, hold, estimate_duals=swept,
+                            far=far)
+        assumed = pauses
         total_solve += sol["solve_s"]
         if not sol["success"] and best is not None:
             history.append((sol["iterations"], None, round(sol["solve_s"], 3)))
