@@ -74,6 +74,7 @@ class ExternalMachine:
                                          close_fds=True)
         except OSError as exc:
             self._log.close()
+            self.log_path.unlink(missing_ok=True)  # a start that failed leaves no log behind (issue 17)
             raise PlannerError(f"--machine exec:{command}: cannot start {argv[0]} ({exc.strerror or exc})") from None
         self._lines: queue.Queue = queue.Queue()
         threading.Thread(target=_read_lines, args=(self.proc.stdout, self._lines), daemon=True).start()
@@ -84,8 +85,9 @@ class ExternalMachine:
         except (MachineError, PlannerError) as exc:
             self._kill()
             msg = exc.message if isinstance(exc, PlannerError) else str(exc)
-            if not self._log_cited:
-                self.log_path.unlink(missing_ok=True)
+            # A start that failed leaves no log behind in the temporary folder (issue 17): the
+            # message quotes the machine's last stderr line instead of citing the file.
+            self.log_path.unlink(missing_ok=True)
             raise PlannerError(f"--machine exec:{command}: {msg}") from None
 
     # -- handshake ------------------------------------------------------------------------------
@@ -158,7 +160,7 @@ class ExternalMachine:
                 self._failed = True
                 why = (f"{pm.HEARTBEATS_MISSED} heartbeats of {hb:g} s missed" if live_until < deadline
                        else f"timeout of {op}: {timeout:g} s")
-                raise MachineError(f"{self._who}: no reply to {where} within {now - t0:.1f} s ({why}); "
+                raise MachineError(f"{self._who}: no reply to {where} within {now - t0:.1f} s ({why})"
                                    f"{self._logref()}")
             try:
                 # In slices: a machine may advertise any timeout (1e300 s), and a lock's wait
@@ -173,7 +175,7 @@ class ExternalMachine:
                 msg = pm.decode(raw)
             except pm.ProtocolError as exc:
                 self._failed = True
-                raise MachineError(f"{self._who}: {where}: a line that breaks the protocol: {exc.message}; "
+                raise MachineError(f"{self._who}: {where}: a line that breaks the protocol: {exc.message}"
                                    f"{self._logref()}") from None
             if "event" in msg and "ok" not in msg:
                 self._event(msg)
@@ -205,9 +207,15 @@ class ExternalMachine:
                 self._t_mono = time.monotonic()
             return res
 
-    def _logref(self) -> str:
+    def _logref(self, tail: bool = True) -> str:
+        """'; machine log PATH' for an error message, which keeps the log for the user. Before
+        the handshake is through the log goes with the failed start, so the message carries the
+        machine's last stderr line instead (``tail``), if it wrote one."""
+        if self.info is None:
+            last = _last_line(self.log_path) if tail else ""
+            return f"; its stderr ended: {last}" if last else ""
         self._log_cited = True  # an error message points at it: keep it
-        return f"machine log {self.log_path}"
+        return f"; machine log {self.log_path}"
 
     def _event(self, msg: dict) -> None:
         if msg.get("event") == "log":
@@ -228,7 +236,7 @@ class ExternalMachine:
             how = "closed its stdout"
         tail = _last_line(self.log_path)
         return MachineError(f"{self._who}: the machine process {how} during {where}"
-                            f"{': ' + tail if tail else ''}; {self._logref()}")
+                            f"{': ' + tail if tail else ''}{self._logref(tail=False)}")
 
     # -- the Machine interface -----------------------------------------------------------------------------
 
