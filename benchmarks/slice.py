@@ -8,7 +8,8 @@ before timing):
 
 - planner: ``slice_plate([part], Config())`` after ``load_part``: sections at every layer's
   mid-plane, hatch vectors clipped exactly (0.1 mm, 0 deg then +90 deg per layer) and the
-  layer table with exposure times. Loading (read, check, repair, manifold) is timed apart.
+  layer table with exposure times. Loading (read, check, repair, manifold) is timed apart,
+  and the ratio with the load counted (planner's load + slice against PySLM's) is printed too.
 - PySLM (``pip install -e '.[bench]'``): the same layers at the same mid-planes, each
   ``Part.getVectorSlice(z)`` then ``Hatcher.hatch`` (one contour on the section itself, no
   spot compensation or offsets, hatches at 0.1 mm, 0 deg then +90 deg per layer), summing
@@ -64,6 +65,14 @@ class Row:
     hatch_planner_m: float | None = None
     hatch_pyslm_m: float | None = None
 
+    @property
+    def with_load(self) -> float | None:
+        """PySLM's load + slice + hatch over planner's load + slice + hatch (issue 17 item 7:
+        the ratio a user sees, reading and repairing the mesh counted)."""
+        if self.pyslm_s is None or self.pyslm_load_s is None:
+            return None
+        return (self.pyslm_load_s + self.pyslm_s) / (self.load_s + self.planner_s)
+
 
 def reps_for(seconds: float, cap: int) -> int:
     """Enough repetitions for a steady median without spending more than ~10 s on one number."""
@@ -96,6 +105,27 @@ def twisted_column(folder: Path) -> Path:
     return path
 
 
+def sphere_three_bores(folder: Path) -> Path:
+    """Issue 17 item 7's part, built the same way every run: a 20 mm sphere (manifold3d,
+    440 segments per turn) minus three 4 mm through-bores (128 segments), along x at
+    z_c - 4 mm, along y at z_c + 4 mm and along z through the centre: 94,144 triangles, as
+    binary STL (float32, as an exporter writes it)."""
+    import manifold3d as m3
+
+    ball = m3.Manifold.sphere(10.0, 440)
+    bores = [m3.Manifold.cylinder(24.0, 2.0, -1.0, 128, True).rotate(r).translate(t)
+             for r, t in (((0, 90, 0), (0, 0, -4.0)), ((90, 0, 0), (0, 0, 4.0)), ((0, 0, 0), (0, 0, 0)))]
+    mesh = (ball - m3.Manifold.batch_boolean(bores, m3.OpType.Add)).to_mesh()
+    corners = np.asarray(mesh.vert_properties)[:, :3][np.asarray(mesh.tri_verts)]
+    records = np.zeros(len(corners), dtype=[("normal", "<f4", 3), ("corners", "<f4", (3, 3)), ("attr", "<u2")])
+    records["corners"] = corners
+    path = folder / "sphere_three_bores.stl"
+    with open(path, "wb") as fh:
+        fh.write(b"\0" * 80 + np.uint32(len(records)).tobytes())
+        records.tofile(fh)
+    return path
+
+
 def meshes(folder: Path) -> list[tuple[str, Path]]:
     return [
         ("totem", ROOT / "examples/stl/totem.stl"),
@@ -103,6 +133,7 @@ def meshes(folder: Path) -> list[tuple[str, Path]]:
         ("pyslm_frameGuide", SHARED / "pyslm_frameGuide.stl"),
         ("trimesh_counter", SHARED / "trimesh_counter.unitsmm.STL"),
         ("twisted_column", twisted_column(folder)),
+        ("sphere_three_bores", sphere_three_bores(folder)),
     ]
 
 
@@ -218,7 +249,8 @@ def run_pyslm(path: Path, z_mm, angle_deg, spacing_mm: float, budget_s: float):
     n = len(z_mm)
     t0 = time.perf_counter()
     part = pyslm_part(path)
-    load_s = time.perf_counter() - t0
+    once = time.perf_counter() - t0
+    load_s, part = median_time(lambda: pyslm_part(path), reps_for(once, 3), warmup=0)
     hatcher = pyslm_hatcher(spacing_mm)
     pyslm_layers(part, hatcher, z_mm[n // 2: n // 2 + 2], angle_deg[n // 2: n // 2 + 2])  # warm-up
     pilot = layer_pairs(n, 16)
@@ -242,7 +274,7 @@ def run_pyslm(path: Path, z_mm, angle_deg, spacing_mm: float, budget_s: float):
 
 def versions() -> dict[str, str]:
     out = {"python": platform.python_version()}
-    for dist in ("planner", "numpy", "trimesh", "manifold3d", "shapely", "pythonslm", "pyclipr"):
+    for dist in ("lpbf-ilt-planner", "numpy", "trimesh", "manifold3d", "shapely", "pythonslm", "pyclipr"):
         try:
             out[dist] = md.version(dist)
         except md.PackageNotFoundError:
@@ -256,7 +288,8 @@ def fmt(x: float | None, spec: str) -> str:
 
 def table(rows: list[Row]) -> str:
     head = ["mesh", "triangles", "layers", "planner s", "PySLM s", "manifold bare s",
-            "PySLM/planner", "planner/manifold", "hatch diff %", "planner load s", "PySLM load s"]
+            "PySLM/planner", "planner/manifold", "hatch diff %", "planner load s", "PySLM load s",
+            "with load: PySLM/planner"]
     body = []
     for r in rows:
         pys = fmt(r.pyslm_s, ".3f")
@@ -268,6 +301,7 @@ def table(rows: list[Row]) -> str:
             fmt(None if r.pyslm_s is None else r.pyslm_s / r.planner_s, ".1f"),
             f"{r.planner_s / r.manifold_s:.2f}",
             fmt(r.hatch_diff_pct, "+.2f"), f"{r.load_s:.3f}", fmt(r.pyslm_load_s, ".3f"),
+            fmt(r.with_load, ".1f"),
         ])
     widths = [max(len(h), *(len(b[i]) for b in body)) for i, h in enumerate(head)]
     lines = ["| " + " | ".join(h.ljust(w) for h, w in zip(head, widths)) + " |",
@@ -288,6 +322,12 @@ def goals(rows: list[Row]) -> list[str]:
             ok = ratio >= PYSLM_RATIO_GOAL
             out.append(f"{r.name}: {ratio:.1f}x faster than PySLM (goal >= {PYSLM_RATIO_GOAL:g}x) -> "
                        f"{'met' if ok else 'MISSED'}")
+    for r in rows:
+        if r.with_load is not None:
+            ok = r.with_load >= PYSLM_RATIO_GOAL
+            out.append(f"{r.name}: with the load counted ({r.load_s + r.planner_s:.3f} s against PySLM's "
+                       f"{r.pyslm_load_s + r.pyslm_s:.3f} s), {r.with_load:.1f}x faster than PySLM "
+                       f"(goal >= {PYSLM_RATIO_GOAL:g}x, issue 17 item 7) -> {'met' if ok else 'MISSED'}")
     for r in rows:
         ratio = r.planner_s / r.manifold_s
         ok = ratio <= MANIFOLD_RATIO_GOAL

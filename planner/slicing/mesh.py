@@ -409,9 +409,8 @@ def _clean_solid(vertices: np.ndarray, faces: np.ndarray, notes: list[str]):
     if len(v) == 0 or len(faces) == 0:
         return None
     # exact duplicates only: a near-duplicate (float noise) leaves the mesh open, and trimesh merges it
-    key = np.ascontiguousarray(v).view(np.dtype((np.void, 12))).ravel()
-    uniq, first, inverse = np.unique(key, return_index=True, return_inverse=True)
-    f = inverse.reshape(-1)[np.asarray(faces, np.int64)].reshape(-1, 3)
+    first, inverse = _exact_unique_rows(v)
+    f = inverse[np.asarray(faces, np.int64)].reshape(-1, 3)
     pts = v[first]
     degenerate = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
     if degenerate.any():
@@ -428,6 +427,30 @@ def _clean_solid(vertices: np.ndarray, faces: np.ndarray, notes: list[str]):
     if len(bodies) > 1:
         return m3.Manifold.batch_boolean(bodies, m3.OpType.Add), len(bodies)
     return solid, 1
+
+
+def _exact_unique_rows(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(first, inverse) of the distinct rows of a (N, 3) float32 array, compared bit for bit:
+    the unique rows are ``v[first]`` (each at its first occurrence) and ``v == v[first][inverse]``.
+
+    The same arrays, in the same order, as ``np.unique`` over the rows' 12 bytes as one void
+    scalar (memcmp order) with return_index and return_inverse, which is what this replaced:
+    the vertex order decides manifold3d's mesh and so the last bits of every sum of the
+    slicer. Two big-endian integer keys (bytes 0..7 and 8..11) sort in that byte order, and a
+    stable lexsort of them is ~3x faster than sorting void scalars (150 -> 55 ms for the
+    282k corners of a 94k-triangle STL, docs/benchmarks.md)."""
+    b = np.ascontiguousarray(v, dtype=np.float32).view(np.uint8).reshape(-1, 12)
+    hi = np.ascontiguousarray(b[:, :8]).view(">u8").ravel()
+    lo = np.ascontiguousarray(b[:, 8:]).view(">u4").ravel()
+    order = np.lexsort((lo, hi))  # stable: equal rows stay in file order, the first one leads
+    h, l = hi[order], lo[order]
+    new = np.empty(len(order), dtype=bool)
+    new[:1] = True
+    np.not_equal(h[1:], h[:-1], out=new[1:])
+    new[1:] |= l[1:] != l[:-1]
+    inverse = np.empty(len(order), dtype=np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    return order[new], inverse
 
 
 def _repaired(path: Path, vertices: np.ndarray, faces: np.ndarray, notes: list[str]):

@@ -158,5 +158,7 @@ def _components(successor: np.ndarray, closed: np.ndarray) -> tuple[int, np.ndar
         if np.array_equal(new, label):
             break
         label, jump = new, jump[jump]
-    roots, label = np.unique(label, return_inverse=True)
-    return len(roots), label.reshape(-1)
+    # Each cycle's label is its least index, which labels itself: number the cycles by it in
+    # increasing order (what np.unique(label, return_inverse=True) gave, without its sort).
+    root = label == np.arange(len(label))
+    return int(root.sum()), (np.cumsum(root) - 1)[label]
