@@ -82,27 +82,25 @@ def plane_outline(vertices_mm: np.ndarray, faces: np.ndarray, z_mm: np.ndarray) 
     ia = f[face, lone]
     ib = f[face, (lone + 1) % 3]
     ic = f[face, (lone + 2) % 3]
-    pa, pb, pc = v[ia], v[ib], v[ic]
 
-    def cut(p, q, ip, iq):
-        """Point where the plane meets edge p -> q, and a key naming that point."""
+    def cut(ip, iq):
+        """Point where the plane meets edge ip -> iq, and a key naming that point."""
         # Interpolate from the edge's lower-numbered vertex, whichever face asks: the two faces
         # on an edge have different lone vertices, and interpolating from opposite ends rounds
         # differently. Their segments then met a hair apart, and a scan line through that
         # point was counted by both or by neither: examples/stl/bracket.stl, where the diagonals
         # of the web's side faces cut the mid-planes on scan lines, had 2.5 or 7.5 mm of hatch
         # too much or too little (and a vector) in 22 of its 500 layers.
-        swap = (ip > iq)[:, None]
-        p, q = np.where(swap, q, p), np.where(swap, p, q)
         lo, hi = np.minimum(ip, iq), np.maximum(ip, iq)
+        p, q = v[lo], v[hi]  # the ends gathered in that order (not gathered, then swapped)
         t = (zk - p[:, 2]) / (q[:, 2] - p[:, 2])
         xy = p[:, :2] + t[:, None] * (q[:, :2] - p[:, :2])
         key = len(v) + lo * len(v) + hi  # an edge's interior point
         key = np.where(t <= 0.0, lo, np.where(t >= 1.0, hi, key))  # a vertex on the plane
         return xy, key
 
-    p_xy, p_key = cut(pa, pb, ia, ib)
-    q_xy, q_key = cut(pa, pc, ia, ic)
+    p_xy, p_key = cut(ia, ib)
+    q_xy, q_key = cut(ia, ic)
     # Orientation: the outward normal must point to the right of the segment. With the face
     # wound counter-clockwise seen from outside (a, b, c following the winding from the lone
     # vertex), p -> q runs that way when the lone vertex is above the plane and the other way
