@@ -49,6 +49,7 @@ FAULTS = (DROPPED, BAD_FRAME, LATE, NONFINITE, SATURATED, DEAD, FEW_PIXELS, CONS
 
 
 MAX_FRAME_PIXELS = 2**24  # 16.8 Mpx: 64 MiB a float32 frame, 13x the largest thermal camera
+MAX_NOISE_BANK_BYTES = 2**30  # the synthetic camera's float32 noise: 5 frames of the largest frame fit
 
 
 class RoiError(PlannerError):
@@ -139,6 +140,15 @@ class CameraParams:
                 f"camera.width_px x camera.height_px = {self.width_px} x {self.height_px}: "
                 f"{self.width_px * self.height_px * 4 / 2**20:.0f} MiB a frame; at most {MAX_FRAME_PIXELS} pixels "
                 "(thermal cameras have at most ~1.3 million)"
+            )
+        bank = 4 * self.width_px * self.height_px * (self.noise_bank_frames + 1)
+        if bank > MAX_NOISE_BANK_BYTES:
+            # The synthetic camera keeps its noise for noise_bank_frames + 1 frames (NoiseBank):
+            # 64 frames of the largest allowed frame asked for 4.3 GiB (issue 18 row 6).
+            raise PlannerError(
+                f"camera.noise_bank_frames = {self.noise_bank_frames} with {self.width_px} x {self.height_px} px "
+                f"frames: the virtual machine's noise bank would take {bank / 2**30:.1f} GiB (at most "
+                f"{MAX_NOISE_BANK_BYTES / 2**30:g} GiB); lower camera.noise_bank_frames or the frame size"
             )
         if self.range_min_k >= self.range_max_k:
             raise PlannerError(
