@@ -8,23 +8,16 @@ import sys
 import tempfile
 
 import pytest
-from typer.testing import CliRunner
 
-from planner.cli import app
 from planner.config import Config
 from planner.errors import PlannerError
 from planner.runtime.machines.external import ExternalMachine
 from planner.slicing.table import LayerTable
 
-runner = CliRunner()
-
 
 @pytest.fixture(scope="module")
-def work(tmp_path_factory, examples_dir):
-    w = tmp_path_factory.mktemp("startlog")
-    res = runner.invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(w)])
-    assert res.exit_code == 0, res.output
-    return w
+def work(sliced_pyramid):
+    return sliced_pyramid("startlog")
 
 
 @pytest.fixture
