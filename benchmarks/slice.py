@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from measure import cpu_model, median_time  # benchmarks/measure.py
+from measure import cpu_model, median_time, timings_cpu  # benchmarks/measure.py
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "meshes"
@@ -64,6 +64,8 @@ class Row:
     hatch_diff_pct: float | None = None
     hatch_planner_m: float | None = None
     hatch_pyslm_m: float | None = None
+    user_cpu_s: float | None = None  # planner's load_part + slice_plate in one go, CPU seconds (median)
+    pyslm_cpu_s: float | None = None  # PySLM's load + all layers, CPU seconds (scaled like pyslm_s)
 
     @property
     def with_load(self) -> float | None:
@@ -72,6 +74,14 @@ class Row:
         if self.pyslm_s is None or self.pyslm_load_s is None:
             return None
         return (self.pyslm_load_s + self.pyslm_s) / (self.load_s + self.planner_s)
+
+    @property
+    def with_load_cpu(self) -> float | None:
+        """The same in CPU time: both run on one thread, so this is what a machine without the
+        other sessions' jobs gives (wall times under a load of 6 on 2 cores swing by 2x)."""
+        if self.user_cpu_s is None or self.pyslm_cpu_s is None:
+            return None
+        return self.pyslm_cpu_s / self.user_cpu_s
 
 
 def reps_for(seconds: float, cap: int) -> int:
@@ -149,6 +159,16 @@ def load_planner(path: Path):
     once = time.perf_counter() - once
     load_s, part = median_time(lambda: load_part(path), reps_for(once, 3), warmup=0)
     return part, load_s
+
+
+def user_cpu(path: Path, cfg, reps: int = 5) -> float:
+    """Median CPU seconds of ``load_part`` + ``slice_plate`` in one go: what `planner slice`
+    does in its process, reading and repairing counted (issue 17 item 7)."""
+    from planner.slicing.mesh import load_part
+    from planner.slicing.slicer import slice_plate
+
+    _, cpu, _ = timings_cpu(lambda: slice_plate([load_part(path)], cfg).table, reps, warmup=1)
+    return statistics.median(cpu)
 
 
 def run_planner_and_floor(part, cfg, cap: int):
@@ -245,12 +265,14 @@ def layer_pairs(n: int, m: int) -> np.ndarray:
 
 
 def run_pyslm(path: Path, z_mm, angle_deg, spacing_mm: float, budget_s: float):
-    """(seconds for all layers, load s, layer indices run, hatch mm of those layers)."""
+    """(seconds for all layers, load s, layer indices run, hatch mm of those layers, CPU
+    seconds of load + all layers)."""
     n = len(z_mm)
     t0 = time.perf_counter()
     part = pyslm_part(path)
     once = time.perf_counter() - t0
-    load_s, part = median_time(lambda: pyslm_part(path), reps_for(once, 3), warmup=0)
+    load_wall, load_cpu, part = timings_cpu(lambda: pyslm_part(path), reps_for(once, 3), warmup=0)
+    load_s = statistics.median(load_wall)
     hatcher = pyslm_hatcher(spacing_mm)
     pyslm_layers(part, hatcher, z_mm[n // 2: n // 2 + 2], angle_deg[n // 2: n // 2 + 2])  # warm-up
     pilot = layer_pairs(n, 16)
@@ -263,10 +285,10 @@ def run_pyslm(path: Path, z_mm, angle_deg, spacing_mm: float, budget_s: float):
     else:
         idx = layer_pairs(n, max(int(n * budget_s / estimate), 16))
         reps = 1
-    seconds, hatch = median_time(
-        lambda: pyslm_layers(part, hatcher, z_mm[idx], angle_deg[idx]), reps, warmup=0
-    )
-    return seconds * n / len(idx), load_s, idx, hatch
+    wall, cpu, hatch = timings_cpu(lambda: pyslm_layers(part, hatcher, z_mm[idx], angle_deg[idx]), reps, warmup=0)
+    scale = n / len(idx)
+    cpu_s = statistics.median(load_cpu) + statistics.median(cpu) * scale
+    return statistics.median(wall) * scale, load_s, idx, hatch, cpu_s
 
 
 # --- report -----------------------------------------------------------------------------
@@ -289,7 +311,7 @@ def fmt(x: float | None, spec: str) -> str:
 def table(rows: list[Row]) -> str:
     head = ["mesh", "triangles", "layers", "planner s", "PySLM s", "manifold bare s",
             "PySLM/planner", "planner/manifold", "hatch diff %", "planner load s", "PySLM load s",
-            "with load: PySLM/planner"]
+            "with load: PySLM/planner", "with load, CPU"]
     body = []
     for r in rows:
         pys = fmt(r.pyslm_s, ".3f")
@@ -301,7 +323,7 @@ def table(rows: list[Row]) -> str:
             fmt(None if r.pyslm_s is None else r.pyslm_s / r.planner_s, ".1f"),
             f"{r.planner_s / r.manifold_s:.2f}",
             fmt(r.hatch_diff_pct, "+.2f"), f"{r.load_s:.3f}", fmt(r.pyslm_load_s, ".3f"),
-            fmt(r.with_load, ".1f"),
+            fmt(r.with_load, ".1f"), fmt(r.with_load_cpu, ".1f"),
         ])
     widths = [max(len(h), *(len(b[i]) for b in body)) for i, h in enumerate(head)]
     lines = ["| " + " | ".join(h.ljust(w) for h, w in zip(head, widths)) + " |",
@@ -328,6 +350,10 @@ def goals(rows: list[Row]) -> list[str]:
             out.append(f"{r.name}: with the load counted ({r.load_s + r.planner_s:.3f} s against PySLM's "
                        f"{r.pyslm_load_s + r.pyslm_s:.3f} s), {r.with_load:.1f}x faster than PySLM "
                        f"(goal >= {PYSLM_RATIO_GOAL:g}x, issue 17 item 7) -> {'met' if ok else 'MISSED'}")
+        if r.with_load_cpu is not None:
+            ok = r.with_load_cpu >= PYSLM_RATIO_GOAL
+            out.append(f"{r.name}: the same in CPU time ({r.user_cpu_s:.3f} s against {r.pyslm_cpu_s:.3f} s), "
+                       f"{r.with_load_cpu:.1f}x -> {'met' if ok else 'MISSED'}")
     for r in rows:
         ratio = r.planner_s / r.manifold_s
         ok = ratio <= MANIFOLD_RATIO_GOAL
@@ -380,8 +406,9 @@ def main(argv=None) -> int:
             if worst > 1e-6:
                 raise SystemExit(f"{name}: planner's areas differ from manifold3d's by {worst:.2e} (relative)")
             row = Row(name, part.triangles, len(z), load_s, planner_s, manifold_s)
+            row.user_cpu_s = user_cpu(path, cfg)
             if have_pyslm:
-                pyslm_s, pyslm_load_s, idx, hatch = run_pyslm(
+                pyslm_s, pyslm_load_s, idx, hatch, row.pyslm_cpu_s = run_pyslm(
                     path, z, tab.hatch_angle_deg, p.hatch_spacing_mm, args.pyslm_budget
                 )
                 mine = float(tab.hatch_mm[idx].sum())
