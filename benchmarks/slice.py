@@ -8,7 +8,8 @@ before timing):
 
 - planner: ``slice_plate([part], Config())`` after ``load_part``: sections at every layer's
   mid-plane, hatch vectors clipped exactly (0.1 mm, 0 deg then +90 deg per layer) and the
-  layer table with exposure times. Loading (read, check, repair, manifold) is timed apart.
+  layer table with exposure times. Loading (read, check, repair, manifold) is timed apart,
+  and the ratio with the load counted (planner's load + slice against PySLM's) is printed too.
 - PySLM (``pip install -e '.[bench]'``): the same layers at the same mid-planes, each
   ``Part.getVectorSlice(z)`` then ``Hatcher.hatch`` (one contour on the section itself, no
   spot compensation or offsets, hatches at 0.1 mm, 0 deg then +90 deg per layer), summing
@@ -37,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from measure import cpu_model, median_time  # benchmarks/measure.py
+from measure import cpu_model, median_time, timings_cpu  # benchmarks/measure.py
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "meshes"
@@ -63,6 +64,24 @@ class Row:
     hatch_diff_pct: float | None = None
     hatch_planner_m: float | None = None
     hatch_pyslm_m: float | None = None
+    user_cpu_s: float | None = None  # planner's load_part + slice_plate in one go, CPU seconds (median)
+    pyslm_cpu_s: float | None = None  # PySLM's load + all layers, CPU seconds (scaled like pyslm_s)
+
+    @property
+    def with_load(self) -> float | None:
+        """PySLM's load + slice + hatch over planner's load + slice + hatch (issue 17 item 7:
+        the ratio a user sees, reading and repairing the mesh counted)."""
+        if self.pyslm_s is None or self.pyslm_load_s is None:
+            return None
+        return (self.pyslm_load_s + self.pyslm_s) / (self.load_s + self.planner_s)
+
+    @property
+    def with_load_cpu(self) -> float | None:
+        """The same in CPU time: both run on one thread, so this is what a machine without the
+        other sessions' jobs gives (wall times under a load of 6 on 2 cores swing by 2x)."""
+        if self.user_cpu_s is None or self.pyslm_cpu_s is None:
+            return None
+        return self.pyslm_cpu_s / self.user_cpu_s
 
 
 def reps_for(seconds: float, cap: int) -> int:
@@ -96,6 +115,27 @@ def twisted_column(folder: Path) -> Path:
     return path
 
 
+def sphere_three_bores(folder: Path) -> Path:
+    """Issue 17 item 7's part, built the same way every run: a 20 mm sphere (manifold3d,
+    440 segments per turn) minus three 4 mm through-bores (128 segments), along x at
+    z_c - 4 mm, along y at z_c + 4 mm and along z through the centre: 94,144 triangles, as
+    binary STL (float32, as an exporter writes it)."""
+    import manifold3d as m3
+
+    ball = m3.Manifold.sphere(10.0, 440)
+    bores = [m3.Manifold.cylinder(24.0, 2.0, -1.0, 128, True).rotate(r).translate(t)
+             for r, t in (((0, 90, 0), (0, 0, -4.0)), ((90, 0, 0), (0, 0, 4.0)), ((0, 0, 0), (0, 0, 0)))]
+    mesh = (ball - m3.Manifold.batch_boolean(bores, m3.OpType.Add)).to_mesh()
+    corners = np.asarray(mesh.vert_properties)[:, :3][np.asarray(mesh.tri_verts)]
+    records = np.zeros(len(corners), dtype=[("normal", "<f4", 3), ("corners", "<f4", (3, 3)), ("attr", "<u2")])
+    records["corners"] = corners
+    path = folder / "sphere_three_bores.stl"
+    with open(path, "wb") as fh:
+        fh.write(b"\0" * 80 + np.uint32(len(records)).tobytes())
+        records.tofile(fh)
+    return path
+
+
 def meshes(folder: Path) -> list[tuple[str, Path]]:
     return [
         ("totem", ROOT / "examples/stl/totem.stl"),
@@ -103,6 +143,7 @@ def meshes(folder: Path) -> list[tuple[str, Path]]:
         ("pyslm_frameGuide", SHARED / "pyslm_frameGuide.stl"),
         ("trimesh_counter", SHARED / "trimesh_counter.unitsmm.STL"),
         ("twisted_column", twisted_column(folder)),
+        ("sphere_three_bores", sphere_three_bores(folder)),
     ]
 
 
@@ -118,6 +159,16 @@ def load_planner(path: Path):
     once = time.perf_counter() - once
     load_s, part = median_time(lambda: load_part(path), reps_for(once, 3), warmup=0)
     return part, load_s
+
+
+def user_cpu(path: Path, cfg, reps: int = 5) -> float:
+    """Median CPU seconds of ``load_part`` + ``slice_plate`` in one go: what `planner slice`
+    does in its process, reading and repairing counted (issue 17 item 7)."""
+    from planner.slicing.mesh import load_part
+    from planner.slicing.slicer import slice_plate
+
+    _, cpu, _ = timings_cpu(lambda: slice_plate([load_part(path)], cfg).table, reps, warmup=1)
+    return statistics.median(cpu)
 
 
 def run_planner_and_floor(part, cfg, cap: int):
@@ -214,11 +265,14 @@ def layer_pairs(n: int, m: int) -> np.ndarray:
 
 
 def run_pyslm(path: Path, z_mm, angle_deg, spacing_mm: float, budget_s: float):
-    """(seconds for all layers, load s, layer indices run, hatch mm of those layers)."""
+    """(seconds for all layers, load s, layer indices run, hatch mm of those layers, CPU
+    seconds of load + all layers)."""
     n = len(z_mm)
     t0 = time.perf_counter()
     part = pyslm_part(path)
-    load_s = time.perf_counter() - t0
+    once = time.perf_counter() - t0
+    load_wall, load_cpu, part = timings_cpu(lambda: pyslm_part(path), reps_for(once, 3), warmup=0)
+    load_s = statistics.median(load_wall)
     hatcher = pyslm_hatcher(spacing_mm)
     pyslm_layers(part, hatcher, z_mm[n // 2: n // 2 + 2], angle_deg[n // 2: n // 2 + 2])  # warm-up
     pilot = layer_pairs(n, 16)
@@ -231,10 +285,10 @@ def run_pyslm(path: Path, z_mm, angle_deg, spacing_mm: float, budget_s: float):
     else:
         idx = layer_pairs(n, max(int(n * budget_s / estimate), 16))
         reps = 1
-    seconds, hatch = median_time(
-        lambda: pyslm_layers(part, hatcher, z_mm[idx], angle_deg[idx]), reps, warmup=0
-    )
-    return seconds * n / len(idx), load_s, idx, hatch
+    wall, cpu, hatch = timings_cpu(lambda: pyslm_layers(part, hatcher, z_mm[idx], angle_deg[idx]), reps, warmup=0)
+    scale = n / len(idx)
+    cpu_s = statistics.median(load_cpu) + statistics.median(cpu) * scale
+    return statistics.median(wall) * scale, load_s, idx, hatch, cpu_s
 
 
 # --- report -----------------------------------------------------------------------------
@@ -242,7 +296,7 @@ def run_pyslm(path: Path, z_mm, angle_deg, spacing_mm: float, budget_s: float):
 
 def versions() -> dict[str, str]:
     out = {"python": platform.python_version()}
-    for dist in ("planner", "numpy", "trimesh", "manifold3d", "shapely", "pythonslm", "pyclipr"):
+    for dist in ("lpbf-ilt-planner", "numpy", "trimesh", "manifold3d", "shapely", "pythonslm", "pyclipr"):
         try:
             out[dist] = md.version(dist)
         except md.PackageNotFoundError:
@@ -256,7 +310,8 @@ def fmt(x: float | None, spec: str) -> str:
 
 def table(rows: list[Row]) -> str:
     head = ["mesh", "triangles", "layers", "planner s", "PySLM s", "manifold bare s",
-            "PySLM/planner", "planner/manifold", "hatch diff %", "planner load s", "PySLM load s"]
+            "PySLM/planner", "planner/manifold", "hatch diff %", "planner load s", "PySLM load s",
+            "with load: PySLM/planner", "with load, CPU"]
     body = []
     for r in rows:
         pys = fmt(r.pyslm_s, ".3f")
@@ -268,6 +323,7 @@ def table(rows: list[Row]) -> str:
             fmt(None if r.pyslm_s is None else r.pyslm_s / r.planner_s, ".1f"),
             f"{r.planner_s / r.manifold_s:.2f}",
             fmt(r.hatch_diff_pct, "+.2f"), f"{r.load_s:.3f}", fmt(r.pyslm_load_s, ".3f"),
+            fmt(r.with_load, ".1f"), fmt(r.with_load_cpu, ".1f"),
         ])
     widths = [max(len(h), *(len(b[i]) for b in body)) for i, h in enumerate(head)]
     lines = ["| " + " | ".join(h.ljust(w) for h, w in zip(head, widths)) + " |",
@@ -288,6 +344,16 @@ def goals(rows: list[Row]) -> list[str]:
             ok = ratio >= PYSLM_RATIO_GOAL
             out.append(f"{r.name}: {ratio:.1f}x faster than PySLM (goal >= {PYSLM_RATIO_GOAL:g}x) -> "
                        f"{'met' if ok else 'MISSED'}")
+    for r in rows:
+        if r.with_load is not None:
+            ok = r.with_load >= PYSLM_RATIO_GOAL
+            out.append(f"{r.name}: with the load counted ({r.load_s + r.planner_s:.3f} s against PySLM's "
+                       f"{r.pyslm_load_s + r.pyslm_s:.3f} s), {r.with_load:.1f}x faster than PySLM "
+                       f"(goal >= {PYSLM_RATIO_GOAL:g}x, issue 17 item 7) -> {'met' if ok else 'MISSED'}")
+        if r.with_load_cpu is not None:
+            ok = r.with_load_cpu >= PYSLM_RATIO_GOAL
+            out.append(f"{r.name}: the same in CPU time ({r.user_cpu_s:.3f} s against {r.pyslm_cpu_s:.3f} s), "
+                       f"{r.with_load_cpu:.1f}x -> {'met' if ok else 'MISSED'}")
     for r in rows:
         ratio = r.planner_s / r.manifold_s
         ok = ratio <= MANIFOLD_RATIO_GOAL
@@ -340,8 +406,9 @@ def main(argv=None) -> int:
             if worst > 1e-6:
                 raise SystemExit(f"{name}: planner's areas differ from manifold3d's by {worst:.2e} (relative)")
             row = Row(name, part.triangles, len(z), load_s, planner_s, manifold_s)
+            row.user_cpu_s = user_cpu(path, cfg)
             if have_pyslm:
-                pyslm_s, pyslm_load_s, idx, hatch = run_pyslm(
+                pyslm_s, pyslm_load_s, idx, hatch, row.pyslm_cpu_s = run_pyslm(
                     path, z, tab.hatch_angle_deg, p.hatch_spacing_mm, args.pyslm_budget
                 )
                 mine = float(tab.hatch_mm[idx].sum())
