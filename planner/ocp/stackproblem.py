@@ -470,15 +470,18 @@ class StackProblem:
         self._solver(None)
         self.build_s = time.perf_counter() - t0
 
-    def _solver(self, time_limit_s: float | None, warm: str | None = None, max_iter: int | None = None):
+    def _solver(self, time_limit_s: float | None, warm: str | None = None, max_iter: int | None = None,
+                barrier: str = "adaptive"):
         """IPOPT for these options; ``warm``: None (a cold start), "near" (from a point and
         multipliers close to the optimum: kept at the bounds, a small barrier) or "far" (from a
-        point whose problem has changed: pushed off the bounds, the default barrier)."""
+        point whose problem has changed: pushed off the bounds, the default barrier); ``barrier``:
+        IPOPT's mu_strategy."""
         import casadi as ca
 
-        key = (time_limit_s, warm, max_iter)
+        key = (time_limit_s, warm, max_iter, barrier)
         if key not in self._solvers:
             opts = dict(self._opts)
+            opts["ipopt.mu_strategy"] = barrier
             if max_iter is not None:
                 opts["ipopt.max_iter"] = int(max_iter)
             if warm == "near":
@@ -551,6 +554,14 @@ class StackProblem:
         if estimated and not stats.get("success", False):
             left = None if time_limit_s is None else max(time_limit_s - (time.perf_counter() - t0), 1e-3)
             solver = self._solver(left)
+            res = solver(**{k: v for k, v in args.items() if k not in ("lam_g0", "lam_x0")})
+            stats = {**solver.stats(), "iter_count": solver.stats().get("iter_count", 0) + stats.get("iter_count", 0)}
+        if stats.get("return_status") == "Maximum_Iterations_Exceeded":
+            # Far from the optimum the Hessian can be indefinite (a plate whose T_ref some parts
+            # cannot reach): the adaptive barrier rule then crawls to the iteration limit, where
+            # the monotone rule, from a cold start, converges (docs/benchmarks.md).
+            left = None if time_limit_s is None else max(time_limit_s - (time.perf_counter() - t0), 1e-3)
+            solver = self._solver(left, barrier="monotone")
             res = solver(**{k: v for k, v in args.items() if k not in ("lam_g0", "lam_x0")})
             stats = {**solver.stats(), "iter_count": solver.stats().get("iter_count", 0) + stats.get("iter_count", 0)}
         w = np.asarray(res["x"]).ravel()
