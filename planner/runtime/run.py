@@ -25,7 +25,7 @@ from planner.errors import PlannerError
 from planner.runtime import camera as cam
 from planner.runtime.blind import CameraLoss, CameraLost
 from planner.runtime.journal import Journal, LayerRecord
-from planner.runtime.machines.base import Snapshot
+from planner.runtime.machines.base import LayerInterrupted, Snapshot
 
 MAX_READ_RETRIES = 3
 
@@ -105,12 +105,14 @@ class Reader:
 
 
 class StopRequested(Exception):
-    """The run stops before the next layer; ``redo_layer``: the layer in progress was dropped in
-    its dwell (it is not in the journal) and is built again on resume."""
+    """The run stops before the next layer; ``redo_layer``: the layer in progress was dropped
+    (it is not in the journal) and is built again on resume; ``during``: where it was stopped
+    ("dwell", or "exposure" while a virtual machine computed it)."""
 
-    def __init__(self, redo_layer: int | None = None):
+    def __init__(self, redo_layer: int | None = None, during: str = "dwell"):
         super().__init__(redo_layer)
         self.redo_layer = redo_layer
+        self.during = during
 
 
 def _snap_and_read(machine, reader: Reader, layer: int, rec: LayerRecord, seq0: int,
@@ -187,7 +189,11 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
                 raise PlannerError(f"run: policy asked {v} W for {p} at layer {k}, outside the window")
         pause = machine.set_power(power)
         rec.power_changed = pause > 0
-        done = machine.run_layer()
+        try:
+            done = machine.run_layer(interrupt)
+        except LayerInterrupted:
+            # the layer was being computed (a virtual machine): dropped, built again on resume
+            raise StopRequested(redo_layer=k, during="exposure") from None
         rec.t_start_s, rec.t_exposed_s, rec.t_recoated_s = done.t_start_s, done.t_exposed_s, done.t_recoated_s
         # Right after the recoat: the pre-dwell temperature.
         pre, seq = _snap_and_read(machine, reader, k, rec, 0, cycle, interrupt)

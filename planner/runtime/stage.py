@@ -580,7 +580,8 @@ def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, f
                                "with --on-camera-loss plan to build on the plan)", exit_code=4) from None
         except StopRequested as exc:
             finished = False
-            redo = f" (layer {exc.redo_layer} was stopped in its dwell: resuming builds it again)" if exc.redo_layer else ""
+            redo = (f" (layer {exc.redo_layer} was stopped in its {exc.during}: resuming builds it again)"
+                    if exc.redo_layer else "")
             notify(f"stopped safely after layer {journal.last_layer()}, laser off{redo}; resume with "
                    f"`planner run --resume {journal.meta()['run']}`")
         except MachineError as exc:

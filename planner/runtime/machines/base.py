@@ -9,6 +9,11 @@ from typing import Callable, Protocol
 import numpy as np
 
 
+class LayerInterrupted(Exception):
+    """A stop request arrived while the machine computed a layer: the layer was not finished, and
+    the machine resumes from the state before it."""
+
+
 class MachineError(Exception):
     """The machine reported an error, hung or vanished; the run stops cleanly."""
 
@@ -54,7 +59,10 @@ class Machine(Protocol):
     def set_power(self, power_w: dict[str, float]) -> float:
         """Parameters for the next layer; returns the time [s] the change cost (pause/resume)."""
 
-    def run_layer(self) -> LayerDone: ...
+    def run_layer(self, interrupt: Callable[[], bool] | None = None) -> LayerDone:
+        """Expose every unfinished part, recoat. A machine that computes its layer (the virtual
+        one) asks ``interrupt()`` as it goes and raises :class:`LayerInterrupted` once it is
+        true, the layer left unfinished; a machine that builds a real layer finishes it."""
 
     def hold(self, seconds: float, interrupt: Callable[[], bool] | None = None) -> bool:
         """Dwell ``seconds``; False (the dwell not held, or cut short) once ``interrupt()`` is true."""

@@ -270,7 +270,7 @@ class ExternalMachine:
                          power_w={p: float(power_w[p]) for p in self.parts})
         return float(res["pause_s"])
 
-    def run_layer(self) -> LayerDone:
+    def run_layer(self, interrupt=None) -> LayerDone:  # a real layer is finished once started
         k = self._next
         res = self._call("run_layer", what=f" (layer {k})", layer=k)
         if res["layer"] != k:

@@ -15,6 +15,7 @@ frames as an uninterrupted one.
 from __future__ import annotations
 
 import json
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,8 +23,8 @@ import numpy as np
 from planner.artefacts.layers import LayerTable
 from planner.config.virtual import VirtualParams
 from planner.runtime import camera as cam
-from planner.runtime.machines.base import Capabilities, LayerDone, MachineError, Snapshot
-from planner.runtime.virtual.plate import PlateState, VirtualPlate
+from planner.runtime.machines.base import Capabilities, LayerDone, LayerInterrupted, MachineError, Snapshot
+from planner.runtime.virtual.plate import Interrupted, PlateState, VirtualPlate
 
 
 @dataclass(frozen=True)
@@ -90,25 +91,42 @@ class VirtualMachine:
             return self.latencies.pause_s
         return 0.0
 
-    def run_layer(self) -> LayerDone:
+    @contextmanager
+    def _watching(self, interrupt):
+        """The plate asks ``interrupt`` while it is stepped inside the block."""
+        self.plate.stop_check = interrupt
+        try:
+            yield
+        finally:
+            self.plate.stop_check = None
+
+    def run_layer(self, interrupt=None) -> LayerDone:
         if self._power is None:
             raise MachineError("virtual machine: no power set before the layer")
         t0 = self.plate.time_s
-        for part in self.order:
-            if self.plate.layers_done(part) < self.plate.n_layers(part):
-                self.plate.expose(part, float(self._power[part]), self.support_power_w)
-        t1 = self.plate.time_s
-        self.plate.recoat(self.latencies.recoat_s)
+        try:
+            with self._watching(interrupt):
+                for part in self.order:
+                    if self.plate.layers_done(part) < self.plate.n_layers(part):
+                        self.plate.expose(part, float(self._power[part]), self.support_power_w)
+                t1 = self.plate.time_s
+                self.plate.recoat(self.latencies.recoat_s)
+        except Interrupted:
+            raise LayerInterrupted() from None
         self._layer += 1
         self._seq = 0
         return LayerDone(self._layer, t0, t1, self.plate.time_s)
 
     def hold(self, seconds: float, interrupt=None) -> bool:
-        # Simulated: the dwell itself takes no wall-clock time, only a stop before it counts.
+        # Simulated: the dwell takes wall-clock time only to compute; a stop before or during it counts.
         if interrupt is not None and interrupt():
             return False
         if seconds > 0:
-            self.plate.wait(float(seconds))
+            try:
+                with self._watching(interrupt):
+                    self.plate.wait(float(seconds))
+            except Interrupted:
+                return False
         return True
 
     def now_s(self) -> float:

@@ -133,6 +133,14 @@ def _drift(x: np.ndarray, ref: np.ndarray | None, watch: list[int]) -> float:
     return max(abs(a - b) for a, b in zip(x[watch].tolist(), ref[watch].tolist()))
 
 
+class Interrupted(Exception):
+    """The plate's ``stop_check`` asked to stop while it was stepped; its state is mid-step."""
+
+
+# Steps between two calls of VirtualPlate.stop_check (the first step of every advance is one).
+STOP_CHECK_STEPS = 64
+
+
 class VirtualPlate:
     """All parts of one layer table on one plate, advanced by the calls a machine driver makes.
 
@@ -165,6 +173,9 @@ class VirtualPlate:
     def __init__(self, table: LayerTable, params: VirtualParams | None = None, seed: int = 0):
         self.params = p = params or VirtualParams()
         self.seed = int(seed)
+        # Asked every STOP_CHECK_STEPS steps while the plate is stepped; true: raise Interrupted
+        # (a stop request must not wait for a layer that takes minutes to compute).
+        self.stop_check = None
         self.parts: list[str] = table.parts
         if not self.parts:
             raise PlannerError("virtual machine: the layer table has no parts")
@@ -612,7 +623,11 @@ class VirtualPlate:
         t_end = self.time_s + duration
         remaining = duration
         p = self.params
+        steps = 0
         while remaining > 0.0:
+            steps += 1
+            if steps % STOP_CHECK_STEPS == 1 and self.stop_check is not None and self.stop_check():
+                raise Interrupted()
             dt = self._dt
             last = remaining <= dt * (1.0 + 1e-9)
             h = remaining if last else (0.5 * remaining if remaining < 2.0 * dt else dt)
