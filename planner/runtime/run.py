@@ -174,7 +174,6 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
     """
     loss = loss if loss is not None else CameraLoss(limit=10**9)
     n_plate = max(ctx.n_layers.values())
-    cycle = ctx.snapshot_s
     ilt = dict(pending_ilt)
     redo_interrupted = machine.capabilities().resumes_from_state
     for k in range(first_layer, n_plate + 1):
@@ -182,105 +181,139 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
             raise StopRequested()
         active = [p for p in ctx.parts if k <= ctx.n_layers[p]]
         rec = LayerRecord(layer=k, mode="", t_start_s=machine.now_s())
-        decision = loss.decide(k, policy.decide(k, {p: ilt.get(p) for p in active}))
-        power = {p: float(decision.power_w[p]) for p in ctx.parts}
-        for p, v in power.items():
-            if not math.isfinite(v) or not (ctx.power_min_w - 1e-9 <= v <= ctx.power_max_w + 1e-9):
-                raise PlannerError(f"run: policy asked {v} W for {p} at layer {k}, outside the window")
-        pause = machine.set_power(power)
-        rec.power_changed = pause > 0
-        try:
-            done = machine.run_layer(interrupt)
-        except LayerInterrupted:
-            # the layer was being computed (a virtual machine): dropped, built again on resume
-            raise StopRequested(redo_layer=k, during="exposure") from None
-        rec.t_start_s, rec.t_exposed_s, rec.t_recoated_s = done.t_start_s, done.t_exposed_s, done.t_recoated_s
+        decision, power = _expose(machine, policy, loss, ctx, k, active, ilt, rec, interrupt)
         # Right after the recoat: the pre-dwell temperature.
-        pre, seq = _snap_and_read(machine, reader, k, rec, 0, cycle, interrupt)
-        last = dict(pre)
-        snapshots = 1
-        # N_l per part: the snapshots until that part was at or below its T_ref (on a plate the
-        # wait is shared, but each part's switch back to heating depends on its own need).
-        needed = {p: 1 for p in active if pre.get(p) is not None and pre[p] <= ctx.t_ref_k[p]}
-        dwell_start = machine.now_s()
-        cut = False  # the dwell was interrupted by a stop request
+        pre, seq = _snap_and_read(machine, reader, k, rec, 0, ctx.snapshot_s, interrupt)
+        dwell = _Dwell(last=dict(pre), seq=seq, start_s=machine.now_s(),
+                       needed={p: 1 for p in active if pre.get(p) is not None and pre[p] <= ctx.t_ref_k[p]})
         # Nothing follows the last layer: a dwell there would only add to the build's time.
-        final = k == n_plate
-        if decision.wait_for_t_ref and not final:
-            # Cooling mode (Algorithm 1): a snapshot every cycle until every cooling part is at
-            # or below T_ref; N_l counts the snapshots taken.
-            cooling = [p for p in active if decision.mode.get(p) == "cooling"]
-            while any(last.get(p) is None or last[p] > ctx.t_ref_k[p] for p in cooling):
-                if machine.now_s() - dwell_start + cycle > ctx.max_idt_s + 1e-9:
-                    rec.warn(machine.now_s(), f"dwell capped at machine.max_idt_s = {ctx.max_idt_s:g} s")
-                    break
-                if any(last.get(p) is None for p in cooling):
-                    # The camera cannot tell: fall back to the plan's dwell for this layer.
-                    rest = min(max(decision.expected_idt_s - (machine.now_s() - dwell_start), 0.0), ctx.max_idt_s)
-                    rec.warn(machine.now_s(), f"camera fault while cooling: falling back to the plan's dwell "
-                                              f"({rest:.1f} s more)")
-                    for p in cooling:
-                        decision.fallback[p] = True
-                    if not machine.hold(rest, interrupt):
-                        cut = True
-                        break
-                    got, seq = _snap_and_read(machine, reader, k, rec, seq, cycle, interrupt)
-                    last.update(got)
-                    snapshots += 1
-                    break
-                if not machine.hold(cycle, interrupt):
-                    cut = True
-                    break
-                got, seq = _snap_and_read(machine, reader, k, rec, seq, cycle, interrupt)
-                last.update(got)
-                snapshots += 1
-                for p in active:
-                    if p not in needed and last.get(p) is not None and last[p] <= ctx.t_ref_k[p]:
-                        needed[p] = snapshots
-        elif decision.idt_s > 0 and not final:
-            # A fixed dwell: hold it, then the frame at its end is the next layer's ILT.
-            if machine.hold(decision.idt_s, interrupt):
-                got, seq = _snap_and_read(machine, reader, k, rec, seq, cycle, interrupt)
-                last.update({p: v for p, v in got.items() if v is not None})
-                snapshots += 1
-            else:
-                cut = True
-        if cut and redo_interrupted:
+        if k < n_plate and decision.wait_for_t_ref:
+            _cooling_dwell(machine, reader, ctx, k, rec, decision, active, dwell, interrupt)
+        elif k < n_plate and decision.idt_s > 0:
+            _fixed_dwell(machine, reader, ctx, k, rec, decision.idt_s, dwell, interrupt)
+        if dwell.cut and redo_interrupted:
             raise StopRequested(redo_layer=k)
-        if cut:
-            rec.warn(machine.now_s(), f"dwell cut short by a stop request after {machine.now_s() - dwell_start:.1f} s")
-        for note in decision.notes:
-            rec.warn(rec.t_start_s, note)
-        rec.idt_s = max(machine.now_s() - dwell_start, 0.0)
-        rec.t_end_s = machine.now_s()
-        warn = getattr(policy, "warn_dwell", None)
-        message = warn(k, rec.idt_s) if warn is not None and decision.wait_for_t_ref else None
-        if message:
-            rec.warn(rec.t_end_s, message)
-        modes = {decision.mode.get(p, policy.name) for p in active}
-        rec.mode = modes.pop() if len(modes) == 1 else "mixed"
-        for p in active:
-            te = float(ctx.exposure_s[p][k - 1])
-            rec.parts[p] = {
-                "power_w": power[p], "ilt_k": ilt.get(p), "pre_idt_k": pre.get(p), "exposure_s": te,
-                "energy_j": power[p] * te + float(ctx.support_energy_j[p][k - 1]),
-                "mode": decision.mode.get(p, policy.name), "fallback": decision.fallback.get(p, False),
-            }
-        curve = getattr(policy, "observe_curve", None)
-        if curve is not None:
-            curve(k, _readings(rec, active))
-        policy.observe(k, decision, {p: needed.get(p, snapshots) for p in active})
-        rec.policy = decision.record
-        ilt = {p: last.get(p) for p in ctx.parts}
+        if dwell.cut:
+            rec.warn(machine.now_s(), f"dwell cut short by a stop request after {machine.now_s() - dwell.start_s:.1f} s")
+        _record(machine, policy, ctx, k, rec, decision, active, power, ilt, pre, dwell)
+        ilt = {p: dwell.last.get(p) for p in ctx.parts}
         lost = loss.after_layer(k, rec, [p for p in active if p not in reader.rois(k)[1]])
         journal.commit_layer(rec, machine.state(), {"policy": policy.state(), "pending_ilt": ilt, **loss.state()})
         progress({"layer": k, "layers": n_plate, "parts": rec.parts, "idt_s": rec.idt_s, "time_s": rec.t_end_s,
                   "mode": rec.mode, "warnings": [m for _, lvl, m in rec.events if lvl == "warning"]})
         if lost:
             raise CameraLost(lost)
-        if cut:
+        if dwell.cut:
             raise StopRequested()
     return ilt
+
+
+def _expose(machine, policy: Policy, loss: CameraLoss, ctx: RunContext, k: int, active: list[str], ilt: dict,
+            rec: LayerRecord, interrupt) -> tuple[Decision, dict[str, float]]:
+    """The policy's decision for layer k (the camera-loss rule applied), its powers set, the
+    layer exposed and recoated; returns the decision and the powers [W] per part."""
+    decision = loss.decide(k, policy.decide(k, {p: ilt.get(p) for p in active}))
+    power = {p: float(decision.power_w[p]) for p in ctx.parts}
+    for p, v in power.items():
+        if not math.isfinite(v) or not (ctx.power_min_w - 1e-9 <= v <= ctx.power_max_w + 1e-9):
+            raise PlannerError(f"run: policy asked {v} W for {p} at layer {k}, outside the window")
+    pause = machine.set_power(power)
+    rec.power_changed = pause > 0
+    try:
+        done = machine.run_layer(interrupt)
+    except LayerInterrupted:
+        # the layer was being computed (a virtual machine): dropped, built again on resume
+        raise StopRequested(redo_layer=k, during="exposure") from None
+    rec.t_start_s, rec.t_exposed_s, rec.t_recoated_s = done.t_start_s, done.t_exposed_s, done.t_recoated_s
+    return decision, power
+
+
+@dataclass
+class _Dwell:
+    """A layer's dwell as it goes: the last reading per part, the frames taken (N_l: snapshots,
+    and per part the snapshots until it was at or below its T_ref, ``needed``: on a plate the
+    wait is shared, but each part's switch back to heating depends on its own need), the
+    snapshot sequence number, when it began [s], and whether a stop request cut it."""
+
+    last: dict
+    seq: int
+    start_s: float
+    needed: dict
+    snapshots: int = 1
+    cut: bool = False
+
+    def read(self, machine, reader: Reader, k: int, rec: LayerRecord, cycle: float, interrupt) -> dict:
+        got, self.seq = _snap_and_read(machine, reader, k, rec, self.seq, cycle, interrupt)
+        self.snapshots += 1
+        return got
+
+
+def _cooling_dwell(machine, reader: Reader, ctx: RunContext, k: int, rec: LayerRecord, decision: Decision,
+                   active: list[str], dw: _Dwell, interrupt) -> None:
+    """Cooling mode (Algorithm 1): a snapshot every cycle until every cooling part is at or below
+    its T_ref, at most machine.max_idt_s; the plan's dwell where the camera cannot tell."""
+    cycle = ctx.snapshot_s
+    cooling = [p for p in active if decision.mode.get(p) == "cooling"]
+    while any(dw.last.get(p) is None or dw.last[p] > ctx.t_ref_k[p] for p in cooling):
+        if machine.now_s() - dw.start_s + cycle > ctx.max_idt_s + 1e-9:
+            rec.warn(machine.now_s(), f"dwell capped at machine.max_idt_s = {ctx.max_idt_s:g} s")
+            return
+        if any(dw.last.get(p) is None for p in cooling):
+            rest = min(max(decision.expected_idt_s - (machine.now_s() - dw.start_s), 0.0), ctx.max_idt_s)
+            rec.warn(machine.now_s(), f"camera fault while cooling: falling back to the plan's dwell "
+                                      f"({rest:.1f} s more)")
+            for p in cooling:
+                decision.fallback[p] = True
+            if not machine.hold(rest, interrupt):
+                dw.cut = True
+                return
+            dw.last.update(dw.read(machine, reader, k, rec, cycle, interrupt))
+            return
+        if not machine.hold(cycle, interrupt):
+            dw.cut = True
+            return
+        dw.last.update(dw.read(machine, reader, k, rec, cycle, interrupt))
+        for p in active:
+            if p not in dw.needed and dw.last.get(p) is not None and dw.last[p] <= ctx.t_ref_k[p]:
+                dw.needed[p] = dw.snapshots
+
+
+def _fixed_dwell(machine, reader: Reader, ctx: RunContext, k: int, rec: LayerRecord, idt_s: float, dw: _Dwell,
+                 interrupt) -> None:
+    """A fixed dwell: hold it, then the frame at its end is the next layer's ILT."""
+    if not machine.hold(idt_s, interrupt):
+        dw.cut = True
+        return
+    got = dw.read(machine, reader, k, rec, ctx.snapshot_s, interrupt)
+    dw.last.update({p: v for p, v in got.items() if v is not None})
+
+
+def _record(machine, policy: Policy, ctx: RunContext, k: int, rec: LayerRecord, decision: Decision,
+            active: list[str], power: dict, ilt: dict, pre: dict, dw: _Dwell) -> None:
+    """The layer's record (dwell, mode, each part's power, readings and energy, the policy's
+    own record and warnings), and the policy told what the layer did."""
+    for note in decision.notes:
+        rec.warn(rec.t_start_s, note)
+    rec.idt_s = max(machine.now_s() - dw.start_s, 0.0)
+    rec.t_end_s = machine.now_s()
+    warn = getattr(policy, "warn_dwell", None)
+    message = warn(k, rec.idt_s) if warn is not None and decision.wait_for_t_ref else None
+    if message:
+        rec.warn(rec.t_end_s, message)
+    modes = {decision.mode.get(p, policy.name) for p in active}
+    rec.mode = modes.pop() if len(modes) == 1 else "mixed"
+    for p in active:
+        te = float(ctx.exposure_s[p][k - 1])
+        rec.parts[p] = {
+            "power_w": power[p], "ilt_k": ilt.get(p), "pre_idt_k": pre.get(p), "exposure_s": te,
+            "energy_j": power[p] * te + float(ctx.support_energy_j[p][k - 1]),
+            "mode": decision.mode.get(p, policy.name), "fallback": decision.fallback.get(p, False),
+        }
+    curve = getattr(policy, "observe_curve", None)
+    if curve is not None:
+        curve(k, _readings(rec, active))
+    policy.observe(k, decision, {p: dw.needed.get(p, dw.snapshots) for p in active})
+    rec.policy = decision.record
 
 
 class GracefulStop:
