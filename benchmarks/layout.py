@@ -63,7 +63,8 @@ def main() -> None:
             walls[mode] = wall
             csvs[mode] = (work / "layout.csv").read_bytes()
             if costs is None:
-                costs = [json.loads(p.read_text())["evaluate_s"] for p in (work / "layout-cache").glob("*.json")]
+                cached = [json.loads(p.read_text()) for p in (work / "layout-cache").glob("*.json")]
+                costs = [c["evaluate_s"] for c in cached if "evaluate_s" in c]  # the plate's plans are cached there too
             print(f"{mode:>7}: {wall:7.1f} s wall, {summary['candidates']} candidates on {summary['where']}; "
                   f"plate {summary['build_time_h']:.3f} h predicted, order {','.join(summary['order'])}; "
                   f"load average {os.getloadavg()[0]:.2f}")
