@@ -247,7 +247,6 @@ class _Cells:
     def objective(self, w, p) -> tuple[float, np.ndarray]:
         X, *_, obj = self._cells(w, p)
         track_a, track_w, buffer_w, dpower_w, energy_w, const = obj
-        n_l, m = self.n_l, self.m
         uu = w[:self.o_d]
         err = track_a * X[:, 0] - 1.0 / TRACK_UNIT
         over = np.maximum(err, 0.0)
@@ -551,19 +550,21 @@ class StackProblem:
         solver = self._solver(time_limit_s, warm=warm, max_iter=DUAL_START_MAX_ITER if estimated else None)
         res = solver(**args)
         stats = solver.stats()
-        if estimated and not stats.get("success", False):
+
+        def again_cold(barrier: str = "adaptive"):
+            """Solve once more from w0 without multipliers, in the time left; iterations summed."""
             left = None if time_limit_s is None else max(time_limit_s - (time.perf_counter() - t0), 1e-3)
-            solver = self._solver(left)
-            res = solver(**{k: v for k, v in args.items() if k not in ("lam_g0", "lam_x0")})
-            stats = {**solver.stats(), "iter_count": solver.stats().get("iter_count", 0) + stats.get("iter_count", 0)}
+            cold = self._solver(left, barrier=barrier)
+            out = cold(**{k: v for k, v in args.items() if k not in ("lam_g0", "lam_x0")})
+            return out, {**cold.stats(), "iter_count": cold.stats().get("iter_count", 0) + stats.get("iter_count", 0)}
+
+        if estimated and not stats.get("success", False):
+            res, stats = again_cold()
         if stats.get("return_status") == "Maximum_Iterations_Exceeded":
             # Far from the optimum the Hessian can be indefinite (a plate whose T_ref some parts
             # cannot reach): the adaptive barrier rule then crawls to the iteration limit, where
             # the monotone rule, from a cold start, converges (docs/benchmarks.md).
-            left = None if time_limit_s is None else max(time_limit_s - (time.perf_counter() - t0), 1e-3)
-            solver = self._solver(left, barrier="monotone")
-            res = solver(**{k: v for k, v in args.items() if k not in ("lam_g0", "lam_x0")})
-            stats = {**solver.stats(), "iter_count": solver.stats().get("iter_count", 0) + stats.get("iter_count", 0)}
+            res, stats = again_cold("monotone")
         w = np.asarray(res["x"]).ravel()
         # IPOPT's interior point stays a hair inside its bounds (or past them by its tolerance):
         # the plan states powers in the window and dwells >= 0, and no dwell of a microsecond.
@@ -582,9 +583,9 @@ class StackProblem:
         }
 
 
-# The share of the plate's layers (and at least how many) whose pause may change between two outer
-# solves for the second to start warm near the first's optimum; above it, the warm start begins from IPOPT's default
-# barrier (measured: docs/benchmarks.md, "Plates: the outer solves' warm starts").
+# The share of the plate's layers (and at least how many) whose pause may change between two
+# outer solves for the second to start warm near the first's optimum; above it, the warm start
+# begins from IPOPT's default barrier (docs/benchmarks.md, "Plates: the outer solves' warm starts").
 FAR_PAUSE_SHARE, FAR_PAUSE_LAYERS = 0.01, 20
 
 # IPOPT's iterations from a start with estimated multipliers before it is solved cold instead:

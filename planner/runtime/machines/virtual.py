@@ -93,10 +93,13 @@ class VirtualMachine:
 
     @contextmanager
     def _watching(self, interrupt):
-        """The plate asks ``interrupt`` while it is stepped inside the block."""
+        """The plate asks ``interrupt`` while it is stepped inside the block; a stop it sees is
+        LayerInterrupted."""
         self.plate.stop_check = interrupt
         try:
             yield
+        except Interrupted:
+            raise LayerInterrupted() from None
         finally:
             self.plate.stop_check = None
 
@@ -104,15 +107,12 @@ class VirtualMachine:
         if self._power is None:
             raise MachineError("virtual machine: no power set before the layer")
         t0 = self.plate.time_s
-        try:
-            with self._watching(interrupt):
-                for part in self.order:
-                    if self.plate.layers_done(part) < self.plate.n_layers(part):
-                        self.plate.expose(part, float(self._power[part]), self.support_power_w)
-                t1 = self.plate.time_s
-                self.plate.recoat(self.latencies.recoat_s)
-        except Interrupted:
-            raise LayerInterrupted() from None
+        with self._watching(interrupt):
+            for part in self.order:
+                if self.plate.layers_done(part) < self.plate.n_layers(part):
+                    self.plate.expose(part, float(self._power[part]), self.support_power_w)
+            t1 = self.plate.time_s
+            self.plate.recoat(self.latencies.recoat_s)
         self._layer += 1
         self._seq = 0
         return LayerDone(self._layer, t0, t1, self.plate.time_s)
@@ -125,7 +125,7 @@ class VirtualMachine:
             try:
                 with self._watching(interrupt):
                     self.plate.wait(float(seconds))
-            except Interrupted:
+            except LayerInterrupted:
                 return False
         return True
 
