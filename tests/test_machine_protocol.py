@@ -95,16 +95,21 @@ def test_closed_loop_through_the_subprocess_equals_in_process_and_resumes(ws):
 def test_the_served_machine_takes_the_runs_seed(tmp_path, examples_dir, stl, t_ref, plan):
     """The transport changes nothing: `planner run --seed 2` through `planner machine virtual`
     given no --seed of its own (the seed travels with the job's start) journals the build in
-    process, layer for layer (issue 17 item 2: 27.31 against 27.25 min before)."""
+    process, layer for layer (issue 17 item 2: 27.31 against 27.25 min before). The totem's first
+    300 layers: the buffer, the rise and the cooling dwells, where the seed's noise shows from
+    the first snapshot on."""
     w = str(tmp_path)
     assert runner.invoke(app, ["slice", str(examples_dir / stl), "--work", w]).exit_code == 0
     if plan:
         assert runner.invoke(app, ["optimize", "--t-ref", t_ref, "--work", w]).exit_code == 0
     ws = Workspace(tmp_path)
     t = {"": 893.15 if t_ref == "620C" else 923.15}
-    start_run(ws, Config(), "defaults", RunOptions("closed-loop", seed=2, t_ref_k=t, run_id="in"))
-    start_run(ws, Config(), "defaults", RunOptions("closed-loop", seed=2, t_ref_k=t, run_id="ex", machine=served(ws)))
+    cut = 300 if stl == "totem.stl" else None
+    start_run(ws, Config(), "defaults", RunOptions("closed-loop", seed=2, t_ref_k=t, run_id="in", max_layers=cut))
+    start_run(ws, Config(), "defaults", RunOptions("closed-loop", seed=2, t_ref_k=t, run_id="ex", machine=served(ws),
+                                                   max_layers=cut))
     a, b = dump(ws, "in"), dump(ws, "ex")
+    assert len(a["layers"]) == (cut or len(a["layers"])) and any(r[7] == "cooling" for r in a["part_layers"])
     for key in ("layers", "part_layers", "snapshots"):
         assert a[key] == b[key], key
 

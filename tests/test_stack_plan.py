@@ -279,3 +279,40 @@ def test_estimated_multipliers_are_ipopts_at_its_optimum():
     bound = (np.abs(sol["lam_x"][:n_ud]) > 1e-3 * scale) & (lbx[:n_ud] < ubx[:n_ud])
     assert bound.sum() > 10
     assert np.allclose(lam_x[:n_ud][bound], sol["lam_x"][:n_ud][bound], rtol=1e-3, atol=1e-6 * scale)
+
+
+def _plain_objective(pl: sp.StackPlate, traj: st.PlateTrajectory, power_w) -> float:
+    """The module's objective written plainly (plain_nlp's f) at a plan and its trajectory."""
+    import casadi as ca
+
+    x0 = np.array([s[0] for s in traj.states_k])
+    n_p = pl.shape[0]
+    z, f, _ = plain_nlp(pl, np.zeros((sp._n_coef(pl.n_nodes), n_p * (pl.shape[1] - 1))), x0, Weights())
+    return float(ca.Function("f", [z], [f])(sp.initial_guess(pl, traj, power_w, BOUNDS)))
+
+
+def test_unsettled_solves_keep_the_plan_best_on_the_exact_model(monkeypatch):
+    """Where the outer solves stop before they settle, the plan kept is the one of least
+    objective on the exact model (the plain formulation's objective at each solve's plan and its
+    exact simulation), not merely the last; a settled loop keeps its last plan."""
+    pl = plate()
+    plans = []
+    real = sp.StackProblem.solve
+
+    def spy(self, *args, **kw):
+        res = real(self, *args, **kw)
+        plans.append((res["power_w"].copy(), res["idt_s"].copy()))
+        return res
+
+    monkeypatch.setattr(sp.StackProblem, "solve", spy)
+    sol = sp.plan_stack(pl, BOUNDS, Weights(), max_outer=3, tol_k=1e-9)  # tol_k: never settles
+    assert sol["outer"] == len(plans) == 3
+    exact = [_plain_objective(pl, pl.simulate(p, idt_s=d), p) for p, d in plans]
+    best = int(np.argmin(exact))
+    assert sol["kept"] == best + 1
+    np.testing.assert_array_equal(sol["power_w"], plans[best][0])
+    assert _plain_objective(pl, sol["traj"], sol["power_w"]) == pytest.approx(exact[best], rel=1e-12)
+    plans.clear()
+    settled = sp.plan_stack(pl, BOUNDS, Weights())
+    assert settled["kept"] == settled["outer"] == len(plans)
+    np.testing.assert_array_equal(settled["power_w"], plans[-1][0])

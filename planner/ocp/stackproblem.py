@@ -494,17 +494,9 @@ class StackProblem:
             self._solvers[key] = _Buffered(ca.nlpsol("stack_plan", "ipopt", self._nlp, opts), self._cells_eval)
         return self._solvers[key]
 
-    def solve(self, plate: StackPlate, coef: np.ndarray, bounds: Bounds, weights: Weights, x0_states: np.ndarray,
-              w0: np.ndarray, lam_g0=None, lam_x0=None, time_limit_s: float | None = None, hold=None,
-              estimate_duals: bool = False, far: bool = False) -> dict:
-        """Solve for coefficients ``coef`` (:func:`cell_coefficients`) from the start states
-        x0_states (P, nn) [K] and the initial guess w0 ([u, d, X] scaled). ``hold`` (N,) bool:
-        layers whose power should stay the layer before's (their power step weighs HOLD_WEIGHT
-        times more: the coefficients assume no pause there). Without multipliers,
-        ``estimate_duals`` starts IPOPT warm from w0 with multipliers estimated there
-        (:meth:`_Cells.duals`) for at most DUAL_START_MAX_ITER iterations; if that does not
-        succeed, it is solved again cold. ``far``: the multipliers are of a problem whose
-        coefficients have changed much since (a warm start from the default barrier)."""
+    def _parameters(self, plate: StackPlate, coef: np.ndarray, bounds: Bounds, weights: Weights,
+                    x0_states: np.ndarray, hold=None) -> np.ndarray:
+        """The NLP's parameter vector: start states, cell coefficients, the objective's weights."""
         n_p, n_l = self.shape
         m = n_l - 1
         span = bounds.power_max_w - bounds.power_min_w
@@ -525,8 +517,12 @@ class StackProblem:
         energy_w = (weights.energy * np.where(act, plate.exposure_s, 0.0) * span / ENERGY_UNIT_J).ravel()
         const0 = float(weights.energy * np.sum(np.where(act, plate.exposure_s, 0.0)) * bounds.power_min_w / ENERGY_UNIT_J)
         const = np.array([const0, weights.idt * IDT_SCALE_S])
-        p = np.concatenate([(np.asarray(x0_states, float) / T_SCALE_K).T.ravel(order="F"), coef.ravel(order="F"),
-                            track_a, track_w, buffer_w, dpower_w, energy_w, const])
+        return np.concatenate([(np.asarray(x0_states, float) / T_SCALE_K).T.ravel(order="F"), coef.ravel(order="F"),
+                               track_a, track_w, buffer_w, dpower_w, energy_w, const])
+
+    def _bounds(self, plate: StackPlate, bounds: Bounds) -> tuple[np.ndarray, np.ndarray]:
+        """The decision vector's bounds (scaled): the power window, the dwell, the states' box."""
+        span = bounds.power_max_w - bounds.power_min_w
         lbx = np.concatenate([np.zeros(self.n_u), np.zeros(self.n_d), np.full(self.n_x, 0.1)])
         ubx = np.concatenate([np.ones(self.n_u), np.full(self.n_d, bounds.max_idt_s / IDT_SCALE_S), np.full(self.n_x, 3.0)])
         u_nom = (bounds.power_nominal_w - bounds.power_min_w) / span
@@ -536,8 +532,32 @@ class StackProblem:
             ubx[self.n_u: self.n_u + self.n_d] = 0.0
         ubx[self.n_u + self.n_d - 1] = 0.0  # nothing follows the last layer's dwell
         # a cell without a layer: its power does not matter
-        idle = ~act.ravel()
+        idle = ~plate.active.ravel()
         lbx[: self.n_u][idle] = ubx[: self.n_u][idle] = u_nom
+        return lbx, ubx
+
+    def plan_objective(self, plate: StackPlate, traj: st.PlateTrajectory, power_w, bounds: Bounds,
+                       weights: Weights) -> float:
+        """The objective of a plan (power (P, N) [W], ``traj.idt_s``) on its trajectory ``traj`` of
+        the exact model: the NLP's objective with the model's states in place of the NLP's."""
+        x0 = np.array([traj.states_k[j][0] for j in range(self.shape[0])])
+        coef = np.zeros(_n_coef(self.nn) * self.n_x // self.nn)
+        p = self._parameters(plate, coef, bounds, weights, x0)
+        return self._cells_eval.objective(initial_guess(plate, traj, power_w, bounds), p)[0]
+
+    def solve(self, plate: StackPlate, coef: np.ndarray, bounds: Bounds, weights: Weights, x0_states: np.ndarray,
+              w0: np.ndarray, lam_g0=None, lam_x0=None, time_limit_s: float | None = None, hold=None,
+              estimate_duals: bool = False, far: bool = False) -> dict:
+        """Solve for coefficients ``coef`` (:func:`cell_coefficients`) from the start states
+        x0_states (P, nn) [K] and the initial guess w0 ([u, d, X] scaled). ``hold`` (N,) bool:
+        layers whose power should stay the layer before's (their power step weighs HOLD_WEIGHT
+        times more: the coefficients assume no pause there). Without multipliers,
+        ``estimate_duals`` starts IPOPT warm from w0 with multipliers estimated there
+        (:meth:`_Cells.duals`) for at most DUAL_START_MAX_ITER iterations; if that does not
+        succeed, it is solved again cold. ``far``: the multipliers are of a problem whose
+        coefficients have changed much since (a warm start from the default barrier)."""
+        p = self._parameters(plate, coef, bounds, weights, x0_states, hold)
+        lbx, ubx = self._bounds(plate, bounds)
         w0 = np.clip(w0, lbx, ubx)
         t0 = time.perf_counter()
         args = dict(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
@@ -566,6 +586,8 @@ class StackProblem:
             # the monotone rule, from a cold start, converges (docs/benchmarks.md).
             res, stats = again_cold("monotone")
         w = np.asarray(res["x"]).ravel()
+        n_p, n_l = self.shape
+        m, span = n_l - 1, bounds.power_max_w - bounds.power_min_w
         # IPOPT's interior point stays a hair inside its bounds (or past them by its tolerance):
         # the plan states powers in the window and dwells >= 0, and no dwell of a microsecond.
         u = np.clip(w[: self.n_u], 0.0, 1.0).reshape(n_p, n_l)
@@ -648,6 +670,20 @@ def nlp_trajectory(plate: StackPlate, sol: dict, x0: np.ndarray) -> st.PlateTraj
     return st.PlateTrajectory(ilt, nan, nan.copy(), sol["idt_s"], fused, states)
 
 
+def _start(plate: StackPlate, bounds: Bounds, swept: bool, start_power_w, start_idt_s):
+    """The outer solves' first reference: (its exact trajectory, its powers (P, N) [W])."""
+    n_p, n_l = plate.shape
+    if swept:
+        ref = plate.switched(bounds)
+        return ref, ref.power_w.T.copy()
+    if start_power_w is None:
+        power = np.full((n_p, n_l), bounds.power_nominal_w)
+        return plate.simulate(power, t_ref=not bounds.no_dwell, max_idt_s=bounds.max_idt_s,
+                              idt_s=np.zeros(n_l) if bounds.no_dwell else None), power
+    power = np.asarray(start_power_w, float)
+    return plate.simulate(power, idt_s=np.asarray(start_idt_s, float)), power
+
+
 def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s=None, max_outer: int = 6,
                tol_k: float = 1.0, start_power_w=None, start_idt_s=None, max_iter: int = 300) -> dict:
     """Plan a plate with the stack model: the NLP along a reference trajectory, re-taken along its
@@ -659,24 +695,17 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
     (:meth:`StackPlate.switched`; with the power fixed, the cooling mode at nominal power): its
     trajectory is the first reference, taken without the machine's pauses as the rule ran.
     ``time_limit_s``
-    bounds all solves together; a solve that fails after one that succeeded leaves the plan of
-    the one that succeeded. Returns the last (successful) solve's result with ``traj`` (the exact simulation of the plan), ``start`` (the start's
-    exact trajectory), ``outer`` (solves made) and ``drift_k`` (the largest difference between
-    the NLP's ILT and the exact model's).
+    bounds all solves together. Where the solves settle, the last one's plan is kept; where they
+    do not (they cycle over the pauses, run out of solves, or a later one fails), the successful
+    plan with the least objective on the exact model (:meth:`StackProblem.plan_objective`).
+    Returns the kept solve's result with ``traj`` (the exact simulation of the plan), ``start``
+    (the start's exact trajectory), ``outer`` (solves made), ``kept`` (which of them, 1-based)
+    and ``drift_k`` (the largest difference between the NLP's ILT and the exact model's).
     """
     n_p, n_l = plate.shape
     problem = cached_stack_problem(n_p, n_l, plate.n_nodes, max_iter)
     swept = start_power_w is None and not bounds.fix_power
-    if swept:
-        ref = plate.switched(bounds)
-        power = ref.power_w.T.copy()
-    elif start_power_w is None:
-        power = np.full((n_p, n_l), bounds.power_nominal_w)
-        ref = plate.simulate(power, t_ref=not bounds.no_dwell, max_idt_s=bounds.max_idt_s,
-                             idt_s=np.zeros(n_l) if bounds.no_dwell else None)
-    else:
-        power = np.asarray(start_power_w, float)
-        ref = plate.simulate(power, idt_s=np.asarray(start_idt_s, float))
+    ref, power = _start(plate, bounds, swept, start_power_w, start_idt_s)
     start = ref
     x0 = np.array([ref.states_k[j][0] for j in range(n_p)])
     span = bounds.power_max_w - bounds.power_min_w
@@ -691,6 +720,9 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
     hold = None
     assumed = None  # the pauses the last solve assumed
     best = None  # the last solve that succeeded: a later one that fails (its time ran out) falls back to it
+    # the successful solves' plans on the exact model: (its objective there, outer, solve, trajectory)
+    tried = []
+    settled = False
     t_start = time.perf_counter()
     for outer in range(1, max_outer + 1):
         pauses = plate.pauses(power) if outer > 1 or not swept else np.zeros(n_l)
@@ -716,14 +748,23 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
         history.append((sol["iterations"], round(moved, 3), round(sol["solve_s"], 3)))
         # Settled when the trajectory stops moving and the plan pauses where the solve assumed
         # (a pause assumed and dropped is off by its cooling: a two-part plate by 15 K).
+        settled = sol["success"] and moved <= tol_k and same_pauses
         if sol["success"]:
             best = sol
-        if not sol["success"] or (moved <= tol_k and same_pauses):
+            exact = plate.simulate(sol["power_w"], idt_s=sol["idt_s"])
+            tried.append((problem.plan_objective(plate, exact, sol["power_w"], bounds, weights), outer, sol, exact))
+        if not sol["success"] or settled:
             break
         ref, power = new, sol["power_w"]
         w0, lam_g, lam_x = sol["w"], sol["lam_g"], sol["lam_x"]
-    traj = plate.simulate(sol["power_w"], idt_s=sol["idt_s"])
+    if not settled and tried:
+        # The solves did not settle (they cycle over the pauses, or ran out of solves): their plans
+        # are ranked on the exact model, where each is what the machine would see.
+        _, kept, sol, traj = min(tried, key=lambda t: (t[0], -t[1]))
+    else:
+        kept = outer
+        traj = tried[-1][3] if tried and tried[-1][2] is sol else plate.simulate(sol["power_w"], idt_s=sol["idt_s"])
     drift = float(np.nanmax(np.abs(np.where(plate.active, traj.ilt_k.T - sol["ilt_k"], 0.0))))
-    sol.update(traj=traj, start=start, outer=outer, drift_k=drift, build_s=problem.build_s, solve_s=total_solve,
+    sol.update(traj=traj, start=start, outer=outer, kept=kept, drift_k=drift, build_s=problem.build_s, solve_s=total_solve,
                history=history)
     return sol

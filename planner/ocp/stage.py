@@ -201,6 +201,11 @@ def _metrics(plate: Plate, data: PlateData, cfg: Config, power: np.ndarray, idt:
     }
 
 
+def _kept(res: dict) -> str:
+    """", kept the Nth" where the outer solves did not settle on their last plan."""
+    return "" if res["kept"] == res["outer"] else f", kept solve {res['kept']}"
+
+
 def _retry_hint(warm: bool) -> str:
     """The flags that may get a failed solve past its failure; --cold first when it started from the
     workspace's previous plan (a plan for another T_ref can be a start IPOPT does not leave)."""
@@ -450,7 +455,7 @@ def _solve_stack(workspace: Workspace, table: LayerTable, plate: Plate, data: Pl
     pre[~plate.active] = data.ilt0_k[0]
     sol = Solution(res["power_w"], res["idt_s"], ilt, res["objective"], res["status"], res["success"], res["iterations"],
                    res["solve_s"], res["build_s"], res["w"], res["lam_x"], res["lam_g"],
-                   solver=f"ipopt (stack model, {res['outer']} solve(s), NLP vs model {res['drift_k']:.2f} K)")
+                   solver=f"ipopt (stack model, {res['outer']} solve(s){_kept(res)}, NLP vs model {res['drift_k']:.2f} K)")
     # The paper's rule on the same model: nominal power, the cooling mode's dwell.
     power = np.full(plate.shape, cfg.process.power_nominal_w)
     rule = sp.simulate(
