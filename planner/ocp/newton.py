@@ -87,7 +87,7 @@ class ActiveSetNewton:
 
         fns = problem.derivative_functions()
         self.max_iter = max_iter
-        n_x, n_g, n_p = problem.n_x, problem.n_g, problem._n_par
+        n_x, n_g, n_p = problem.n_x, problem.n_g, problem.n_par
         self.n_x, self.n_g = n_x, n_g
         for name, fn, i in (("gradient", fns["grad_f"], 1), ("constraints", fns["jac_g"], 0)):
             if not fn.sparsity_out(i).is_dense():
@@ -158,11 +158,30 @@ class ActiveSetNewton:
         if not np.shares_memory(self._flat, self._ab):
             raise AssertionError("band storage view")
 
+    def _factor_and_solve(self, vals, lo, hi, rhs):
+        """The Newton step of the reduced KKT system (band values ``vals``, held rows ``lo``/``hi``
+        as unit rows): (step, LAPACK info, whether its inertia is a minimum's, factorizations)."""
+        from scipy.linalg.lapack import dgbsv
+
+        # det = (-1)^(row swaps) prod diag(U) is the reduced KKT matrix's (a held row is a unit
+        # row); at a minimum its inertia is (free, n_g, 0), so its sign is (-1)^n_g. A wrong sign
+        # is an odd number of directions of negative curvature: as IPOPT does, the free
+        # variables' Hessian is then shifted by delta I.
+        for tries, delta in enumerate(_DELTAS, start=1):
+            ab, flat = self._ab, self._flat
+            ab.fill(0.0)
+            flat[self._pos] = vals
+            flat[self._diag_pos] += lo + hi + delta * (1.0 - lo - hi)
+            lu, piv, step, info = dgbsv(self.lower, self.upper, ab, rhs, overwrite_ab=1, overwrite_b=0)
+            flips = np.count_nonzero(lu[self.lower + self.upper] < 0) + np.count_nonzero(piv != self._piv_id)
+            minimum = info == 0 and flips % 2 == self.n_g % 2
+            if minimum:
+                break
+        return step, info, minimum, tries
+
     def solve(self, x0: np.ndarray, lam_g0: np.ndarray, p: np.ndarray, lbx: np.ndarray,
               ubx: np.ndarray) -> NewtonResult:
         """Newton from (x0, lam_g0) for parameters p within [lbx, ubx], all scaled as the NLP."""
-        from scipy.linalg.lapack import dgbsv
-
         t0 = time.perf_counter()
         self.lbx[:], self.ubx[:], self.nlp_par[:] = lbx, ubx, p
         n_c = self.n_x - self.n_g
@@ -209,21 +228,8 @@ class ActiveSetNewton:
                 rhs = self._rhs
                 rhs[self._rank_x] = rhs_x
                 rhs[self._rank_g] = rhs_g
-                # det = (-1)^(row swaps) prod diag(U) is the reduced KKT matrix's (a held row is
-                # a unit row); at a minimum its inertia is (free, n_g, 0), so its sign is
-                # (-1)^n_g. A wrong sign is an odd number of directions of negative curvature:
-                # as IPOPT does, the free variables' Hessian is then shifted by delta I.
-                for delta in _DELTAS:
-                    ab, flat = self._ab, self._flat
-                    ab.fill(0.0)
-                    flat[self._pos] = vals
-                    flat[self._diag_pos] += lo + hi + delta * (1.0 - lo - hi)
-                    lu, piv, step, info = dgbsv(self.lower, self.upper, ab, rhs, overwrite_ab=1, overwrite_b=0)
-                    factorizations += 1
-                    flips = np.count_nonzero(lu[self.lower + self.upper] < 0) + np.count_nonzero(piv != self._piv_id)
-                    minimum = info == 0 and flips % 2 == self.n_g % 2
-                    if minimum:
-                        break
+                step, info, minimum, tries = self._factor_and_solve(vals, lo, hi, rhs)
+                factorizations += tries
                 if info != 0:
                     status = "singular KKT matrix"
                     break

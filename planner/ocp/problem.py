@@ -271,6 +271,68 @@ class _Call:
         return {k: v.copy() for k, v in self.res.items()}, self.bound.buffer.stats()
 
 
+def _assembled(ca, n_p: int, n_l: int, dz, h_cell, pairs, step_h, track_h):
+    """The defects' Jacobian and the Lagrangian's Hessian (upper triangle) as sparse MX from the
+    cells' derivatives (:func:`_cell_blocks`): ``dz`` the defect's derivatives by (x, u, d) per
+    defect, ``h_cell`` the second derivatives of lam_g' g for the cell pairs ``pairs``, and the
+    objective's: ``step_h`` (n_s,) the power steps' sigma * weight, ``track_h`` (n_s,) the
+    tracking's sigma * weight * factor^2 (each times 2 here)."""
+    m = n_l - 1
+    n_s, o_d = n_p * m, n_p * n_l
+    o_x = o_d + n_l
+    n_x = o_x + n_s
+    pp, kk = np.repeat(np.arange(n_p), m), np.tile(np.arange(m), n_p)
+    j = np.arange(n_s)
+    cell = pp * n_l + kk
+    var = (o_x + j - 1, cell, o_d + kk)  # variable index of the cell's (x, u, d); no x at k = 0
+    has_x = kk >= 1
+    sel = np.nonzero(has_x)[0]
+    jac = _sparse(ca, np.r_[j, j, sel, j], np.r_[var[1], var[2], var[0][sel], o_x + j],
+                  ca.vertcat(dz[1], dz[2], dz[0][sel.tolist()], -ca.DM.ones(n_s)), (n_s, n_x))
+    rows, cols, vals, sign = [], [], [], []
+    for h, (a, b) in zip(h_cell, pairs):
+        keep = has_x if 0 in (a, b) else np.ones(n_s, bool)
+        rows.append(np.minimum(var[a][keep], var[b][keep]))
+        cols.append(np.maximum(var[a][keep], var[b][keep]))
+        vals.append(h if keep.all() else h[np.nonzero(keep)[0].tolist()])
+        sign.append(np.ones(int(keep.sum())))
+    # The objective: the power steps tridiagonal, the tracking on the states' diagonal.
+    for r, cl, sg in ((cell + 1, cell + 1, 1.0), (cell, cell, 1.0), (cell, cell + 1, -1.0)):
+        rows.append(r)
+        cols.append(cl)
+        vals.append(2 * step_h)
+        sign.append(np.full(n_s, sg))
+    rows.append(o_x + j)
+    cols.append(o_x + j)
+    vals.append(2 * track_h)
+    sign.append(np.ones(n_s))
+    hess = _sparse(ca, np.concatenate(rows), np.concatenate(cols), ca.vertcat(*vals), (n_x, n_x), np.concatenate(sign))
+    return jac, hess
+
+
+def _base_options(grad_f, jac_g, hess_lag, max_iter: int) -> dict:
+    """IPOPT's options for the plate NLP, with its assembled derivative functions."""
+    return {
+        "ipopt.print_level": 0,
+        "ipopt.sb": "yes",
+        "print_time": False,
+        "calc_lam_p": False,  # sensitivities to the parameters are not used; they cost a second build
+        "no_nlp_grad": True,  # nor is the Lagrangian's gradient (IPOPT returns lam_x)
+        "grad_f": grad_f,
+        "jac_g": jac_g,
+        "hess_lag": hess_lag,
+        "ipopt.tol": 1e-8,
+        "ipopt.acceptable_tol": 1e-6,
+        "ipopt.max_iter": max_iter,
+        "ipopt.mu_strategy": "adaptive",
+        "ipopt.bound_mult_init_method": "mu-based",
+        # IPOPT still refines a solve whose residual is too large; the one refinement it
+        # forced on every solve cost 10-13 % of the CPU time of a solve (totem, 4 totems),
+        # with the same iterations on every case of benchmarks/optimize.py.
+        "ipopt.min_refinement_steps": 0,
+    }
+
+
 class PlateProblem:
     """The NLP for a plate of a given shape, built once; :meth:`solve` takes the data.
 
@@ -350,61 +412,17 @@ class PlateProblem:
                                     for p in range(n_p)]),
             const[1] * ca.DM.ones(n_l), 2 * track_w * track_a * err)
 
-        pp, kk = np.repeat(np.arange(n_p), m), np.tile(np.arange(m), n_p)
-        j = np.arange(n_s)
-        cell = pp * n_l + kk
-        var = (o_x + j - 1, cell, o_d + kk)  # variable index of the cell's (x, u, d); no x at k = 0
-        has_x = kk >= 1
-        sel = np.nonzero(has_x)[0]
-        jac = _sparse(ca, np.r_[j, j, sel, j], np.r_[var[1], var[2], var[0][sel], o_x + j],
-                      ca.vertcat(dz[1], dz[2], dz[0][sel.tolist()], -ca.DM.ones(n_s)), (n_s, n_x))
+        jac, hess = _assembled(ca, n_p, n_l, dz, h_cell, pairs, sigma * dpower_w, sigma * track_w * track_a * track_a)
 
-        rows, cols, vals, sign = [], [], [], []
-        for h, (a, b) in zip(h_cell, pairs):
-            keep = has_x if 0 in (a, b) else np.ones(n_s, bool)
-            rows.append(np.minimum(var[a][keep], var[b][keep]))
-            cols.append(np.maximum(var[a][keep], var[b][keep]))
-            vals.append(h if keep.all() else h[np.nonzero(keep)[0].tolist()])
-            sign.append(np.ones(int(keep.sum())))
-        # The objective: the power steps tridiagonal, the tracking on the states' diagonal.
-        h_step = 2 * sigma * dpower_w
-        for r, cl, sg in ((cell + 1, cell + 1, 1.0), (cell, cell, 1.0), (cell, cell + 1, -1.0)):
-            rows.append(r)
-            cols.append(cl)
-            vals.append(h_step)
-            sign.append(np.full(n_s, sg))
-        rows.append(o_x + j)
-        cols.append(o_x + j)
-        vals.append(2 * sigma * track_w * track_a * track_a)
-        sign.append(np.ones(n_s))
-        hess = _sparse(ca, np.concatenate(rows), np.concatenate(cols), ca.vertcat(*vals), (n_x, n_x),
-                       np.concatenate(sign))
-
-        self._opts_base = {
-            "ipopt.print_level": 0,
-            "ipopt.sb": "yes",
-            "print_time": False,
-            "calc_lam_p": False,  # sensitivities to the parameters are not used; they cost a second build
-            "no_nlp_grad": True,  # nor is the Lagrangian's gradient (IPOPT returns lam_x)
-            "grad_f": ca.Function("nlp_grad_f", [xv, pv], [objective, grad]),
-            "jac_g": ca.Function("nlp_jac_g", [xv, pv], [nxt - x, jac]),
-            "hess_lag": ca.Function("nlp_hess_l", [xv, pv, sigma, lam_g], [hess]),
-            "ipopt.tol": 1e-8,
-            "ipopt.acceptable_tol": 1e-6,
-            "ipopt.max_iter": max_iter,
-            "ipopt.mu_strategy": "adaptive",
-            "ipopt.bound_mult_init_method": "mu-based",
-            # IPOPT still refines a solve whose residual is too large; the one refinement it
-            # forced on every solve cost 10-13 % of the CPU time of a solve (totem, 4 totems),
-            # with the same iterations on every case of benchmarks/optimize.py.
-            "ipopt.min_refinement_steps": 0,
-        }
+        self._opts_base = _base_options(ca.Function("nlp_grad_f", [xv, pv], [objective, grad]),
+                                        ca.Function("nlp_jac_g", [xv, pv], [nxt - x, jac]),
+                                        ca.Function("nlp_hess_l", [xv, pv, sigma, lam_g], [hess]), max_iter)
         self._nlp = {"x": xv, "p": pv, "f": objective, "g": gcon}
         self._solvers: dict[tuple, _Call] = {}
         self._newton = None  # planner.ocp.newton.ActiveSetNewton, built on first use
         self.n_x = n_x
         self.n_g = n_s
-        self._n_par = pv.numel()
+        self.n_par = pv.numel()  # parameters
         self._solver(False, None)  # build the default solver now, so build_s is honest
         self.build_s = time.perf_counter() - t0
 
@@ -443,7 +461,7 @@ class PlateProblem:
                     opts.update({"ipopt.tol": 1e-6, "ipopt.mu_strategy": "monotone"})
             if time_limit_s is not None:
                 opts["ipopt.max_wall_time"] = float(time_limit_s)
-            self._solvers[key] = _Call(ca.nlpsol("plan", "ipopt", self._nlp, opts), self.n_x, self.n_g, self._n_par)
+            self._solvers[key] = _Call(ca.nlpsol("plan", "ipopt", self._nlp, opts), self.n_x, self.n_g, self.n_par)
         return self._solvers[key]
 
     def _parameters(self, data: PlateData, weights: Weights, smooth: np.ndarray, c: LayerCoefficients) -> np.ndarray:
@@ -466,7 +484,7 @@ class PlateProblem:
         # Written piece by piece into one new vector (np.r_ / concatenate of eleven pieces cost
         # a quarter of a millisecond per MPC step); the padding cells get harmless coefficients.
         n_s, n_pad = n_p * (n_l - 1), self._n_pad
-        out = np.empty(self._n_par)
+        out = np.empty(self.n_par)
         at = 0
         for v in _scaled_coefficients(c, self.power_min_w, span):
             block = out[at: at + n_pad]

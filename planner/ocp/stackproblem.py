@@ -670,6 +670,20 @@ def nlp_trajectory(plate: StackPlate, sol: dict, x0: np.ndarray) -> st.PlateTraj
     return st.PlateTrajectory(ilt, nan, nan.copy(), sol["idt_s"], fused, states)
 
 
+def _kept(plate: StackPlate, tried: list, settled: bool, outer: int, sol: dict) -> tuple[int, dict, st.PlateTrajectory]:
+    """The outer solve whose plan is kept (1-based), its result and its exact trajectory: the last
+    where the solves settled; else the one of least objective on the exact model of ``tried``
+    ((objective, outer, result, trajectory) of each successful solve), the later one on a tie."""
+    if not settled and tried:
+        # Unsettled (cycling over the pauses, out of solves, or a later one failed): each plan is
+        # ranked where it is what the machine would see.
+        _, kept, sol, traj = min(tried, key=lambda t: (t[0], -t[1]))
+        return kept, sol, traj
+    if tried and tried[-1][2] is sol:
+        return outer, sol, tried[-1][3]
+    return outer, sol, plate.simulate(sol["power_w"], idt_s=sol["idt_s"])
+
+
 def _start(plate: StackPlate, bounds: Bounds, swept: bool, start_power_w, start_idt_s):
     """The outer solves' first reference: (its exact trajectory, its powers (P, N) [W])."""
     n_p, n_l = plate.shape
@@ -757,13 +771,7 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
             break
         ref, power = new, sol["power_w"]
         w0, lam_g, lam_x = sol["w"], sol["lam_g"], sol["lam_x"]
-    if not settled and tried:
-        # The solves did not settle (they cycle over the pauses, or ran out of solves): their plans
-        # are ranked on the exact model, where each is what the machine would see.
-        _, kept, sol, traj = min(tried, key=lambda t: (t[0], -t[1]))
-    else:
-        kept = outer
-        traj = tried[-1][3] if tried and tried[-1][2] is sol else plate.simulate(sol["power_w"], idt_s=sol["idt_s"])
+    kept, sol, traj = _kept(plate, tried, settled, outer, sol)
     drift = float(np.nanmax(np.abs(np.where(plate.active, traj.ilt_k.T - sol["ilt_k"], 0.0))))
     sol.update(traj=traj, start=start, outer=outer, kept=kept, drift_k=drift, build_s=problem.build_s, solve_s=total_solve,
                history=history)
