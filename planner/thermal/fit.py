@@ -180,6 +180,34 @@ def fit_log(
 
     Standard errors: sqrt(diag((J^T J)^-1) * SSR / (m - p)) from the Jacobian at the solution.
     """
+    first, last = _fit_range(residual, select, layers)
+    log = _of_parts(log, parts)
+    pairs = _layer_pairs(log, table, mat, first, last, residual)
+    scale = _Scale.of(pairs)
+    fits = {kind: _fit_kind(kind, pairs, scale, mat, residual) for kind in KINDS}
+    select = _physical(fits, select, pairs.a_fit, log, (first, last))
+    return FitResult(
+        fit_layers=(first, last),
+        residual=residual,
+        parts=tuple(log.parts),
+        part=log.part,
+        layer=log.layer,
+        area_m2=pairs.geo.area_m2,
+        ilt_k=log.ilt_k,
+        g_identified_w_per_k=pairs.g_id,
+        reason=pairs.reason,
+        in_fit=pairs.in_fit,
+        constant=fits["constant"],
+        area=fits["area"],
+        linear=fits["linear"],
+        mat=mat,
+        source=log.source,
+        selected=select,
+    )
+
+
+def _fit_range(residual: str, select: str, layers: tuple[int, int]) -> tuple[int, int]:
+    """(FIRST, LAST) of ``--layers``, once the residual, the selection and the range are checked."""
     if residual not in RESIDUALS:
         raise PlannerError(f"fit residual {residual!r}: expected one of {', '.join(RESIDUALS)}")
     if select not in SELECT:
@@ -187,11 +215,44 @@ def fit_log(
     first, last = int(layers[0]), int(layers[1])
     if first < 1 or last <= first:
         raise PlannerError(f"--layers {first}:{last}: need 1 <= FIRST < LAST (a fit needs at least one layer pair)")
-    if parts is not None:
-        missing = [p for p in parts if p not in log.parts]
-        if missing:
-            raise PlannerError(f"{log.source}: no part(s) {', '.join(missing)} in the log (parts: {', '.join(log.parts)})")
-        log = log.select_rows(np.isin(log.part, list(parts)))
+    return first, last
+
+
+def _of_parts(log: BuildLog, parts: list[str] | None) -> BuildLog:
+    """The log's rows of ``parts`` (all rows if None); a part the log does not hold is refused."""
+    if parts is None:
+        return log
+    missing = [p for p in parts if p not in log.parts]
+    if missing:
+        raise PlannerError(f"{log.source}: no part(s) {', '.join(missing)} in the log (parts: {', '.join(log.parts)})")
+    return log.select_rows(np.isin(log.part, list(parts)))
+
+
+@dataclass(frozen=True)
+class _LayerPairs:
+    """The log's layer pairs (k, k+1) of one part, identified, and those the least squares uses.
+
+    Per log row (n,): ``g_id`` [W/K] identified for the pair that starts there (NaN if none),
+    ``reason`` why it is NaN, ``in_fit`` whether the pair is fitted. Per fitted pair (the rows
+    ``f``): ``a_fit`` [m^2], ``args`` (ILT_k [K], ILT_k+1 [K], area [m^2], power [W], exposure
+    [s], off time [s]) and ``g_ok`` (its G_k was identified).
+    """
+
+    log: BuildLog
+    geo: object  # thermal.loggeometry's geometry of the log's rows
+    first: int
+    last: int
+    g_id: np.ndarray
+    reason: np.ndarray
+    in_fit: np.ndarray
+    f: np.ndarray
+    a_fit: np.ndarray
+    args: tuple
+    g_ok: np.ndarray
+
+
+def _layer_pairs(log: BuildLog, table, mat: ThermalConstants, first: int, last: int, residual: str) -> _LayerPairs:
+    """Step 1 of :func:`fit_log`: G_k of every consecutive pair of the log, and the pairs FIRST <= k < LAST."""
     geo = log_geometry(log, table)
     off = off_time_s(log.idt_s, mat, geo.other_laser_s)
     n = len(log)
@@ -208,116 +269,121 @@ def fit_log(
         spans = ", ".join(f"{p} {log.layer[log.part == p].min()}..{log.layer[log.part == p].max()}" for p in log.parts)
         raise PlannerError(f"{log.source}: --layers {first}:{last} holds no layer pair of the log (layers: {spans})")
     f = np.nonzero(in_fit)[0]
-    a_fit = geo.area_m2[f]
-    args = (log.ilt_k[f], log.ilt_k[f + 1], a_fit, log.power_w[f], geo.exposure_s[f], off[f])
+    args = (log.ilt_k[f], log.ilt_k[f + 1], geo.area_m2[f], log.power_w[f], geo.exposure_s[f], off[f])
     g_ok = np.isfinite(g_id[f])
     if residual == "g" and g_ok.sum() < 1:
         raise PlannerError(
             f"{log.source}: no layer pair in {first}:{last} has an identifiable G (e.g. {reason[f][0]}); "
             f"use the ILT residual or another range"
         )
+    return _LayerPairs(log, geo, first, last, g_id, reason, in_fit, f, args[2], args, g_ok)
 
-    # Scale the parameters to O(1): G_ref a typical conductance, A_ref a typical area.
-    g_ref = float(np.median(g_id[f][g_ok])) if g_ok.any() else 1e-3
-    g_ref = g_ref if g_ref > 0 else 1e-3
-    a_ref = float(np.median(a_fit))
 
-    def model_of(kind, u):
+@dataclass(frozen=True)
+class _Scale:
+    """The least squares' parameters scaled to O(1): ``g_ref`` [W/K] a typical conductance of the
+    fitted pairs, ``a_ref`` [m^2] a typical area."""
+
+    g_ref: float
+    a_ref: float
+
+    @classmethod
+    def of(cls, pairs: _LayerPairs) -> "_Scale":
+        g_ref = float(np.median(pairs.g_id[pairs.f][pairs.g_ok])) if pairs.g_ok.any() else 1e-3
+        g_ref = g_ref if g_ref > 0 else 1e-3
+        return cls(g_ref, float(np.median(pairs.a_fit)))
+
+    def model(self, kind: str, u: np.ndarray) -> ConductanceModel:
+        """The model of the scaled parameters ``u``."""
         if kind == "constant":
-            return ConductanceModel.constant(g_ref * u[0])
+            return ConductanceModel.constant(self.g_ref * u[0])
         if kind == "linear":
-            return ConductanceModel.linear(g_ref * u[0], g_ref / a_ref * u[1])
-        return ConductanceModel.area(g_ref * a_ref * u[0], g_ref * u[1])
+            return ConductanceModel.linear(self.g_ref * u[0], self.g_ref / self.a_ref * u[1])
+        return ConductanceModel.area(self.g_ref * self.a_ref * u[0], self.g_ref * u[1])
 
-    def design(kind):
+    def design(self, kind: str, a_m2: np.ndarray) -> np.ndarray:
+        """(n, p): G / g_ref = design @ u at the areas ``a_m2``."""
         if kind == "constant":
-            return np.ones((a_fit.size, 1))
+            return np.ones((a_m2.size, 1))
         if kind == "linear":
-            return np.column_stack([np.ones(a_fit.size), a_fit / a_ref])
-        return np.column_stack([a_ref / a_fit, np.ones(a_fit.size)])
+            return np.column_stack([np.ones(a_m2.size), a_m2 / self.a_ref])
+        return np.column_stack([self.a_ref / a_m2, np.ones(a_m2.size)])
 
-    fits = {}
-    for kind in KINDS:
-        X = design(kind)
-        if kind != "constant" and np.ptp(a_fit) <= 1e-9 * a_ref:
-            fits[kind] = _failed_fit(kind, n, f"all layers in the fit range have the same area; the {kind} model is not identifiable")
-            continue
-        if g_ok.sum() >= X.shape[1]:
-            u0, *_ = np.linalg.lstsq(X[g_ok], g_id[f][g_ok] / g_ref, rcond=None)
-        else:
-            u0 = np.array([1.0]) if kind == "constant" else (np.array([0.0, 1.0]) if kind == "area" else np.array([1.0, 0.0]))
-        if residual == "ilt":
-
-            def fun(u, X=X):
-                g = g_ref * (X @ u)
-                return layer_map(args[0], args[2], args[3], args[4], args[5], g, mat) - args[1]
-
-            m = f.size
-        else:
-            Xg, target = X[g_ok], g_id[f][g_ok] / g_ref
-
-            def fun(u, Xg=Xg, target=target):
-                return g_ref * (Xg @ u - target)
-
-            m = int(g_ok.sum())
-        if m < X.shape[1]:
-            fits[kind] = _failed_fit(kind, n, f"{m} residual(s) for {X.shape[1]} parameter(s) in {first}:{last}")
-            continue
-        with np.errstate(over="ignore", invalid="ignore"):
-            res = least_squares(fun, u0, method="lm", xtol=1e-14, ftol=1e-14, gtol=1e-14, max_nfev=2000)
-        u = res.x
-        r = res.fun
-        dof = m - u.size
-        se_u = np.full(u.size, np.nan)
-        if dof > 0 and np.all(np.isfinite(res.jac)):
-            jtj = res.jac.T @ res.jac
-            s2 = float(r @ r) / dof
-            try:
-                se_u = np.sqrt(np.abs(np.diag(np.linalg.inv(jtj))) * s2)
-            except np.linalg.LinAlgError:
-                pass
-        mdl = model_of(kind, u)
-        params = mdl.params
+    def se(self, kind: str, se_u: np.ndarray) -> dict[str, float]:
+        """The standard errors of the scaled parameters in the model's units."""
         if kind == "constant":
-            se = {"gamma": g_ref * se_u[0]}
-        elif kind == "linear":
-            se = {"beta": g_ref * se_u[0], "kappa": g_ref / a_ref * se_u[1]}
-        else:
-            se = {"alpha": g_ref * a_ref * se_u[0], "beta": g_ref * se_u[1]}
-        pred = predict_log_forward(log, geo, mdl, mat, first)
-        layer = log.layer
-        fits[kind] = ParamFit(
-            kind=kind,
-            params=params,
-            se=se,
-            ilt_pred_k=pred,
-            mape_pct=_mape(log.ilt_k, pred, layer > first),
-            mape_in_pct=_mape(log.ilt_k, pred, (layer > first) & (layer <= last)),
-            mape_out_pct=_mape(log.ilt_k, pred, layer > last),
-            rms_residual=float(np.sqrt(np.mean(r * r))),
-            n_residuals=m,
-            converged=bool(res.success and np.all(np.isfinite(u))),
-            message=str(res.message),
-        )
-    select = _physical(fits, select, a_fit, log, (first, last))
-    return FitResult(
-        fit_layers=(first, last),
-        residual=residual,
-        parts=tuple(log.parts),
-        part=log.part,
-        layer=log.layer,
-        area_m2=geo.area_m2,
-        ilt_k=log.ilt_k,
-        g_identified_w_per_k=g_id,
-        reason=reason,
-        in_fit=in_fit,
-        constant=fits["constant"],
-        area=fits["area"],
-        linear=fits["linear"],
-        mat=mat,
-        source=log.source,
-        selected=select,
+            return {"gamma": self.g_ref * se_u[0]}
+        if kind == "linear":
+            return {"beta": self.g_ref * se_u[0], "kappa": self.g_ref / self.a_ref * se_u[1]}
+        return {"alpha": self.g_ref * self.a_ref * se_u[0], "beta": self.g_ref * se_u[1]}
+
+
+def _fit_kind(kind: str, pairs: _LayerPairs, scale: _Scale, mat: ThermalConstants, residual: str) -> ParamFit:
+    """Steps 2 and 3 of :func:`fit_log` for one family: its least squares, its forward prediction."""
+    n, a_fit, g_ok = len(pairs.log), pairs.a_fit, pairs.g_ok
+    X = scale.design(kind, a_fit)
+    if kind != "constant" and np.ptp(a_fit) <= 1e-9 * scale.a_ref:
+        return _failed_fit(kind, n, f"all layers in the fit range have the same area; the {kind} model is not identifiable")
+    if g_ok.sum() >= X.shape[1]:
+        u0, *_ = np.linalg.lstsq(X[g_ok], pairs.g_id[pairs.f][g_ok] / scale.g_ref, rcond=None)
+    else:
+        u0 = np.array([1.0]) if kind == "constant" else (np.array([0.0, 1.0]) if kind == "area" else np.array([1.0, 0.0]))
+    fun, m = _residual_of(X, pairs, scale.g_ref, mat, residual)
+    if m < X.shape[1]:
+        return _failed_fit(kind, n, f"{m} residual(s) for {X.shape[1]} parameter(s) in {pairs.first}:{pairs.last}")
+    with np.errstate(over="ignore", invalid="ignore"):
+        res = least_squares(fun, u0, method="lm", xtol=1e-14, ftol=1e-14, gtol=1e-14, max_nfev=2000)
+    mdl = scale.model(kind, res.x)
+    pred = predict_log_forward(pairs.log, pairs.geo, mdl, mat, pairs.first)
+    ilt, layer, first, last = pairs.log.ilt_k, pairs.log.layer, pairs.first, pairs.last
+    return ParamFit(
+        kind=kind,
+        params=mdl.params,
+        se=scale.se(kind, _standard_errors(res, m)),
+        ilt_pred_k=pred,
+        mape_pct=_mape(ilt, pred, layer > first),
+        mape_in_pct=_mape(ilt, pred, (layer > first) & (layer <= last)),
+        mape_out_pct=_mape(ilt, pred, layer > last),
+        rms_residual=float(np.sqrt(np.mean(res.fun * res.fun))),
+        n_residuals=m,
+        converged=bool(res.success and np.all(np.isfinite(res.x))),
+        message=str(res.message),
     )
+
+
+def _residual_of(X: np.ndarray, pairs: _LayerPairs, g_ref: float, mat: ThermalConstants, residual: str):
+    """(residual function of the scaled parameters, its length m): the one-step ILT residual [K]
+    over every fitted pair, or the identified G residual [W/K] over those with a G_k."""
+    if residual == "ilt":
+        t0, t1, a, p, te, off = pairs.args
+
+        def fun(u):
+            g = g_ref * (X @ u)
+            return layer_map(t0, a, p, te, off, g, mat) - t1
+
+        return fun, pairs.f.size
+    Xg, target = X[pairs.g_ok], pairs.g_id[pairs.f][pairs.g_ok] / g_ref
+
+    def fun(u):
+        return g_ref * (Xg @ u - target)
+
+    return fun, int(pairs.g_ok.sum())
+
+
+def _standard_errors(res, m: int) -> np.ndarray:
+    """sqrt(diag((J^T J)^-1) * SSR / (m - p)) of the scaled parameters at the least squares' solution
+    ``res``; NaN without a degree of freedom, with a non-finite or a singular Jacobian."""
+    u, r = res.x, res.fun
+    dof = m - u.size
+    se_u = np.full(u.size, np.nan)
+    if dof > 0 and np.all(np.isfinite(res.jac)):
+        jtj = res.jac.T @ res.jac
+        s2 = float(r @ r) / dof
+        try:
+            se_u = np.sqrt(np.abs(np.diag(np.linalg.inv(jtj))) * s2)
+        except np.linalg.LinAlgError:
+            pass
+    return se_u
 
 
 def _physical(fits: dict[str, ParamFit], select: str, a_fit: np.ndarray, log: BuildLog, layers) -> str:
