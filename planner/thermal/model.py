@@ -703,8 +703,24 @@ def g_from_ilt_pair(
     t0, t1, a, p, te, off = (x.ravel() for x in arrs)
     n = t0.size
     g = np.full(n, np.nan)
-    reason = np.full(n, "", dtype=object)
     ambiguous = np.zeros(n, dtype=bool)
+    finite, reason = _input_reasons(t0, t1, a, p, te, off)
+    idx = np.nonzero(finite)[0]
+    if idx.size:
+        pairs = _IltPairs(*(x[idx] for x in (t0, t1, a, p, te, off)), mat)
+        br = _grid_brackets(pairs, g_min, g_max)
+        _bracket_dips(br, pairs)
+        sol = _refined_roots(br, pairs)
+        g[idx] = np.where(br.has, np.exp(sol), np.nan)
+        ambiguous[idx] = br.two
+        for k, why in _no_root_reasons(br, pairs.t1, g_min, g_max):
+            reason[idx[k]] = why
+    return Identified(g.reshape(shape), reason.reshape(shape), ambiguous.reshape(shape))
+
+
+def _input_reasons(t0, t1, a, p, te, off) -> tuple[np.ndarray, np.ndarray]:
+    """(n,) bool: the pairs whose inputs are finite with a positive area, and (n,) why not ("" where they are)."""
+    reason = np.full(t0.size, "", dtype=object)
     finite = np.isfinite(t0) & np.isfinite(t1) & np.isfinite(a) & np.isfinite(p) & np.isfinite(te) & np.isfinite(off) & (a > 0)
     reason[~finite] = "missing or invalid input (ILT, area, power or time)"
     # Said apart: a layer the camera could not read (a section too small for its region of
@@ -712,62 +728,104 @@ def g_from_ilt_pair(
     unread = ~np.isfinite(t0) | ~np.isfinite(t1)
     reason[unread] = ("no measured ILT, missing (the camera could not read this layer or the next; see the run's "
                       "journal warnings)")
-    idx = np.nonzero(finite)[0]
-    if idx.size:
-        t0, t1, a, p, te, off = (x[idx] for x in (t0, t1, a, p, te, off))
+    return finite, reason
 
-        def resid(log_g, sel=slice(None)):
-            return layer_map(t0[sel], a[sel], p[sel], te[sel], off[sel], np.exp(log_g), mat) - t1[sel]
 
-        m = idx.size
-        cols = np.arange(m)
-        grid = np.linspace(math.log(g_min), math.log(g_max), 57)  # 4 points per decade
-        f = np.stack([resid(np.full(m, lg)) for lg in grid])  # (n_grid, m)
-        change = (np.signbit(f[:-1]) != np.signbit(f[1:])) | (f[:-1] == 0.0)
-        has = change.any(axis=0)
-        j = np.argmax(change, axis=0)  # the first bracket from the low-G side
-        lo, hi, f_lo = grid[j], grid[j + 1], f[j, cols]
-        later = np.arange(change.shape[0])[:, None] > j[None, :]
-        two = has & (change & later).any(axis=0)
-        # Below the plate temperature the map can be non-monotone in G: a narrow dip between
-        # two grid points holds two roots. Find the extremum next to the grid point nearest
-        # zero by golden section; if it crosses zero, bracket the lower root with it.
-        # (Only below T_s: above it the map falls strictly with G, see above.)
-        miss = np.nonzero(~has & (t1 < mat.plate_temperature_k))[0]
-        if miss.size:
-            s = np.sign(f[0, miss])  # all grid values share this sign
-            jm = np.clip(np.argmin(s * f[:, miss], axis=0), 1, grid.size - 2)
-            x_ext = _golden_min(lambda x: s * resid(x, miss), grid[jm - 1], grid[jm + 1])
-            f_ext = resid(x_ext, miss)
-            found = s * f_ext < 0
-            hit = miss[found]
-            has[hit] = True
-            two[hit] = True
-            lo[hit], hi[hit], f_lo[hit] = grid[jm[found] - 1], x_ext[found], f[jm[found] - 1, hit]
-        sol = np.full(m, np.nan)
-        run = np.nonzero(has)[0]
-        if run.size:
+@dataclass(frozen=True)
+class _IltPairs:
+    """The pairs with usable inputs, (m,) each: ILT_k [K], ILT_k+1 [K], area [m^2], power [W],
+    exposure [s], off time [s]."""
 
-            def resid_run(x, sel):
-                return resid(x, run[sel])
+    t0: np.ndarray
+    t1: np.ndarray
+    a: np.ndarray
+    p: np.ndarray
+    te: np.ndarray
+    off: np.ndarray
+    mat: ThermalConstants
 
-            sol[run] = _illinois(resid_run, lo[run], hi[run], f_lo[run], resid(hi[run], run), f_tol=1e-13 * np.abs(t1[run]))
-        g[idx] = np.where(has, np.exp(sol), np.nan)
-        ambiguous[idx] = two
-        f_top, f_bot = f.max(axis=0), f.min(axis=0)
-        for k in np.nonzero(~has)[0]:
-            i = idx[k]
-            if f_top[k] < 0:
-                reason[i] = (
-                    f"ILT_next {t1[k]:.2f} K is above the {t1[k] + f_top[k]:.2f} K the model reaches even "
-                    f"without conduction (G -> 0): more heat than the laser power explains"
-                )
-            else:
-                reason[i] = (
-                    f"ILT_next {t1[k]:.2f} K is below the {t1[k] + f_bot[k]:.2f} K the model reaches at any "
-                    f"conductance in [{g_min:g}, {g_max:g}] W/K"
-                )
-    return Identified(g.reshape(shape), reason.reshape(shape), ambiguous.reshape(shape))
+    def resid(self, log_g, sel=slice(None)) -> np.ndarray:
+        """ILT_k+1 [K] that :func:`layer_map` gives at G = exp(log_g) minus the measured one, for the pairs ``sel``."""
+        return layer_map(self.t0[sel], self.a[sel], self.p[sel], self.te[sel], self.off[sel], np.exp(log_g), self.mat) - self.t1[sel]
+
+
+@dataclass
+class _Brackets:
+    """Per pair (m,), the bracket [lo, hi] of its root in log G and the residual at lo: ``has``
+    (a bracket was found), ``two`` (a second root lies above it). ``f`` (n_grid, m): the residual
+    [K] on the log-G ``grid``. :func:`_bracket_dips` adds brackets in place."""
+
+    grid: np.ndarray
+    f: np.ndarray
+    has: np.ndarray
+    two: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    f_lo: np.ndarray
+
+
+def _grid_brackets(pairs: _IltPairs, g_min: float, g_max: float) -> _Brackets:
+    """The first sign change of each pair's residual on a logarithmic grid of G over [g_min, g_max]."""
+    m = pairs.t0.size
+    cols = np.arange(m)
+    grid = np.linspace(math.log(g_min), math.log(g_max), 57)  # 4 points per decade
+    f = np.stack([pairs.resid(np.full(m, lg)) for lg in grid])  # (n_grid, m)
+    change = (np.signbit(f[:-1]) != np.signbit(f[1:])) | (f[:-1] == 0.0)
+    has = change.any(axis=0)
+    j = np.argmax(change, axis=0)  # the first bracket from the low-G side
+    lo, hi, f_lo = grid[j], grid[j + 1], f[j, cols]
+    later = np.arange(change.shape[0])[:, None] > j[None, :]
+    two = has & (change & later).any(axis=0)
+    return _Brackets(grid, f, has, two, lo, hi, f_lo)
+
+
+def _bracket_dips(br: _Brackets, pairs: _IltPairs) -> None:
+    """Below the plate temperature the map can be non-monotone in G: a narrow dip between two grid
+    points holds two roots. Find the extremum next to the grid point nearest zero by golden
+    section; if it crosses zero, bracket the lower root with it. (Only below T_s: above it the map
+    falls strictly with G, see :func:`g_from_ilt_pair`.)"""
+    grid, f = br.grid, br.f
+    miss = np.nonzero(~br.has & (pairs.t1 < pairs.mat.plate_temperature_k))[0]
+    if miss.size:
+        s = np.sign(f[0, miss])  # all grid values share this sign
+        jm = np.clip(np.argmin(s * f[:, miss], axis=0), 1, grid.size - 2)
+        x_ext = _golden_min(lambda x: s * pairs.resid(x, miss), grid[jm - 1], grid[jm + 1])
+        f_ext = pairs.resid(x_ext, miss)
+        found = s * f_ext < 0
+        hit = miss[found]
+        br.has[hit] = True
+        br.two[hit] = True
+        br.lo[hit], br.hi[hit], br.f_lo[hit] = grid[jm[found] - 1], x_ext[found], f[jm[found] - 1, hit]
+
+
+def _refined_roots(br: _Brackets, pairs: _IltPairs) -> np.ndarray:
+    """(m,) log G of each bracketed root, refined (Illinois) to rounding; NaN where none is bracketed."""
+    sol = np.full(pairs.t0.size, np.nan)
+    run = np.nonzero(br.has)[0]
+    if run.size:
+
+        def resid_run(x, sel):
+            return pairs.resid(x, run[sel])
+
+        sol[run] = _illinois(resid_run, br.lo[run], br.hi[run], br.f_lo[run], pairs.resid(br.hi[run], run),
+                             f_tol=1e-13 * np.abs(pairs.t1[run]))
+    return sol
+
+
+def _no_root_reasons(br: _Brackets, t1: np.ndarray, g_min: float, g_max: float):
+    """(k, why) for each pair k without a bracket: its ILT_k+1 [K] is out of what any G gives."""
+    f_top, f_bot = br.f.max(axis=0), br.f.min(axis=0)
+    for k in np.nonzero(~br.has)[0]:
+        if f_top[k] < 0:
+            yield k, (
+                f"ILT_next {t1[k]:.2f} K is above the {t1[k] + f_top[k]:.2f} K the model reaches even "
+                f"without conduction (G -> 0): more heat than the laser power explains"
+            )
+        else:
+            yield k, (
+                f"ILT_next {t1[k]:.2f} K is below the {t1[k] + f_bot[k]:.2f} K the model reaches at any "
+                f"conductance in [{g_min:g}, {g_max:g}] W/K"
+            )
 
 
 def _illinois(resid, lo, hi, f_lo, f_hi, f_tol, max_iter: int = 100):
