@@ -199,6 +199,29 @@ def predict(
     reference; None skips the dwell prediction (NaN columns). pause_s [s]: the machine's pause
     before a layer whose power differs from the layer before (the stack model counts it).
     """
+    d = _drive(table, power_w, idt_s)
+    if isinstance(model, StackModel):
+        return _predict_stack(table, model, mat, d, t_ref_k, max_idt_s, pause_s)
+    return _predict_lumped(table, model, mat, d, t_ref_k, max_idt_s)
+
+
+@dataclass(frozen=True)
+class _Drive:
+    """What drives a prediction of a table: its row grid (n_layers, n_parts) (:func:`_grid`); per
+    table row (n_rows,) the power [W], the dwell [s], the area [m^2], the exposure [s] and the
+    other parts' laser time [s]; per plate layer (n_layers,) the plate's dwell [s]."""
+
+    grid: np.ndarray
+    power: np.ndarray
+    idt: np.ndarray
+    idt_plate: np.ndarray
+    area: np.ndarray
+    exposure: np.ndarray
+    other: np.ndarray
+
+
+def _drive(table, power_w, idt_s) -> _Drive:
+    """The table's :class:`_Drive` at ``power_w`` and ``idt_s`` (see :func:`predict`), checked."""
     grid, k0, parts = _grid(table)
     n_rows = len(table)
     n_layers = grid.shape[0]
@@ -216,47 +239,60 @@ def predict(
     idt_plate[plate_row] = idt
     if len(parts) > 1 and not np.allclose(idt, idt_plate[plate_row]):
         raise PlannerError("idt_s: the dwell is plate-wide; give one value per plate layer")
-    if isinstance(model, StackModel):
-        return _predict_stack(table, model, mat, grid, power, idt, idt_plate, area, exposure, other, t_ref_k, max_idt_s,
-                              pause_s)
+    return _Drive(grid, power, idt, idt_plate, area, exposure, other)
+
+
+def _t_ref(t_ref_k: float | None) -> float:
+    """The reference [K] of a dwell prediction (NaN for none), checked."""
+    t_ref = math.nan if t_ref_k is None else float(t_ref_k)
+    if t_ref_k is not None and not (t_ref > 0 and math.isfinite(t_ref)):
+        raise PlannerError(f"t_ref = {t_ref_k!r}: expected a temperature in kelvin")
+    return t_ref
+
+
+def _served_g(table, model: ConductanceModel, area: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(n_rows,) the G [W/K] prediction uses, and a note on each row where that is not the model's own."""
     g_raw = model.g_w_per_k(area)
     g = effective_g(model, area)
-    note = np.full(n_rows, "", dtype=object)
+    note = np.full(len(table), "", dtype=object)
     fitted = ("" if model.fit_area_m2 is None else
               f" (fitted on {model.fit_area_m2[0] * 1e6:.3g}..{model.fit_area_m2[1] * 1e6:.3g} mm^2)")
     for i in np.nonzero(unserved(model, area))[0]:
         note[i] = f"model G {g_raw[i]:.3g} W/K at {table.area_mm2[i]:.3g} mm^2{fitted}; used G = {g[i]:.3g} W/K"
+    return g, note
 
-    cells = _Cells(grid)
+
+def _predict_lumped(table, model: ConductanceModel, mat: ThermalConstants, d: _Drive, t_ref_k, max_idt_s) -> Prediction:
+    """:func:`predict` with the lumped element (:func:`planner.thermal.model.simulate`)."""
+    n_rows = len(table)
+    g, note = _served_g(table, model, d.area)
+    cells = _Cells(d.grid)
     present, gridded, rows_of = cells.present, cells.gridded, cells.rows_of
-    a_g, p_g, te_g = gridded(area, 1.0), gridded(power, 0.0), gridded(exposure, 0.0)
-    oth_g, g_g = gridded(other, 0.0), gridded(g, 0.0)
+    a_g, p_g, te_g = gridded(d.area, 1.0), gridded(d.power, 0.0), gridded(d.exposure, 0.0)
+    oth_g, g_g = gridded(d.other, 0.0), gridded(g, 0.0)
     t0 = mat.initial_temperature_k
-    traj = simulate(t0, a_g, p_g, te_g, idt_plate[:, None], g_g, mat, other_laser_s=oth_g, active=present)
+    traj = simulate(t0, a_g, p_g, te_g, d.idt_plate[:, None], g_g, mat, other_laser_s=oth_g, active=present)
     ilt_rows, pre_rows = rows_of(traj.ilt_k), rows_of(traj.pre_dwell_k)
-    t_ref = math.nan if t_ref_k is None else float(t_ref_k)
+    t_ref = _t_ref(t_ref_k)
     need_rows = np.full(n_rows, np.nan)
     cooled_rows = np.full(n_rows, np.nan)
     plate_need_rows = np.full(n_rows, np.nan)
     if t_ref_k is not None:
-        if not (t_ref > 0 and math.isfinite(t_ref)):
-            raise PlannerError(f"t_ref = {t_ref_k!r}: expected a temperature in kelvin")
         cool = simulate_cooled(t0, a_g, p_g, te_g, g_g, t_ref, mat, other_laser_s=oth_g, max_idt_s=max_idt_s, active=present)
         need_rows, cooled_rows = rows_of(cool.idt_needed_s), rows_of(cool.ilt_k)
         plate_need_rows = rows_of(cool.plate_idt_s[:, None])
         pre_cooled = rows_of(cool.pre_dwell_k)
         for i in np.nonzero(~np.isfinite(need_rows))[0]:
-            note[i] = _join(note[i], str(idt_reason(pre_cooled[i], t_ref, area[i], g[i], mat).item()))
-        for i in np.nonzero(np.isfinite(need_rows) & (need_rows > max_idt_s))[0]:
-            note[i] = _join(note[i], f"needs {need_rows[i]:.1f} s of dwell, capped at max_idt_s = {max_idt_s:g} s")
+            note[i] = _join(note[i], str(idt_reason(pre_cooled[i], t_ref, d.area[i], g[i], mat).item()))
+        _note_capped(note, need_rows, max_idt_s)
     return Prediction(
         part=np.asarray(table.part, dtype=object),
         layer=np.asarray(table.layer, dtype=np.int64),
-        area_m2=area,
-        exposure_s=exposure,
-        other_laser_s=other,
-        power_w=power,
-        idt_s=idt,
+        area_m2=d.area,
+        exposure_s=d.exposure,
+        other_laser_s=d.other,
+        power_w=d.power,
+        idt_s=d.idt,
         g_w_per_k=g,
         ilt_k=ilt_rows,
         pre_idt_k=pre_rows,
@@ -270,33 +306,35 @@ def predict(
     )
 
 
-def _predict_stack(table, model: StackModel, mat: ThermalConstants, grid, power, idt, idt_plate, area, exposure, other,
-                   t_ref_k, max_idt_s, pause_s) -> Prediction:
+def _note_capped(note: np.ndarray, need_rows: np.ndarray, max_idt_s: float) -> None:
+    """Add to ``note`` on each row whose dwell needed [s] is above the cap, in place."""
+    for i in np.nonzero(np.isfinite(need_rows) & (need_rows > max_idt_s))[0]:
+        note[i] = _join(note[i], f"needs {need_rows[i]:.1f} s of dwell, capped at max_idt_s = {max_idt_s:g} s")
+
+
+def _predict_stack(table, model: StackModel, mat: ThermalConstants, d: _Drive, t_ref_k, max_idt_s, pause_s) -> Prediction:
     """:func:`predict` with the layer-stack model (:func:`planner.thermal.stack.simulate_plate`)."""
     n_rows = len(table)
-    cells = _Cells(grid)
+    cells = _Cells(d.grid)
     present, gridded, rows_of = cells.present, cells.gridded, cells.rows_of
     systems = model.systems(table, mat)
-    p_g, te_g, oth_g = gridded(power, 0.0), gridded(exposure, 0.0), gridded(other, 0.0)
+    p_g, te_g, oth_g = gridded(d.power, 0.0), gridded(d.exposure, 0.0), gridded(d.other, 0.0)
     pauses = power_change_pauses(p_g, pause_s, present)
-    traj = simulate_plate(systems, p_g, te_g, oth_g, mat.recoat_s, present, idt_s=idt_plate, pause_s=pauses)
+    traj = simulate_plate(systems, p_g, te_g, oth_g, mat.recoat_s, present, idt_s=d.idt_plate, pause_s=pauses)
     note = np.full(n_rows, "", dtype=object)
-    t_ref = math.nan if t_ref_k is None else float(t_ref_k)
+    t_ref = _t_ref(t_ref_k)
     need_rows, cooled_rows, plate_need_rows = (np.full(n_rows, np.nan) for _ in range(3))
     if t_ref_k is not None:
-        if not (t_ref > 0 and math.isfinite(t_ref)):
-            raise PlannerError(f"t_ref = {t_ref_k!r}: expected a temperature in kelvin")
         cool = simulate_plate(systems, p_g, te_g, oth_g, mat.recoat_s, present, t_ref_k=np.full(len(systems), t_ref),
                               max_idt_s=max_idt_s, pause_s=pauses)
         need_rows, cooled_rows = rows_of(cool.idt_needed_s), rows_of(cool.ilt_k)
         plate_need_rows = rows_of(cool.idt_s[:, None])
         for i in np.nonzero(~np.isfinite(need_rows))[0]:
             note[i] = f"T_ref {t_ref:.2f} K is not reached by any dwell: the layer's off-phase asymptote is above it"
-        for i in np.nonzero(np.isfinite(need_rows) & (need_rows > max_idt_s))[0]:
-            note[i] = _join(note[i], f"needs {need_rows[i]:.1f} s of dwell, capped at max_idt_s = {max_idt_s:g} s")
+        _note_capped(note, need_rows, max_idt_s)
     return Prediction(
-        part=np.asarray(table.part, dtype=object), layer=np.asarray(table.layer, dtype=np.int64), area_m2=area,
-        exposure_s=exposure, other_laser_s=other, power_w=power, idt_s=idt, g_w_per_k=np.full(n_rows, np.nan),
+        part=np.asarray(table.part, dtype=object), layer=np.asarray(table.layer, dtype=np.int64), area_m2=d.area,
+        exposure_s=d.exposure, other_laser_s=d.other, power_w=d.power, idt_s=d.idt, g_w_per_k=np.full(n_rows, np.nan),
         ilt_k=rows_of(traj.ilt_k), pre_idt_k=rows_of(traj.pre_idt_k), t_ref_k=t_ref, idt_needed_s=need_rows,
         ilt_cooled_k=cooled_rows, plate_idt_s=plate_need_rows, note=note, recoat_s=mat.recoat_s, max_idt_s=float(max_idt_s),
     )
