@@ -33,7 +33,6 @@ def run_fit(log_path: Path | list[Path], workspace: Workspace, cfg: Config, conf
     with ("best": the closest forward prediction of the layers after FIRST). One layer table
     per log (``table_path``; the rest, and by default all, use WORK/layers.csv).
     """
-    from planner.artefacts.buildlog import BuildLog
     from planner.thermal import stack as st
     from planner.thermal.fit import fit_log
     from planner.thermal.model import ThermalConstants
@@ -45,6 +44,46 @@ def run_fit(log_path: Path | list[Path], workspace: Workspace, cfg: Config, conf
     given = [Path(p) for p in (table_path if isinstance(table_path, (list, tuple)) else ([table_path] if table_path else []))]
     if len(given) > len(log_paths):
         raise PlannerError(f"--table given {len(given)} times for {len(log_paths)} log(s): one table per log at most")
+    logs, tables = _logs_and_tables(log_paths, given, workspace, cfg)
+    mat = ThermalConstants.from_config(cfg)
+    result = fit_log(logs[0], tables[0][1], mat, layers, residual=residual, parts=parts, select=select)
+    body = result.to_json_dict()
+    runs = [r for log, (_, table) in zip(logs, tables)
+            for r in part_runs(log, table, mat, parts, cfg.machine.controller_pause_s)]
+    stack_fit = fit_stack(runs, mat, st.StackModel.for_logs(cfg, [r.stack for r in runs]), layers=None,
+                          report_layers=(layers[0] + 1, layers[1]))
+    stack_body = stack_fit.to_json_dict()
+    stack_body["at_bound"] = stack_fit.at_bound
+    chosen = _choose_family(family, body, stack_body)
+    if chosen == "stack" and stack_fit.at_bound:
+        _refuse_at_bound(log_paths[0], stack_fit)
+    out = {
+        "artefact": "thermal model",
+        **sidecar("thermal model", {"gamma": "W/K", "alpha": "W m^2/K", "beta": "W/K", "kappa": "W/(m^2 K)", "area": "m^2",
+                                           "mape_pct": "%", **st.PARAM_UNITS},
+                  source_log=str(log_paths[0]), source_log_sha256=sha256_file(log_paths[0]),
+                  source_logs=[{"log": str(p), "sha256": sha256_file(p), "layer_table": str(tp)}
+                               for p, (tp, _) in zip(log_paths, tables)],
+                  layer_table=str(tables[0][0]), config_source=config_source),
+        "provisional": False,
+        "family": chosen,
+        **body,
+        "stack": stack_body,
+    }
+    write_text_atomic(workspace.ensure().path(MODEL_JSON), json.dumps(out, indent=2) + "\n")
+    return {
+        "model_json": str(workspace.path(MODEL_JSON)),
+        "family": chosen,
+        "stack": stack_body,
+        **{k: body[k] for k in ("constant", "area", "linear", "selected", "fit_layers", "no_solution_layers")},
+    }
+
+
+def _logs_and_tables(log_paths: list[Path], given: list[Path], workspace: Workspace, cfg: Config):
+    """The build logs, and per log (layer table's path, LayerTable): the ``given`` ones in order,
+    WORK/layers.csv for the rest; a log part that its table does not hold is refused."""
+    from planner.artefacts.buildlog import BuildLog
+
     default_table = None
     tables, logs = [], []
     for i, lp in enumerate(log_paths):
@@ -63,52 +102,22 @@ def run_fit(log_path: Path | list[Path], workspace: Workspace, cfg: Config, conf
             )
         tables.append((tp, table))
         logs.append(log)
-    mat = ThermalConstants.from_config(cfg)
-    result = fit_log(logs[0], tables[0][1], mat, layers, residual=residual, parts=parts, select=select)
-    body = result.to_json_dict()
-    runs = [r for log, (_, table) in zip(logs, tables)
-            for r in part_runs(log, table, mat, parts, cfg.machine.controller_pause_s)]
-    stack_fit = fit_stack(runs, mat, st.StackModel.for_logs(cfg, [r.stack for r in runs]), layers=None,
-                          report_layers=(layers[0] + 1, layers[1]))
-    stack_body = stack_fit.to_json_dict()
-    stack_body["at_bound"] = stack_fit.at_bound
-    chosen = _choose_family(family, body, stack_body)
-    if chosen == "stack" and stack_fit.at_bound:
-        name = stack_fit.at_bound[0]
-        lo, hi = st.PARAM_RANGES[name]
-        raise PlannerError(
-            f"{log_paths[0]}: the stack model's {name} = {getattr(stack_fit.model.params, name):.4g} "
-            f"{st.PARAM_UNITS[name]} ended at the edge of its physical range [{lo:g}, {hi:g}]: no physical part "
-            "behaves like this log. Check its units (power_w in W, not kW; temperatures in K; idt_s and exposure_s "
-            "in s) and that the layer table is the build's; no model.json written (--family constant|area|linear "
-            "plans with the lumped element instead)"
-        )
-    out = {
-        "artefact": "thermal model",
-        **sidecar("thermal model", {"gamma": "W/K", "alpha": "W m^2/K", "beta": "W/K", "kappa": "W/(m^2 K)", "area": "m^2",
-                                           "mape_pct": "%", **st.PARAM_UNITS},
-                  source_log=str(log_paths[0]), source_log_sha256=sha256_file(log_paths[0]),
-                  source_logs=[{"log": str(p), "sha256": sha256_file(p), "layer_table": str(tp)}
-                               for p, (tp, _) in zip(log_paths, tables)],
-                  layer_table=str(tables[0][0]), config_source=config_source),
-        "provisional": False,
-        "family": chosen,
-        **body,
-        "stack": stack_body,
-    }
-    write_text_atomic(workspace.ensure().path(MODEL_JSON), json.dumps(out, indent=2) + "\n")
-    summary = {
-        "model_json": str(workspace.path(MODEL_JSON)),
-        "family": chosen,
-        "stack": stack_body,
-        "constant": body["constant"],
-        "area": body["area"],
-        "linear": body["linear"],
-        "selected": body["selected"],
-        "fit_layers": body["fit_layers"],
-        "no_solution_layers": body["no_solution_layers"],
-    }
-    return summary
+    return logs, tables
+
+
+def _refuse_at_bound(log_path: Path, stack_fit) -> None:
+    """The stack fit ended at the edge of a parameter's physical range: no model.json, and the likely cause."""
+    from planner.thermal import stack as st
+
+    name = stack_fit.at_bound[0]
+    lo, hi = st.PARAM_RANGES[name]
+    raise PlannerError(
+        f"{log_path}: the stack model's {name} = {getattr(stack_fit.model.params, name):.4g} "
+        f"{st.PARAM_UNITS[name]} ended at the edge of its physical range [{lo:g}, {hi:g}]: no physical part "
+        "behaves like this log. Check its units (power_w in W, not kW; temperatures in K; idt_s and exposure_s "
+        "in s) and that the layer table is the build's; no model.json written (--family constant|area|linear "
+        "plans with the lumped element instead)"
+    )
 
 
 def _choose_family(family: str, lumped: dict, stack: dict) -> str:
