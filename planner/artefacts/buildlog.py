@@ -194,45 +194,12 @@ class BuildLog:
         for name, arr in cols.items():
             if len(arr) != n:
                 raise PlannerError(f"{src}: column {name} has {len(arr)} rows, expected {n}")
-
-        def where(i):
-            ln = f"line {lines[i]}" if from_file else f"row {lines[i]}"
-            lay = cols["layer"][i]
-            lay_txt = f", layer {int(lay)}" if np.isfinite(lay) and float(lay).is_integer() else ""
-            return f"{ln} (part {parts[i]}{lay_txt})"
-
+        where = _row_locator(parts, cols["layer"], lines, from_file)
         layer_f = np.asarray(cols["layer"], dtype=float)
-        for i, v in enumerate(layer_f):
-            if not np.isfinite(v) or not float(v).is_integer() or v < 1:
-                raise PlannerError(f"{src}: column layer, {where(i)}: {float(v):g} is not a layer number (1, 2, ...)")
-        for name in ("power_w", "idt_s", "ilt_k", "exposure_s"):
-            if name not in cols:
-                continue
-            arr = cols[name]
-            # An ILT may be missing (NaN: not measured); it must not be infinite.
-            bad = np.nonzero(np.isinf(arr) if name == "ilt_k" else ~np.isfinite(arr))[0]
+        for name, bad, what, counted in _value_checks(cols, layer_f):
             if bad.size:
-                i = bad[0]
-                more = f" ({bad.size} rows in all)" if bad.size > 1 else ""
-                raise PlannerError(f"{src}: column {name}, {where(i)}: {float(arr[i])!r} is not a finite number{more}")
-            neg = np.nonzero(arr < 0)[0]
-            if neg.size:
-                i = neg[0]
-                more = f" ({neg.size} rows in all)" if neg.size > 1 else ""
-                raise PlannerError(f"{src}: column {name}, {where(i)}: {arr[i]:g} is negative{more}")
-        from planner.config import MAX_POWER_W
-
-        high = np.flatnonzero(cols["power_w"] > MAX_POWER_W)
-        if high.size:
-            i = high[0]
-            more = f" ({high.size} rows in all)" if high.size > 1 else ""
-            raise PlannerError(f"{src}: column power_w, {where(i)}: {cols['power_w'][i]:g} W is above {MAX_POWER_W:g} W "
-                               f"(an LPBF laser delivers up to a few kW): a power in mW? (power_w is in W){more}")
-        if "pre_idt_k" in cols:
-            arr = cols["pre_idt_k"]
-            bad = np.nonzero(np.isinf(arr) | (arr < 0))[0]
-            if bad.size:
-                raise PlannerError(f"{src}: column pre_idt_k, {where(bad[0])}: {float(arr[bad[0]])!r} is not a temperature in kelvin")
+                more = f" ({bad.size} rows in all)" if counted and bad.size > 1 else ""
+                raise PlannerError(f"{src}: column {name}, {where(bad[0])}: {what(bad[0])}{more}")
         for name in TEMPERATURE_COLUMNS:
             if name in cols:
                 _check_kelvin(src, name, cols[name], ambient_k, where)
@@ -248,22 +215,7 @@ class BuildLog:
         cols = {k: v[order] for k, v in cols.items()}
         mode = None if mode is None else mode[order]
         for p in order_of_part:
-            m = np.nonzero(parts == p)[0]
-            lay = layer[m]
-            step = np.diff(lay)
-            rep = np.nonzero(step == 0)[0]
-            if rep.size:
-                j = rep[0]
-                kind = "line" if from_file else "row"
-                raise PlannerError(
-                    f"{src}: part {p}: layer {lay[j]} appears more than once ({kind}s {lines[m[j]]} and {lines[m[j + 1]]})"
-                )
-            gap = np.nonzero(step > 1)[0]
-            if gap.size:
-                j = gap[0]
-                lo, hi = lay[j], lay[j + 1]
-                missing = f"layer {lo + 1}" if hi - lo == 2 else f"layers {lo + 1}..{hi - 1}"
-                raise PlannerError(f"{src}: part {p}: {missing} missing (layers jump from {lo} to {hi}); a log must have every layer")
+            _check_every_layer(src, p, layer[parts == p], lines[parts == p], "line" if from_file else "row")
         return cls(
             part=parts,
             layer=layer,
@@ -303,6 +255,61 @@ class BuildLog:
 
     def units(self) -> dict[str, str]:
         return {k: u for k, u in UNITS.items() if k in self.columns()}
+
+
+def _row_locator(parts, layer, lines, from_file):
+    """where(i): the row i of a log as its messages name it, "line 12 (part A, layer 3)"."""
+
+    def where(i):
+        ln = f"line {lines[i]}" if from_file else f"row {lines[i]}"
+        lay = layer[i]
+        lay_txt = f", layer {int(lay)}" if np.isfinite(lay) and float(lay).is_integer() else ""
+        return f"{ln} (part {parts[i]}{lay_txt})"
+
+    return where
+
+
+def _value_checks(cols: dict[str, np.ndarray], layer_f: np.ndarray):
+    """The checks of a log's values, one column at a time, in the order they are made: (column,
+    the rows that fail it, what is wrong with row i, whether the message counts the rows)."""
+    yield ("layer", np.flatnonzero(~np.isfinite(layer_f) | (layer_f != np.floor(layer_f)) | (layer_f < 1)),
+           lambda i: f"{float(layer_f[i]):g} is not a layer number (1, 2, ...)", False)
+    for name in ("power_w", "idt_s", "ilt_k", "exposure_s"):
+        if name not in cols:
+            continue
+        arr = cols[name]
+        # An ILT may be missing (NaN: not measured); it must not be infinite.
+        yield (name, np.flatnonzero(np.isinf(arr) if name == "ilt_k" else ~np.isfinite(arr)),
+               lambda i, arr=arr: f"{float(arr[i])!r} is not a finite number", True)
+        yield name, np.flatnonzero(arr < 0), lambda i, arr=arr: f"{arr[i]:g} is negative", True
+    from planner.config import MAX_POWER_W
+
+    power = cols["power_w"]
+    yield ("power_w", np.flatnonzero(power > MAX_POWER_W),
+           lambda i: (f"{power[i]:g} W is above {MAX_POWER_W:g} W (an LPBF laser delivers up to a few kW): a power in "
+                      "mW? (power_w is in W)"), True)
+    if "pre_idt_k" in cols:
+        pre = cols["pre_idt_k"]
+        yield ("pre_idt_k", np.flatnonzero(np.isinf(pre) | (pre < 0)),
+               lambda i: f"{float(pre[i])!r} is not a temperature in kelvin", False)
+
+
+def _check_every_layer(src, part, layer: np.ndarray, lines: np.ndarray, row_word: str) -> None:
+    """One part's sorted layer numbers must run 1 by 1: no layer twice, none missing (``lines``:
+    each row's line or row number, named by ``row_word``)."""
+    step = np.diff(layer)
+    rep = np.nonzero(step == 0)[0]
+    if rep.size:
+        j = rep[0]
+        raise PlannerError(
+            f"{src}: part {part}: layer {layer[j]} appears more than once ({row_word}s {lines[j]} and {lines[j + 1]})"
+        )
+    gap = np.nonzero(step > 1)[0]
+    if gap.size:
+        j = gap[0]
+        lo, hi = layer[j], layer[j + 1]
+        missing = f"layer {lo + 1}" if hi - lo == 2 else f"layers {lo + 1}..{hi - 1}"
+        raise PlannerError(f"{src}: part {part}: {missing} missing (layers jump from {lo} to {hi}); a log must have every layer")
 
 
 def _check_kelvin(src, name, values, ambient_k, where) -> None:
