@@ -322,14 +322,7 @@ def load_part(
     from planner.workspace import sha256_file
 
     path = Path(path)
-    if not path.exists():
-        raise PlannerError(f"{path}: file not found")
-    if path.is_dir():
-        raise PlannerError(f"{path}: is a folder, expected a mesh file (.stl)")
-    if not os.access(path, os.R_OK):
-        raise PlannerError(f"{path}: not readable (permission denied)")
-    if path.stat().st_size == 0:
-        raise PlannerError(f"{path}: file is empty")
+    _check_readable(path)
     if units is not None and units not in UNIT_SCALE_TO_MM:
         raise PlannerError(f"--units {units!r}: expected one of {', '.join(UNIT_SCALE_TO_MM)}")
     triangles = check_memory(path, max_memory_fraction)
@@ -349,13 +342,52 @@ def load_part(
         raise PlannerError(f"{path}: ran out of memory reading {triangles:,} triangles; decimate the mesh or "
                            "lower slicing.max_memory_fraction to be refused earlier") from None
 
+    units = _units_of(path, units, unit_known, extents, plate_mm, notes)
+    scale = UNIT_SCALE_TO_MM[units]
+    if scale != 1.0:
+        solid = solid.scale((scale, scale, scale))
+        notes.append(f"scaled from {units} to mm (x{scale:g})")
+    if shells > 1:
+        notes.append(f"{shells} shells; sliced as their union")
+    solid, lo, hi, shift = _on_plate(solid, offset_mm, notes)
+    if hi[2] - lo[2] <= 0:
+        raise PlannerError(f"{path}: part is flat (zero height)")
+    return Part(
+        part_id=part_id or path.stem,
+        source=path,
+        sha256=sha256_file(path),
+        solid=solid,
+        bounds_mm=np.vstack([lo, hi]),
+        triangles=triangles,
+        notes=tuple(notes),
+        translation_mm=shift,
+        scale_to_mm=scale,
+    )
+
+
+def _check_readable(path: Path) -> None:
+    """A mesh file that exists, is a file, can be read and is not empty."""
+    if not path.exists():
+        raise PlannerError(f"{path}: file not found")
+    if path.is_dir():
+        raise PlannerError(f"{path}: is a folder, expected a mesh file (.stl)")
+    if not os.access(path, os.R_OK):
+        raise PlannerError(f"{path}: not readable (permission denied)")
+    if path.stat().st_size == 0:
+        raise PlannerError(f"{path}: file is empty")
+
+
+def _units_of(path: Path, units: str | None, unit_known: bool, extents_mm: np.ndarray, plate_mm: float,
+              notes: list[str]) -> str:
+    """The mesh's unit: a 3MF's own (mm), else ``--units``, else mm unless its size ``extents_mm``
+    looks like metres or inches on a ``plate_mm`` plate (then refused with the --units to give)."""
     if unit_known:  # 3MF: read in mm already
         if units not in (None, "mm"):
             notes.append(f"the 3MF file says its unit (read as mm); --units {units} ignored")
         units = "mm"
     if units is None:
-        guess, why = _looks_like(extents, plate_mm)
-        dims = " x ".join(f"{e:g}" for e in extents)
+        guess, why = _looks_like(extents_mm, plate_mm)
+        dims = " x ".join(f"{e:g}" for e in extents_mm)
         if guess is not None:
             raise PlannerError(
                 f"{path}: size {dims} looks like {'metres' if guess == 'm' else 'inches'}, not mm ({why}); "
@@ -364,13 +396,12 @@ def load_part(
         if why:
             notes.append(f"size {dims} {why}")
         units = "mm"
-    scale = UNIT_SCALE_TO_MM[units]
-    if scale != 1.0:
-        solid = solid.scale((scale, scale, scale))
-        notes.append(f"scaled from {units} to mm (x{scale:g})")
-    if shells > 1:
-        notes.append(f"{shells} shells; sliced as their union")
+    return units
 
+
+def _on_plate(solid, offset_mm: tuple[float, float], notes: list[str]):
+    """(solid, lo [mm], hi [mm], (dx, dy, dz) [mm]): the solid dropped onto the plate (z = 0) and
+    moved by ``offset_mm`` in x, y; its bounds after the move."""
     box = solid.bounding_box()
     lo = np.array(box[:3], float)
     hi = np.array(box[3:], float)
@@ -383,19 +414,7 @@ def load_part(
         solid = solid.translate((dx, dy, dz))
         lo = lo + (dx, dy, dz)
         hi = hi + (dx, dy, dz)
-    if hi[2] - lo[2] <= 0:
-        raise PlannerError(f"{path}: part is flat (zero height)")
-    return Part(
-        part_id=part_id or path.stem,
-        source=path,
-        sha256=sha256_file(path),
-        solid=solid,
-        bounds_mm=np.vstack([lo, hi]),
-        triangles=triangles,
-        notes=tuple(notes),
-        translation_mm=(dx, dy, dz),
-        scale_to_mm=scale,
-    )
+    return solid, lo, hi, (dx, dy, dz)
 
 
 def _clean_solid(vertices: np.ndarray, faces: np.ndarray, notes: list[str]):
