@@ -14,6 +14,7 @@ pyramid's diagonal corners) are not joined and break away face by face.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import manifold3d as mf
 import numpy as np
@@ -71,13 +72,7 @@ def line_supports(
     support. Where the part itself lies between the plate and an overhang, the walls are cut
     away inside it: they stand on the plate below it and on its upper surface above it.
     """
-    for name, value in (("wall_mm", wall_mm), ("gap_mm", gap_mm)):
-        if not value > 0.0:
-            raise PlannerError(f"supports: {name} = {value} must be positive")
-    if not edge_gap_mm >= 0.0:
-        raise PlannerError(f"supports: edge_gap_mm = {edge_gap_mm} must be zero or positive")
-    if not 0.0 < overhang_deg < 90.0:
-        raise PlannerError(f"supports: overhang_deg = {overhang_deg} must be in (0, 90)")
+    _check_options(wall_mm, gap_mm, overhang_deg, edge_gap_mm)
     if part.is_empty():
         return mf.Manifold()
 
@@ -91,39 +86,70 @@ def line_supports(
 
     # Highest group first: it owns plan area shared with lower groups (see docstring).
     groups.sort(key=lambda g: -float(tris[g[0]][..., 2].max()))
-    footprints = [_footprint(tris[idx]) for idx, _ in groups]
-    owned: list[mf.CrossSection] = []
-    for fp in footprints:
-        taken = _union2d(owned)
-        owned.append(fp - taken if not taken.is_empty() else fp)
-
+    owned = _owned([_footprint(tris[idx]) for idx, _ in groups])
+    spec = _Walls(wall_mm, gap_mm, edge_gap_mm)
     z_top_mm = float(verts[:, 2].max()) + 1.0
     walls: list[mf.Manifold] = []
     placed: list[mf.CrossSection] = []  # wall patterns of the groups done so far
     for i, (idx, normal) in enumerate(groups):
         others = _union2d([o for j, o in enumerate(owned) if j != i])
-        region = owned[i]
-        if edge_gap_mm > 0.0 and not others.is_empty():
-            # Miter, not Round: Clipper approximates round joins by inscribed chords (8 per
-            # turn here), which left corners 0.92 x edge_gap_mm apart; a mitered (or squared)
-            # corner contains the exact offset, so the clearance is never less than asked.
-            region = region - others.offset(edge_gap_mm / 2.0, mf.JoinType.Miter)
-        if region.is_empty():
-            continue
-        pattern, across = _strips(region, normal, wall_mm, gap_mm)
-        if edge_gap_mm > 0.0 and placed:
-            # Retreating edge/2 from each other's foot print leaves edge_gap_mm along a shared
-            # edge, but two footprints that only meet at a corner (the pyramid's faces at the
-            # plate-level square) can put walls closer across the empty region between them.
-            pattern = pattern - _union2d(placed).offset(edge_gap_mm, mf.JoinType.Miter)
-        pattern = _full_walls(pattern, across, wall_mm)
-        if pattern.is_empty():
+        pattern = spec.pattern(owned[i], others, placed, normal)
+        if pattern is None:
             continue
         placed.append(pattern)
         walls.append(mf.Manifold.extrude(pattern, z_top_mm) ^ _shadow(tris[idx]))
     if not walls:
         return mf.Manifold()
     return mf.Manifold.batch_boolean(walls, mf.OpType.Add) - part
+
+
+def _check_options(wall_mm: float, gap_mm: float, overhang_deg: float, edge_gap_mm: float) -> None:
+    """:func:`line_supports`' options, each in its range."""
+    for name, value in (("wall_mm", wall_mm), ("gap_mm", gap_mm)):
+        if not value > 0.0:
+            raise PlannerError(f"supports: {name} = {value} must be positive")
+    if not edge_gap_mm >= 0.0:
+        raise PlannerError(f"supports: edge_gap_mm = {edge_gap_mm} must be zero or positive")
+    if not 0.0 < overhang_deg < 90.0:
+        raise PlannerError(f"supports: overhang_deg = {overhang_deg} must be in (0, 90)")
+
+
+def _owned(footprints: list[mf.CrossSection]) -> list[mf.CrossSection]:
+    """Each footprint less those before it: the plan area each group owns, in the order given."""
+    owned: list[mf.CrossSection] = []
+    for fp in footprints:
+        taken = _union2d(owned)
+        owned.append(fp - taken if not taken.is_empty() else fp)
+    return owned
+
+
+@dataclass(frozen=True)
+class _Walls:
+    """The walls asked for [mm]: their thickness, the gap between two, the clearance between groups."""
+
+    wall_mm: float
+    gap_mm: float
+    edge_gap_mm: float
+
+    def pattern(self, region: mf.CrossSection, others: mf.CrossSection, placed: list[mf.CrossSection],
+                normal: np.ndarray) -> mf.CrossSection | None:
+        """One group's walls in plan: strips across its owned ``region``, kept clear of the
+        ``others``' footprints and of the walls ``placed`` so far; None if none is left whole."""
+        if self.edge_gap_mm > 0.0 and not others.is_empty():
+            # Miter, not Round: Clipper approximates round joins by inscribed chords (8 per
+            # turn here), which left corners 0.92 x edge_gap_mm apart; a mitered (or squared)
+            # corner contains the exact offset, so the clearance is never less than asked.
+            region = region - others.offset(self.edge_gap_mm / 2.0, mf.JoinType.Miter)
+        if region.is_empty():
+            return None
+        pattern, across = _strips(region, normal, self.wall_mm, self.gap_mm)
+        if self.edge_gap_mm > 0.0 and placed:
+            # Retreating edge/2 from each other's foot print leaves edge_gap_mm along a shared
+            # edge, but two footprints that only meet at a corner (the pyramid's faces at the
+            # plate-level square) can put walls closer across the empty region between them.
+            pattern = pattern - _union2d(placed).offset(self.edge_gap_mm, mf.JoinType.Miter)
+        pattern = _full_walls(pattern, across, self.wall_mm)
+        return None if pattern.is_empty() else pattern
 
 
 def _downward_groups(tris: np.ndarray, overhang_deg: float) -> list[tuple[np.ndarray, np.ndarray]]:
