@@ -73,60 +73,16 @@ def run_slice(
     notify=lambda msg: None,
 ) -> dict:
     """Slice the parts into the workspace and return the summary (the ``--json`` object)."""
-    from planner.slicing.mesh import load_companion, load_part
     from planner.slicing.slicer import slice_plate
 
-    if not specs:
-        raise PlannerError("no part given: planner slice PART.stl [MORE.stl ...]")
-    support_file = None
-    if supports not in ("none", "lines"):
-        support_file = Path(supports)
-        if len(specs) != 1:
-            raise PlannerError(f"--supports {supports}: a support mesh file needs exactly one part")
-        if not support_file.exists():
-            raise PlannerError(f"--supports {supports}: expected 'none', 'lines' or an existing STL file")
-
+    support_file = _support_file(specs, supports)
     ids = unique_ids(specs)
-    for spec, part_id in zip(specs, ids):
-        bad = sorted({c for c in part_id if c in _ID_SEPARATORS})
-        if not part_id.strip() or bad or part_id != part_id.strip():
-            given = "--id" if spec.part_id else f"the file name of {spec.path}"
-            raise PlannerError(f"part id {part_id!r} (from {given}): a part id cannot be empty, start or end with a "
-                               f"space, or hold {' '.join(repr(c) for c in _ID_SEPARATORS)} (they separate parts in "
-                               "--t-ref PART=T and --order A,B); give --id NAME")
-    parts, warnings = [], {}
-    for spec, part_id in zip(specs, ids):
-        part = load_part(spec.path, part_id, units, spec.offset_mm, cfg.slicing.max_memory_fraction,
-                         cfg.machine.plate_size_mm)
-        part = _placed(part, spec.place, cfg)
-        for note in part.notes:
-            notify(f"{spec.path}: {note}")
-        warning = _named_as_supports(spec.path, part_id)
-        if warning:
-            warnings[part_id] = warning
-            notify(f"warning: {spec.path}: {warning}")
-        parts.append(part)
+    _check_ids(specs, ids)
+    parts, warnings = _loaded_parts(specs, ids, units, cfg, notify)
     _check_overlaps(parts, specs)
     _check_solids_apart(parts)
-
-    support_solids: dict[str, object] = {}
-    support_files: dict[str, dict] = {}
     workspace.ensure()
-    if supports == "lines":
-        from planner.slicing.supports import line_supports
-
-        s = cfg.supports
-        for part in parts:
-            solid = line_supports(part.solid, s.wall_mm, s.gap_mm, s.overhang_deg, s.edge_gap_mm)
-            if solid.is_empty():
-                notify(f"{part.source}: no face flatter than supports.overhang_deg = {s.overhang_deg:g}; no supports")
-                continue
-            support_solids[part.part_id] = solid
-    elif support_file is not None:
-        solid, companion = load_companion(support_file, parts[0], cfg.slicing.max_memory_fraction)
-        support_solids[parts[0].part_id] = solid
-        support_files[parts[0].part_id] = {"file": str(support_file), "file_resolved": str(support_file.resolve()),
-                                           "sha256": companion.sha256}
+    support_solids, support_files = _support_solids(parts, supports, support_file, cfg, notify)
 
     notify(f"slicing {len(parts)} part(s) at {cfg.process.layer_thickness_mm * 1000:g} um")
     result = slice_plate(parts, cfg, support_solids)
@@ -147,28 +103,11 @@ def run_slice(
 
         write_slice_cli(export_cli, result, cfg)
 
-    inputs = []
-    for part, spec in zip(parts, specs):
-        entry = {
-            "part": part.part_id,
-            "file": str(spec.path),
-            "file_resolved": str(Path(spec.path).resolve()),
-            "sha256": part.sha256,
-            "triangles": part.triangles,
-            "offset_mm": list(spec.offset_mm),
-            "place": spec.place if isinstance(spec.place, (str, type(None))) else list(spec.place),
-            "placed_mm": list(part.placed_mm),
-            "units": units or "mm",
-            "translation_mm": list(part.translation_mm),
-            "bounds_mm": part.bounds_mm.tolist(),
-            "notes": list(part.notes) + slice_notes[part.part_id]
-            + ([warnings[part.part_id]] if part.part_id in warnings else []),
-        }
-        if part.part_id in written:
-            entry["supports"] = {"generated": "lines", **written[part.part_id]}
-        elif part.part_id in support_files:
-            entry["supports"] = support_files[part.part_id]
-        inputs.append(entry)
+    supports_of = {**support_files, **{pid: {"generated": "lines", **w} for pid, w in written.items()}}
+    inputs = [_input_entry(part, spec, units,
+                           slice_notes[part.part_id] + ([warnings[part.part_id]] if part.part_id in warnings else []),
+                           supports_of.get(part.part_id))
+              for part, spec in zip(parts, specs)]
     summary = _summary(table, parts)
     meta = sidecar(
         "layer table",
@@ -184,6 +123,97 @@ def run_slice(
     if export_cli is not None:
         out["cli"] = str(export_cli)
     return out
+
+
+def _support_file(specs: list[PartSpec], supports: str) -> Path | None:
+    """``--supports FILE``'s mesh file (None for 'none' and 'lines'), checked; a part is required."""
+    if not specs:
+        raise PlannerError("no part given: planner slice PART.stl [MORE.stl ...]")
+    if supports in ("none", "lines"):
+        return None
+    support_file = Path(supports)
+    if len(specs) != 1:
+        raise PlannerError(f"--supports {supports}: a support mesh file needs exactly one part")
+    if not support_file.exists():
+        raise PlannerError(f"--supports {supports}: expected 'none', 'lines' or an existing STL file")
+    return support_file
+
+
+def _check_ids(specs: list[PartSpec], ids: list[str]) -> None:
+    """Each part id is a name the other commands can take apart (--t-ref PART=T, --order A,B)."""
+    for spec, part_id in zip(specs, ids):
+        bad = sorted({c for c in part_id if c in _ID_SEPARATORS})
+        if not part_id.strip() or bad or part_id != part_id.strip():
+            given = "--id" if spec.part_id else f"the file name of {spec.path}"
+            raise PlannerError(f"part id {part_id!r} (from {given}): a part id cannot be empty, start or end with a "
+                               f"space, or hold {' '.join(repr(c) for c in _ID_SEPARATORS)} (they separate parts in "
+                               "--t-ref PART=T and --order A,B); give --id NAME")
+
+
+def _loaded_parts(specs: list[PartSpec], ids: list[str], units: str | None, cfg: Config, notify):
+    """(the parts, read and placed; per part id the warning that its file looks like supports)."""
+    from planner.slicing.mesh import load_part
+
+    parts, warnings = [], {}
+    for spec, part_id in zip(specs, ids):
+        part = load_part(spec.path, part_id, units, spec.offset_mm, cfg.slicing.max_memory_fraction,
+                         cfg.machine.plate_size_mm)
+        part = _placed(part, spec.place, cfg)
+        for note in part.notes:
+            notify(f"{spec.path}: {note}")
+        warning = _named_as_supports(spec.path, part_id)
+        if warning:
+            warnings[part_id] = warning
+            notify(f"warning: {spec.path}: {warning}")
+        parts.append(part)
+    return parts, warnings
+
+
+def _support_solids(parts, supports: str, support_file: Path | None, cfg: Config, notify):
+    """(per part id its support solid, per part id the support file's record): generated line
+    supports, or the one part's ``support_file``; both empty for ``--supports none``."""
+    support_solids: dict[str, object] = {}
+    support_files: dict[str, dict] = {}
+    if supports == "lines":
+        from planner.slicing.supports import line_supports
+
+        s = cfg.supports
+        for part in parts:
+            solid = line_supports(part.solid, s.wall_mm, s.gap_mm, s.overhang_deg, s.edge_gap_mm)
+            if solid.is_empty():
+                notify(f"{part.source}: no face flatter than supports.overhang_deg = {s.overhang_deg:g}; no supports")
+                continue
+            support_solids[part.part_id] = solid
+    elif support_file is not None:
+        from planner.slicing.mesh import load_companion
+
+        solid, companion = load_companion(support_file, parts[0], cfg.slicing.max_memory_fraction)
+        support_solids[parts[0].part_id] = solid
+        support_files[parts[0].part_id] = {"file": str(support_file), "file_resolved": str(support_file.resolve()),
+                                           "sha256": companion.sha256}
+    return support_solids, support_files
+
+
+def _input_entry(part, spec: PartSpec, units: str | None, notes: list[str], supports: dict | None) -> dict:
+    """layers.json's record of one part: its file, how it was placed, its notes (the load's, then
+    ``notes``) and its ``supports`` (if any)."""
+    entry = {
+        "part": part.part_id,
+        "file": str(spec.path),
+        "file_resolved": str(Path(spec.path).resolve()),
+        "sha256": part.sha256,
+        "triangles": part.triangles,
+        "offset_mm": list(spec.offset_mm),
+        "place": spec.place if isinstance(spec.place, (str, type(None))) else list(spec.place),
+        "placed_mm": list(part.placed_mm),
+        "units": units or "mm",
+        "translation_mm": list(part.translation_mm),
+        "bounds_mm": part.bounds_mm.tolist(),
+        "notes": list(part.notes) + notes,
+    }
+    if supports is not None:
+        entry["supports"] = supports
+    return entry
 
 
 def reslice_from_sidecar(workspace: Workspace, cfg: Config):
