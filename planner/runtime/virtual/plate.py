@@ -9,7 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -131,6 +131,36 @@ def _drift(x: np.ndarray, ref: np.ndarray | None, watch: list[int]) -> float:
     if ref is None:
         return max(abs(v) for v in x[watch].tolist())
     return max(abs(a - b) for a, b in zip(x[watch].tolist(), ref[watch].tolist()))
+
+
+@dataclass
+class _LocalNodes:
+    """One part's nodes as :meth:`VirtualPlate._build` gathers them (part and support nodes
+    interleaved when it has supports): mass [kg]; the geometric resistance (thickness / area)
+    [1/m] through the node and from its bottom to its centre; side face [m^2]; temperature [K];
+    powder (bool)."""
+
+    mass: np.ndarray
+    rg: np.ndarray
+    rl: np.ndarray
+    side: np.ndarray
+    t: np.ndarray
+    powder: np.ndarray
+
+
+@dataclass
+class _Assembly:
+    """The plate's nodes as :meth:`VirtualPlate._build` gathers them, part by part: each part's
+    :class:`_LocalNodes`; the links (from, to, geometric resistance on the from side and on the
+    to side [1/m], a joint's 1/G [K/W]); the plate contacts (node, :meth:`VirtualPlate._plate_resistance`);
+    the top faces (node, area [m^2]); the band of the conduction matrix; the next part's first node."""
+
+    arrays: list = field(default_factory=list)
+    links: list = field(default_factory=list)
+    plate: list = field(default_factory=list)
+    top: list = field(default_factory=list)
+    band: int = 1
+    offset: int = 0
 
 
 class Interrupted(Exception):
@@ -453,79 +483,106 @@ class VirtualPlate:
 
     def _build(self) -> None:
         """Assemble the plate-wide node arrays from the stacks (after any change of structure)."""
-        p = self.params
-        h_pw = p.powder_conductivity_w_per_m_k / p.powder_loss_length_m
-        parts_arrays = []
-        offset = 0
         self._slices, self._loc_p = [], []
         self._top_p = np.full(len(self.parts), -1, dtype=np.int64)
         self._top_s = np.full(len(self.parts), -1, dtype=np.int64)
-        links, plate, top = [], [], []
-        band = 1
+        asm = _Assembly()
         for i, stack in enumerate(self._stacks):
-            nd = stack.arrays()
-            m = len(nd["lo"])
-            sup = stack.has_supports
-            width = 2 if sup else 1
-            n_loc = m * width
-            ip = np.arange(m) * width
-            mass, rg, rl, side, t = (np.zeros(n_loc) for _ in range(5))
-            mass[ip], rg[ip], rl[ip], t[ip] = nd["m_p"], nd["rg_p"], nd["rl_p"], nd["t_p"]
-            side[ip] = self._aged_side(i, nd, "contour_m", nd["sd_p"])
-            powder = np.zeros(n_loc, dtype=bool)
-            if self._powder_top[i]:
-                powder[ip[-1]] = True
-            g = self._geo[i]
-            top_layer = int(nd["hi"][-1])
-            # vertical links of the part region
-            links.append((offset + ip[:-1], offset + ip[1:], rg[ip[:-1]] - rl[ip[:-1]], rl[ip[1:]], np.zeros(m - 1)))
-            a1 = float(g["area_m2"][0])
-            plate.append((offset + ip[0], self._plate_resistance(a1)))
-            top.append((offset + ip[-1], float(g["area_m2"][top_layer - 1])))
-            self._top_p[i] = offset + ip[-1]
-            if sup:
-                band = 3
-                js = ip + 1
-                mass[js], rg[js], rl[js], t[js] = nd["m_s"], nd["rg_s"], nd["rl_s"], nd["t_s"]
-                side[js] = self._aged_side(i, nd, "support_contour_m", nd["sd_s"]) * p.support_powder_loss_factor
-                if self._powder_top[i]:
-                    powder[js[-1]] = True
-                present = nd["m_s"] > 0.0
-                both = present[:-1] & present[1:]
-                links.append((offset + js[:-1][both], offset + js[1:][both], (rg[js] - rl[js])[:-1][both],
-                              rl[js][1:][both], np.zeros(int(both.sum()))))
-                if p.support_joint_w_per_m2_k > 0.0:
-                    solid_upto = m - 1 if self._powder_top[i] else m  # joints need fused layers
-                    for kind, frm, to in (("j_same", ip, js), ("j_down", js - 2, ip), ("j_up", ip - 2, js)):
-                        area = nd[kind].copy()
-                        area[solid_upto:] = 0.0
-                        if kind != "j_same":
-                            area[0] = 0.0
-                        sel = np.flatnonzero(area > 0.0)
-                        if sel.size:
-                            links.append((offset + frm[sel], offset + to[sel], np.zeros(sel.size), np.zeros(sel.size),
-                                          1.0 / (p.support_joint_w_per_m2_k * area[sel])))
-                s1 = float(g["support_area_m2"][0])
-                if s1 > 0.0 and nd["m_s"][0] > 0.0:
-                    plate.append((offset + js[0], self._plate_resistance(s1)))
-                if nd["m_s"][-1] > 0.0:
-                    top.append((offset + js[-1], float(g["support_area_m2"][top_layer - 1])))
-                    self._top_s[i] = offset + js[-1]
-            parts_arrays.append((mass, rg, rl, side, t, powder))
-            self._slices.append(slice(offset, offset + n_loc))
-            self._loc_p.append(ip)
-            offset += n_loc
-        n = offset
-        self.n_nodes = n
-        cat = lambda j: np.concatenate([pa[j] for pa in parts_arrays])  # noqa: E731
-        self.mass, rg, rl, side, self.T, self._powder = (cat(j) for j in range(6))
+            self._add_stack(asm, i, stack)
+        self._set_nodes(asm)
+        self._set_links(asm)
+        self._set_boundaries(asm)
+        self._watch = self._watched_nodes()
+        if asm.band == 1:
+            self._gfull_pos = self._e_pos
+        self._coef = None
+        self._fact = None
+        self._t_integral_ks = np.zeros(self.n_nodes)  # the integral of T over time since the freeze [K s]: the losses are linear in it
+        self._tau = 0.0
+
+    def _add_stack(self, asm: "_Assembly", i: int, stack: Stack) -> None:
+        """Part i's nodes (with its supports', interleaved) onto the assembly, at its offset."""
+        nd = stack.arrays()
+        m = len(nd["lo"])
+        width = 2 if stack.has_supports else 1
+        n_loc = m * width
+        ip = np.arange(m) * width
+        offset = asm.offset
+        local = _LocalNodes(*(np.zeros(n_loc) for _ in range(5)), np.zeros(n_loc, dtype=bool))
+        local.mass[ip], local.rg[ip], local.rl[ip], local.t[ip] = nd["m_p"], nd["rg_p"], nd["rl_p"], nd["t_p"]
+        local.side[ip] = self._aged_side(i, nd, "contour_m", nd["sd_p"])
+        if self._powder_top[i]:
+            local.powder[ip[-1]] = True
+        g = self._geo[i]
+        top_layer = int(nd["hi"][-1])
+        rg, rl = local.rg, local.rl
+        # vertical links of the part region
+        asm.links.append((offset + ip[:-1], offset + ip[1:], rg[ip[:-1]] - rl[ip[:-1]], rl[ip[1:]], np.zeros(m - 1)))
+        asm.plate.append((offset + ip[0], self._plate_resistance(float(g["area_m2"][0]))))
+        asm.top.append((offset + ip[-1], float(g["area_m2"][top_layer - 1])))
+        self._top_p[i] = offset + ip[-1]
+        if stack.has_supports:
+            asm.band = 3
+            self._add_supports(asm, i, nd, ip, local)
+        asm.arrays.append(local)
+        self._slices.append(slice(offset, offset + n_loc))
+        self._loc_p.append(ip)
+        asm.offset += n_loc
+
+    def _add_supports(self, asm: "_Assembly", i: int, nd: dict, ip: np.ndarray, local: "_LocalNodes") -> None:
+        """Part i's support nodes (each beside the part node ``ip`` of its layer) into ``local``,
+        their links, joints, plate contact and top face onto the assembly."""
+        p = self.params
+        offset, g, top_layer = asm.offset, self._geo[i], int(nd["hi"][-1])
+        js = ip + 1
+        rg, rl = local.rg, local.rl
+        local.mass[js], rg[js], rl[js], local.t[js] = nd["m_s"], nd["rg_s"], nd["rl_s"], nd["t_s"]
+        local.side[js] = self._aged_side(i, nd, "support_contour_m", nd["sd_s"]) * p.support_powder_loss_factor
+        if self._powder_top[i]:
+            local.powder[js[-1]] = True
+        present = nd["m_s"] > 0.0
+        both = present[:-1] & present[1:]
+        asm.links.append((offset + js[:-1][both], offset + js[1:][both], (rg[js] - rl[js])[:-1][both],
+                          rl[js][1:][both], np.zeros(int(both.sum()))))
+        if p.support_joint_w_per_m2_k > 0.0:
+            solid_upto = ip.size - 1 if self._powder_top[i] else ip.size  # joints need fused layers
+            for kind, frm, to in (("j_same", ip, js), ("j_down", js - 2, ip), ("j_up", ip - 2, js)):
+                area = nd[kind].copy()
+                area[solid_upto:] = 0.0
+                if kind != "j_same":
+                    area[0] = 0.0
+                sel = np.flatnonzero(area > 0.0)
+                if sel.size:
+                    asm.links.append((offset + frm[sel], offset + to[sel], np.zeros(sel.size), np.zeros(sel.size),
+                                      1.0 / (p.support_joint_w_per_m2_k * area[sel])))
+        s1 = float(g["support_area_m2"][0])
+        if s1 > 0.0 and nd["m_s"][0] > 0.0:
+            asm.plate.append((offset + js[0], self._plate_resistance(s1)))
+        if nd["m_s"][-1] > 0.0:
+            asm.top.append((offset + js[-1], float(g["support_area_m2"][top_layer - 1])))
+            self._top_s[i] = offset + js[-1]
+
+    def _set_nodes(self, asm: "_Assembly") -> None:
+        """The plate-wide per-node arrays: masses, resistances, temperatures, powder, side losses."""
+        p = self.params
+        h_pw = p.powder_conductivity_w_per_m_k / p.powder_loss_length_m
+        self.n_nodes = asm.offset
+        cat = lambda name: np.concatenate([getattr(a, name) for a in asm.arrays])  # noqa: E731
+        self.mass, rg, rl, side, self.T, self._powder = (cat(f.name) for f in fields(_LocalNodes))
         self._present = self.mass > 0.0
         self._solid = self._present & ~self._powder
-        self._owner = np.concatenate([np.full(pa[0].size, i) for i, pa in enumerate(parts_arrays)])
+        self._owner = np.concatenate([np.full(a.mass.size, i) for i, a in enumerate(asm.arrays)])
         self._cdummy = np.where(self._present, 0.0, 1.0)  # absent support nodes: inert, unit capacity
         self._kpow = np.where(self._powder, p.powder_conductivity_w_per_m_k * p.powder_packing, 1.0)
         self._rl, self._rhi = rl, rg - rl
         self._gpw = np.where(self._solid, h_pw * side, 0.0)
+        self._ns_idx = np.flatnonzero(~self._solid)
+        self._ns_k = self._kpow[self._ns_idx]
+        self._gpw_far = self._gpw * p.powder_far_temperature_k
+
+    def _set_links(self, asm: "_Assembly") -> None:
+        """The conduction links between nodes, and the band of the matrix they make."""
+        links = asm.links
         ia = np.concatenate([l[0] for l in links]).astype(np.int64)
         ib = np.concatenate([l[1] for l in links]).astype(np.int64)
         self._link_from, self._link_to = ia, ib
@@ -533,14 +590,18 @@ class VirtualPlate:
         self._link_res_to = np.concatenate([l[3] for l in links])
         self._ginv = np.concatenate([l[4] for l in links])
         off = ib - ia
-        self._band = band
-        self._band_sel = [(o, np.flatnonzero(off == o)) for o in range(1, band + 1)]
-        if band == 1:
+        self._band = asm.band
+        self._band_sel = [(o, np.flatnonzero(off == o)) for o in range(1, asm.band + 1)]
+        if asm.band == 1:
             self._e_pos = ia[self._band_sel[0][1]]
-        self._plate_nodes = ip_ = np.array([q[0] for q in plate], dtype=np.int64)
-        self._rpl = np.array([q[1] for q in plate])
-        self._top_nodes = np.array([q[0] for q in top], dtype=np.int64)
-        self._area_top = np.array([q[1] for q in top])
+
+    def _set_boundaries(self, asm: "_Assembly") -> None:
+        """The nodes on the plate and those under the top surface, with their areas and emissivities."""
+        p = self.params
+        self._plate_nodes = ip_ = np.array([q[0] for q in asm.plate], dtype=np.int64)
+        self._rpl = np.array([q[1] for q in asm.plate])
+        self._top_nodes = np.array([q[0] for q in asm.top], dtype=np.int64)
+        self._area_top = np.array([q[1] for q in asm.top])
         self._top_row = {int(j): r for r, j in enumerate(self._top_nodes)}
         self._eps_top = np.where(self._powder[self._top_nodes], p.emissivity_powder, p.emissivity_solid)
         # plate and top entries are few (one or two per part): plain Python rows are cheaper
@@ -549,24 +610,17 @@ class VirtualPlate:
             [int(j), float(a), float(e), float(self._rhi[j]), int(self._owner[j])]
             for j, a, e in zip(self._top_nodes, self._area_top, self._eps_top)
         ]
-        self._ns_idx = np.flatnonzero(~self._solid)
-        self._ns_k = self._kpow[self._ns_idx]
-        self._gpw_far = self._gpw * p.powder_far_temperature_k
-        # Nodes whose temperature swings within a layer: the top two of every region (laser,
-        # fresh powder). Deeper nodes move slowly and are refrozen at every layer's rebuild.
+
+    def _watched_nodes(self) -> np.ndarray:
+        """Nodes whose temperature swings within a layer: the top two of every region (laser,
+        fresh powder). Deeper nodes move slowly and are refrozen at every layer's rebuild."""
         watch = set()
         for j in self._top_nodes.tolist():
             watch.add(j)
             below = j - (2 if self._stacks[int(self._owner[j])].has_supports else 1)
             if below >= 0 and self._owner[below] == self._owner[j]:
                 watch.add(below)
-        self._watch = np.array(sorted(watch), dtype=np.int64)
-        if band == 1:
-            self._gfull_pos = self._e_pos
-        self._coef = None
-        self._fact = None
-        self._t_integral_ks = np.zeros(n)  # the integral of T over time since the freeze [K s]: the losses are linear in it
-        self._tau = 0.0
+        return np.array(sorted(watch), dtype=np.int64)
 
     def _aged_side(self, i: int, nd: dict, contour: str, plain: np.ndarray) -> np.ndarray:
         """Per node, the side face [m^2] weighted by how much its powder still draws: each layer's
