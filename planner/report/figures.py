@@ -505,6 +505,28 @@ def plan_figure(plan, part: str, runs: list[PartRun], secs: Sections | None, are
 # -- the fit ------------------------------------------------------------------------------------
 
 
+FIT_COLORS = {"constant": "#1f77b4", "area": "#ff7f0e", "linear": "#2ca02c", "stack": "#9467bd"}
+
+
+def _fit_name(kind: str) -> str:
+    return {"stack": "stack model"}.get(kind, kind + " fit")
+
+
+@dataclass(frozen=True)
+class _PartRows:
+    """One part's rows of a ``FitView``: ``sel`` (bool, per fit row), their layers, their areas
+    [mm^2], and the fit range (FIRST, LAST) [layer]."""
+
+    sel: np.ndarray
+    layer: np.ndarray
+    area_mm2: np.ndarray
+    fit_layers: tuple[int, int]
+
+    @property
+    def in_range(self) -> np.ndarray:
+        return (self.layer >= self.fit_layers[0]) & (self.layer <= self.fit_layers[1])
+
+
 def fit_figure(fit, part: str, predictions: dict, actual: PartRun | None, secs: Sections | None,
                path: Path, t_ref_k: float) -> FigureInfo:
     """The paper's Fig. "idt_prediction": identified G_k and both fits, predicted against measured
@@ -515,43 +537,43 @@ def fit_figure(fit, part: str, predictions: dict, actual: PartRun | None, secs: 
     fig, axs = _figure(rows)
     ax = {k: axs[i, 0] for i, k in enumerate(rows)}
     rows_p = fit.part == part
-    x = fit.layer[rows_p]
-    area_mm2 = fit.area_m2[rows_p] * 1e6
+    pr = _PartRows(rows_p, fit.layer[rows_p], fit.area_m2[rows_p] * 1e6, tuple(fit.fit_layers))
     first, last = fit.fit_layers
     trans = secs.transitions if secs is not None else []
     for a in axs[:, 0]:
         a.axvspan(first, last, color="0.55", alpha=0.2, linewidth=0, zorder=0)
         _mark_transitions(a, trans)
-    colors = {"constant": "#1f77b4", "area": "#ff7f0e", "linear": "#2ca02c", "stack": "#9467bd"}
-    names = {"stack": "stack model"}
+    _g_panel(ax["g"], fit, pr)
+    _ilt_panel(ax["ilt"], fit, pr)
+    if "dwell" in ax:
+        _dwell_panel(ax["dwell"], predictions, actual)
+    a = ax["area"]
+    a.plot(pr.layer, pr.area_mm2, color="black", linewidth=1.0, label=f"part {part}")
+    _ylim0(a, pr.area_mm2)
+    _label_sections(a, secs)
+    _ylabel(a, "area [mm²]")
+    for a in axs[:, 0]:
+        a.legend(**LEGEND)
+    _xlim(axs, int(pr.layer[0]), int(pr.layer[-1]))
+    title = f"Thermal model fit, part {part}"
+    sub = (f"log {_short_path(fit.source)}, fit on layers {first}..{last} ({fit.residual} residual); "
+           f"dwell predicted to cool to T_ref {t_ref_k - C0:.0f} °C at nominal power")
+    _title(fig, title, sub)
+    _fig_legend(fig, *_legend_keys(set(), len(trans) > 0))
+    caption = ("Row 1: the conductance G_k identified layer by layer, the constant, α/A + β and β + κA fits; row 2: "
+               "the ILT predicted by each fit against the measured one (MAPE in kelvin); row 3: the dwell each "
+               "fit predicts to cool every layer to T_ref against the dwell a closed-loop run added; row 4: "
+               "the area. Grey: the fit range.")
+    return _save(fig, path, path.stem, title, caption)
 
-    a = ax["g"]
-    g_id = fit.g_identified_w_per_k[rows_p] * 1e3
-    a.plot(x, g_id, linestyle="none", marker=".", markersize=2.5, color="0.3",
+
+def _g_panel(a, fit, pr: _PartRows) -> None:
+    """Row 1 of :func:`fit_figure`: the identified G_k [mW/K] and the lumped fits' G(A)."""
+    first, last = pr.fit_layers
+    g_id = fit.g_identified_w_per_k[pr.sel] * 1e3
+    a.plot(pr.layer, g_id, linestyle="none", marker=".", markersize=2.5, color="0.3",
            label="identified G_k (ILT_k -> ILT_k+1)")
-    fits_g = []
-    if fit.fits["constant"].converged:
-        gam = fit.fits["constant"].params["gamma"] * 1e3
-        a.axhline(gam, color=colors["constant"], linewidth=1.3, label=f"constant fit: G = {gam:.3g} mW/K")
-        fits_g.append(np.array([gam]))
-    if fit.fits["area"].converged:
-        al, be = fit.fits["area"].params["alpha"], fit.fits["area"].params["beta"]
-        g_raw = (al / (area_mm2 * 1e-6) + be) * 1e3
-        g_a = np.maximum(g_raw, 0.0)  # what prediction uses (thermal.model.effective_g)
-        floored = " (floored at 0 as\nthe model uses it)" if np.any(g_raw < 0) else ""
-        a.plot(x, g_a, color=colors["area"], linewidth=1.3,
-               label=f"area fit: G = α/A + β{floored}\nα = {al:.3g} W m²/K, β = {be * 1e3:.3g} mW/K")
-        in_range = (x >= first) & (x <= last)
-        fits_g.append(g_a[in_range] if in_range.any() else g_a)
-    if fit.fits.get("linear") is not None and fit.fits["linear"].converged:
-        be, ka = fit.fits["linear"].params["beta"], fit.fits["linear"].params["kappa"]
-        g_raw = (be + ka * area_mm2 * 1e-6) * 1e3
-        g_l = np.maximum(g_raw, 0.0)
-        floored = " (floored at 0)" if np.any(g_raw < 0) else ""
-        a.plot(x, g_l, color=colors["linear"], linewidth=1.3,
-               label=f"linear fit: G = β + κA{floored}\nβ = {be * 1e3:.3g} mW/K, κ = {ka:.3g} W/(m² K)")
-        in_range = (x >= first) & (x <= last)
-        fits_g.append(g_l[in_range] if in_range.any() else g_l)
+    fits_g = _g_fits(a, fit, pr)
     a.plot([], [], color="0.55", alpha=0.4, linewidth=6, label=f"fit range, layers {first}..{last}")
     # Identified G_k of tiny or nearly steady layers can be wild (ILT noise over a small dT/dG):
     # the axis holds the identified values inside 3 interquartile ranges of the quartiles (all of
@@ -570,44 +592,56 @@ def fit_figure(fit, part: str, predictions: dict, actual: PartRun | None, secs: 
         a.set_ylim(lo - pad, hi + pad)
     _ylabel(a, "G [mW/K]")
 
-    a = ax["ilt"]
-    a.plot(x, _celsius(fit.ilt_k[rows_p]), color="black", linewidth=1.0, label="measured (fit's build log)")
+
+def _g_fits(a, fit, pr: _PartRows) -> list[np.ndarray]:
+    """The converged lumped fits' G [mW/K] over the part's layers, drawn; each fit's values in the
+    fit range (all of them if none is), for the axis."""
+    x, area_mm2, fits_g = pr.layer, pr.area_mm2, []
+    in_range = pr.in_range
+    if fit.fits["constant"].converged:
+        gam = fit.fits["constant"].params["gamma"] * 1e3
+        a.axhline(gam, color=FIT_COLORS["constant"], linewidth=1.3, label=f"constant fit: G = {gam:.3g} mW/K")
+        fits_g.append(np.array([gam]))
+    if fit.fits["area"].converged:
+        al, be = fit.fits["area"].params["alpha"], fit.fits["area"].params["beta"]
+        g_raw = (al / (area_mm2 * 1e-6) + be) * 1e3
+        g_a = np.maximum(g_raw, 0.0)  # what prediction uses (thermal.model.effective_g)
+        floored = " (floored at 0 as\nthe model uses it)" if np.any(g_raw < 0) else ""
+        a.plot(x, g_a, color=FIT_COLORS["area"], linewidth=1.3,
+               label=f"area fit: G = α/A + β{floored}\nα = {al:.3g} W m²/K, β = {be * 1e3:.3g} mW/K")
+        fits_g.append(g_a[in_range] if in_range.any() else g_a)
+    if fit.fits.get("linear") is not None and fit.fits["linear"].converged:
+        be, ka = fit.fits["linear"].params["beta"], fit.fits["linear"].params["kappa"]
+        g_raw = (be + ka * area_mm2 * 1e-6) * 1e3
+        g_l = np.maximum(g_raw, 0.0)
+        floored = " (floored at 0)" if np.any(g_raw < 0) else ""
+        a.plot(x, g_l, color=FIT_COLORS["linear"], linewidth=1.3,
+               label=f"linear fit: G = β + κA{floored}\nβ = {be * 1e3:.3g} mW/K, κ = {ka:.3g} W/(m² K)")
+        fits_g.append(g_l[in_range] if in_range.any() else g_l)
+    return fits_g
+
+
+def _ilt_panel(a, fit, pr: _PartRows) -> None:
+    """Row 2 of :func:`fit_figure`: the measured ILT [°C] and each converged fit's prediction."""
+    a.plot(pr.layer, _celsius(fit.ilt_k[pr.sel]), color="black", linewidth=1.0, label="measured (fit's build log)")
     for kind, pf in fit.fits.items():
         if not pf.converged:
             continue
-        a.plot(x, _celsius(pf.ilt_pred_k[rows_p]), color=colors[kind], linewidth=1.1,
-               label=f"{names.get(kind, kind + ' fit')}: MAPE {pf.mape_pct:.2f} %\n(in fit range {pf.mape_in_pct:.2f} %)")
+        a.plot(pr.layer, _celsius(pf.ilt_pred_k[pr.sel]), color=FIT_COLORS[kind], linewidth=1.1,
+               label=f"{_fit_name(kind)}: MAPE {pf.mape_pct:.2f} %\n(in fit range {pf.mape_in_pct:.2f} %)")
     _ylabel(a, "ILT [°C]")
 
-    if "dwell" in ax:
-        a = ax["dwell"]
-        for kind, (layer, need) in predictions.items():
-            a.plot(layer, need, color=colors[kind], linewidth=1.0, drawstyle="steps-mid",
-                   label=f"predicted, {names.get(kind, kind + ' fit')}: total {_hm(float(np.nansum(need)) / 60)}")
-        if actual is not None:
-            a.plot(actual.layer, actual.idt_s, color="#d62728", linewidth=0.9, drawstyle="steps-mid",
-                   label=f"actual, run {actual.run}: {_dwell_total(actual)}")
-        _ylim0(a, *[v[1] for v in predictions.values()], *([actual.idt_s] if actual is not None else []))
-        _ylabel(a, "dwell (IDT) [s]")
 
-    a = ax["area"]
-    a.plot(x, area_mm2, color="black", linewidth=1.0, label=f"part {part}")
-    _ylim0(a, area_mm2)
-    _label_sections(a, secs)
-    _ylabel(a, "area [mm²]")
-    for a in axs[:, 0]:
-        a.legend(**LEGEND)
-    _xlim(axs, int(x[0]), int(x[-1]))
-    title = f"Thermal model fit, part {part}"
-    sub = (f"log {_short_path(fit.source)}, fit on layers {first}..{last} ({fit.residual} residual); "
-           f"dwell predicted to cool to T_ref {t_ref_k - C0:.0f} °C at nominal power")
-    _title(fig, title, sub)
-    _fig_legend(fig, *_legend_keys(set(), len(trans) > 0))
-    caption = ("Row 1: the conductance G_k identified layer by layer, the constant, α/A + β and β + κA fits; row 2: "
-               "the ILT predicted by each fit against the measured one (MAPE in kelvin); row 3: the dwell each "
-               "fit predicts to cool every layer to T_ref against the dwell a closed-loop run added; row 4: "
-               "the area. Grey: the fit range.")
-    return _save(fig, path, path.stem, title, caption)
+def _dwell_panel(a, predictions: dict, actual: PartRun | None) -> None:
+    """Row 3 of :func:`fit_figure`: the dwell [s] each fit predicts, and a closed-loop run's."""
+    for kind, (layer, need) in predictions.items():
+        a.plot(layer, need, color=FIT_COLORS[kind], linewidth=1.0, drawstyle="steps-mid",
+               label=f"predicted, {_fit_name(kind)}: total {_hm(float(np.nansum(need)) / 60)}")
+    if actual is not None:
+        a.plot(actual.layer, actual.idt_s, color="#d62728", linewidth=0.9, drawstyle="steps-mid",
+               label=f"actual, run {actual.run}: {_dwell_total(actual)}")
+    _ylim0(a, *[v[1] for v in predictions.values()], *([actual.idt_s] if actual is not None else []))
+    _ylabel(a, "dwell (IDT) [s]")
 
 
 # -- the supports study ---------------------------------------------------------------------
