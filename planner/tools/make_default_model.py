@@ -112,44 +112,18 @@ def _fit_entry(fit: dict) -> dict:
 
 def document(raw: dict) -> dict:
     """The content of default_model.json for the results of :func:`calibration_build`."""
-    cfg, fit, mf, run = raw["cfg"], raw["fit"], raw["model_file"], raw["run"]
+    cfg, fit, mf = raw["cfg"], raw["fit"], raw["model_file"]
     selected = fit["selected"]
     fits = {kind: _fit_entry(fit[kind]) for kind in KINDS}
     sel = fits[selected]
     met = sel["mape_pct"] is not None and sel["mape_pct"] < TARGET_MAPE_PCT
-
-    def pct(v):
-        return "n/a" if v is None else f"{v:.2f} %"
-
-    how = (
-        f"Made by `{COMMAND}` from the calibration build on the virtual machine, through planner's own stage "
-        f"functions in a temporary workspace with the built-in config: `planner slice examples/stl/totem.stl`; "
-        f"`planner run --static-idt {STATIC_IDT_S:g} --seed {SEED}` (the totem at the nominal "
-        f"{cfg.process.power_nominal_w:g} W with a {STATIC_IDT_S:g} s dwell after every recoat, ILT read from the "
-        f"synthetic camera's frames); `planner export`; `planner fit build_log.csv --layers "
-        f"{FIT_LAYERS[0]}:{FIT_LAYERS[1]}`. The model is the fit planner fit selects ({selected}: the closest "
-        f"forward prediction inside the fit range). Forward prediction of the run's ILT from layer "
-        f"{FIT_LAYERS[0]}, MAPE over the whole part: "
-        + "; ".join(f"{KIND_TEXT[k]} {pct(fits[k]['mape_pct'])} (in range {pct(fits[k]['mape_in_pct'])}, outside "
-                    f"{pct(fits[k]['mape_out_pct'])})" for k in KINDS)
-        + f". Issue 5 asks for below {TARGET_MAPE_PCT:g} % (paper, real machine: {PAPER_MAPE_PCT['area']} % for "
-        f"alpha/A + beta, {PAPER_MAPE_PCT['constant']} % constant), "
-        + ("which the selected fit meets." if met else "which the selected fit does not reach (docs/calibration.md).")
-    )
     stack = {k: v for k, v in mf["stack"].items() if k not in ("fit_s", "message", "nfev")}
     # The log lived in a temporary workspace: name it by its run.
     stack["logs"] = [{**{k: v for k, v in lg.items() if k not in ("label", "log")}, "label": f"{RUN_ID}:{lg['part']}"}
                      for lg in stack["logs"]]
-    how += (
-        f" The layer-stack model (planner/thermal/stack.py), which plans, is fitted on every layer of the same log "
-        f"and of a second build under the same schedule, the support coupon (`planner slice "
-        f"examples/stl/support_coupon.stl --supports lines`), whose log identifies the heat path through supports "
-        f"(simulated from layer 1): MAPE {pct(stack['mape_pct'])} (the worse of the two), conductivity and "
-        f"emissivity from the config (docs/planning-model.md)."
-    )
     return {
         "provisional": False,
-        "how_made": how,
+        "how_made": _how_made(cfg, fits, selected, met, stack),
         "command": COMMAND,
         "family": mf["family"],
         "stack": stack,
@@ -166,34 +140,58 @@ def document(raw: dict) -> dict:
             "mape_definition": mf.get("mape_definition"),
         },
         "calibration_build": {
-            "part": "examples/stl/totem.stl",
-            "layers": int(raw["sliced"]["layers_max"]),
-            "mode": "static-idt",
-            "static_idt_s": STATIC_IDT_S,
-            "power_w": cfg.process.power_nominal_w,
-            "seed": SEED,
-            "machine": "virtual",
-            "layers_sha256": raw["layers_sha256"],
-            "build_log_sha256": raw["build_log_sha256"],
-            "metrics": {k: run[k] for k in ("max_ilt_k", "build_time_h", "total_idt_min", "energy_kj") if k in run},
+            **_build_entry("examples/stl/totem.stl", None, raw, cfg),
             "no_solution_layers": len(raw["fit"]["no_solution_layers"]),
             "virtual_params": cfg.virtual.to_dict(),
             "camera_noise_k": cfg.camera.noise_k,
         },
-        "support_coupon_build": {
-            "part": "examples/stl/support_coupon.stl",
-            "supports": "lines",
-            "layers": int(raw["coupon"]["sliced"]["layers_max"]),
-            "mode": "static-idt",
-            "static_idt_s": STATIC_IDT_S,
-            "power_w": cfg.process.power_nominal_w,
-            "seed": SEED,
-            "machine": "virtual",
-            "layers_sha256": raw["coupon"]["layers_sha256"],
-            "build_log_sha256": raw["coupon"]["build_log_sha256"],
-            "metrics": {k: raw["coupon"]["run"][k] for k in ("max_ilt_k", "build_time_h", "total_idt_min", "energy_kj")
-                        if k in raw["coupon"]["run"]},
-        },
+        "support_coupon_build": _build_entry("examples/stl/support_coupon.stl", "lines", raw["coupon"], cfg),
+    }
+
+
+def _pct(v) -> str:
+    return "n/a" if v is None else f"{v:.2f} %"
+
+
+def _how_made(cfg: Config, fits: dict, selected: str, met: bool, stack: dict) -> str:
+    """The file's ``how_made``: the commands, the fits' MAPEs against the target, the stack model's."""
+    return (
+        f"Made by `{COMMAND}` from the calibration build on the virtual machine, through planner's own stage "
+        f"functions in a temporary workspace with the built-in config: `planner slice examples/stl/totem.stl`; "
+        f"`planner run --static-idt {STATIC_IDT_S:g} --seed {SEED}` (the totem at the nominal "
+        f"{cfg.process.power_nominal_w:g} W with a {STATIC_IDT_S:g} s dwell after every recoat, ILT read from the "
+        f"synthetic camera's frames); `planner export`; `planner fit build_log.csv --layers "
+        f"{FIT_LAYERS[0]}:{FIT_LAYERS[1]}`. The model is the fit planner fit selects ({selected}: the closest "
+        f"forward prediction inside the fit range). Forward prediction of the run's ILT from layer "
+        f"{FIT_LAYERS[0]}, MAPE over the whole part: "
+        + "; ".join(f"{KIND_TEXT[k]} {_pct(fits[k]['mape_pct'])} (in range {_pct(fits[k]['mape_in_pct'])}, outside "
+                    f"{_pct(fits[k]['mape_out_pct'])})" for k in KINDS)
+        + f". Issue 5 asks for below {TARGET_MAPE_PCT:g} % (paper, real machine: {PAPER_MAPE_PCT['area']} % for "
+        f"alpha/A + beta, {PAPER_MAPE_PCT['constant']} % constant), "
+        + ("which the selected fit meets." if met else "which the selected fit does not reach (docs/calibration.md).")
+        + f" The layer-stack model (planner/thermal/stack.py), which plans, is fitted on every layer of the same log "
+        f"and of a second build under the same schedule, the support coupon (`planner slice "
+        f"examples/stl/support_coupon.stl --supports lines`), whose log identifies the heat path through supports "
+        f"(simulated from layer 1): MAPE {_pct(stack['mape_pct'])} (the worse of the two), conductivity and "
+        f"emissivity from the config (docs/planning-model.md)."
+    )
+
+
+def _build_entry(part: str, supports: str | None, build: dict, cfg: Config) -> dict:
+    """What one calibration build was: its part (and ``supports``), the schedule, its hashes and
+    metrics (``build``: :func:`calibration_build`'s results, or their ``coupon``)."""
+    return {
+        "part": part,
+        **({"supports": supports} if supports is not None else {}),
+        "layers": int(build["sliced"]["layers_max"]),
+        "mode": "static-idt",
+        "static_idt_s": STATIC_IDT_S,
+        "power_w": cfg.process.power_nominal_w,
+        "seed": SEED,
+        "machine": "virtual",
+        "layers_sha256": build["layers_sha256"],
+        "build_log_sha256": build["build_log_sha256"],
+        "metrics": {k: build["run"][k] for k in ("max_ilt_k", "build_time_h", "total_idt_min", "energy_kj") if k in build["run"]},
     }
 
 
