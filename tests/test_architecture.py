@@ -1,6 +1,9 @@
 """The pipeline's layering (pyproject.toml, [tool.importlinter]): kept by the source, and broken
-by an import that runs back up."""
+by an import that runs back up. And issue 16's "one house": no function in planner/ over
+MAX_FUNCTION_LINES lines unless a ``# long: <reason>`` comment at its head says why."""
 
+import ast
+import re
 import shutil
 import subprocess
 import sys
@@ -40,3 +43,70 @@ def test_an_import_that_runs_back_up_breaks_the_contract(tmp_path, module, line,
     proc = _lint(tmp_path, tmp_path)
     assert proc.returncode != 0
     assert broken in proc.stdout, proc.stdout
+
+
+MAX_FUNCTION_LINES = 80
+# Being split on other branches at the same time (issue 16); this list is emptied once they are merged.
+SPLIT_ELSEWHERE = {
+    ("planner/cli.py", "run_cmd"),
+    ("planner/ocp/problem.py", "PlateProblem.__init__"),
+    ("planner/ocp/stackproblem.py", "StackProblem.solve"),
+    ("planner/ocp/newton.py", "ActiveSetNewton.solve"),
+}
+_LONG = re.compile(r"#\s*long:\s*\S")
+
+
+def _functions(tree: ast.AST, prefix: str = ""):
+    """(qualified name, node) of every function and method in ``tree``, nested ones included."""
+    for node in ast.iter_child_nodes(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            name = prefix + node.name
+            if not isinstance(node, ast.ClassDef):
+                yield name, node
+            yield from _functions(node, name + ".")
+        else:
+            yield from _functions(node, prefix)
+
+
+def _says_why(node: ast.AST, lines: list[str]) -> bool:
+    """A ``# long: <reason>`` on the line right above the function (above its decorators), or on
+    the first line of its body (before or on its first statement)."""
+    head = min([node.lineno] + [d.lineno for d in node.decorator_list])
+    first = node.body[0].lineno
+    candidates = [head - 1, first - 1, first]  # 1-based line numbers
+    return any(1 <= i <= len(lines) and _LONG.search(lines[i - 1]) for i in candidates)
+
+
+def long_functions(root: Path) -> list[str]:
+    """``file:function:length`` of each function under ``root``/planner longer than
+    MAX_FUNCTION_LINES (ast: end_lineno - lineno + 1) without a reason, SPLIT_ELSEWHERE aside."""
+    out = []
+    for path in sorted((root / "planner").rglob("*.py")):
+        rel = path.relative_to(root).as_posix()
+        text = path.read_text(encoding="utf-8")
+        lines = text.splitlines()
+        for name, node in _functions(ast.parse(text)):
+            length = node.end_lineno - node.lineno + 1
+            if length > MAX_FUNCTION_LINES and (rel, name) not in SPLIT_ELSEWHERE and not _says_why(node, lines):
+                out.append(f"{rel}:{name}:{length}")
+    return out
+
+
+def test_no_function_is_longer_than_80_lines_without_a_reason():
+    offenders = long_functions(ROOT)
+    assert not offenders, (f"functions over {MAX_FUNCTION_LINES} lines (split them, or say why not with a "
+                           "'# long: <reason>' comment at their head):\n" + "\n".join(offenders))
+
+
+def test_a_long_function_is_named_unless_it_says_why(tmp_path):
+    def body(indent: str, n: int = MAX_FUNCTION_LINES) -> str:
+        return "".join(f"{indent}x{i} = {i}\n" for i in range(n))
+
+    (tmp_path / "planner" / "sub").mkdir(parents=True)
+    (tmp_path / "planner" / "sub" / "mod.py").write_text(
+        f"class K:\n    def too_long(self):\n{body(' ' * 8)}\n"
+        f"    # long: a recipe that reads best top to bottom\n    def kept(self):\n{body(' ' * 8)}\n"
+        f"def also_kept():\n    # long: a numba kernel\n{body(' ' * 4)}\n"
+        f"@staticmethod\ndef fits():\n{body(' ' * 4, MAX_FUNCTION_LINES - 1)}"
+    )
+    assert long_functions(tmp_path) == [f"planner/sub/mod.py:K.too_long:{MAX_FUNCTION_LINES + 1}"]
