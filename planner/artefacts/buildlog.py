@@ -295,8 +295,8 @@ def _value_checks(cols: dict[str, np.ndarray], layer_f: np.ndarray):
 
 
 def _check_every_layer(src, part, layer: np.ndarray, lines: np.ndarray, row_word: str) -> None:
-    """One part's sorted layer numbers must run 1 by 1: no layer twice, none missing (``lines``:
-    each row's line or row number, named by ``row_word``)."""
+    """One part's sorted layer numbers must follow one another: no layer twice, none skipped
+    (``lines``: each row's line or row number, named by ``row_word``)."""
     step = np.diff(layer)
     rep = np.nonzero(step == 0)[0]
     if rep.size:

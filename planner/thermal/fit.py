@@ -13,7 +13,7 @@ from scipy.optimize import least_squares
 
 from planner.artefacts.buildlog import BuildLog
 from planner.errors import PlannerError
-from planner.thermal.loggeometry import log_geometry
+from planner.thermal.loggeometry import LogGeometry, log_geometry
 from planner.thermal.model import (
     MODEL_PARAMS,
     PARAM_UNITS,
@@ -230,7 +230,7 @@ def _of_parts(log: BuildLog, parts: list[str] | None) -> BuildLog:
 
 @dataclass(frozen=True)
 class _LayerPairs:
-    """The log's layer pairs (k, k+1) of one part, identified, and those the least squares uses.
+    """The log's layer pairs (k, k+1) of each part, identified, and those the least squares uses.
 
     Per log row (n,): ``g_id`` [W/K] identified for the pair that starts there (NaN if none),
     ``reason`` why it is NaN, ``in_fit`` whether the pair is fitted. Per fitted pair (the rows
@@ -239,7 +239,7 @@ class _LayerPairs:
     """
 
     log: BuildLog
-    geo: object  # thermal.loggeometry's geometry of the log's rows
+    geo: LogGeometry
     first: int
     last: int
     g_id: np.ndarray
