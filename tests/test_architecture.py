@@ -49,9 +49,6 @@ MAX_FUNCTION_LINES = 80
 # Being split on other branches at the same time (issue 16); this list is emptied once they are merged.
 SPLIT_ELSEWHERE = {
     ("planner/cli.py", "run_cmd"),
-    ("planner/ocp/problem.py", "PlateProblem.__init__"),
-    ("planner/ocp/stackproblem.py", "StackProblem.solve"),
-    ("planner/ocp/newton.py", "ActiveSetNewton.solve"),
 }
 _LONG = re.compile(r"#\s*long:\s*\S")
 
