@@ -1,5 +1,6 @@
-"""The thermal camera (planner/runtime/camera.py, docs/camera.md): geometry, ROIs, calibration,
-synthetic frames, reading ILT and its faults, frames on disk."""
+"""The thermal camera (planner/runtime/camera/, docs/camera.md): geometry, ROIs, calibration,
+reading ILT and its faults, frames on disk; and the virtual machine's synthetic frames and
+injected faults (planner/runtime/virtual/camera.py, frame_faults.py) that the reading is tried on."""
 
 from __future__ import annotations
 
@@ -14,11 +15,12 @@ from matplotlib.path import Path as MplPath
 from planner.errors import PlannerError
 from planner.runtime import camera as cam
 from planner.runtime.camera import (
-    BAD_FRAME, DEAD, DROPPED, LATE, NONFINITE, SATURATED, CameraParams, FaultInjector, NoiseBank,
-    RoiError, calibration, camera_homography, fit_calibration, load_frame, make_background, mm_to_px,
-    planck_calibration, px_to_mm, rasterize, read_ilt, render_frame, roi_from_pixels, roi_from_section,
-    rois_from_sections, save_frame, shoelace_area,
+    BAD_FRAME, DEAD, DROPPED, LATE, NONFINITE, SATURATED, CameraParams, RoiError, calibration,
+    camera_homography, fit_calibration, load_frame, mm_to_px, planck_calibration, px_to_mm, rasterize,
+    read_ilt, roi_from_pixels, roi_from_section, rois_from_sections, save_frame, shoelace_area,
 )
+from planner.runtime.virtual.camera import NoiseBank, make_background, render_frame
+from planner.runtime.virtual.frame_faults import FaultInjector
 
 P = CameraParams()
 HOM = camera_homography(P)

@@ -16,6 +16,7 @@ from planner.cli import app
 from planner.config import Config
 from planner.errors import PlannerError
 from planner.runtime import camera as cam
+from planner.runtime.camera import frame_files
 from planner.runtime.stage import RunOptions, start_run
 from planner.workspace import Workspace
 
@@ -37,7 +38,7 @@ def test_a_fifo_or_a_folder_is_refused_at_once(tmp_path):
 
 def test_a_read_that_hangs_is_dropped_after_the_timeout(tmp_path, monkeypatch):
     path = cam.save_frame(tmp_path / "f.npy", np.full((P.height_px, P.width_px), 500.0, np.float32))
-    monkeypatch.setattr(cam, "_read_all", lambda fd, out: time.sleep(30))  # a hung network share
+    monkeypatch.setattr(frame_files, "_read_all", lambda fd, out: time.sleep(30))  # a hung network share
     params = cam.CameraParams(frame_read_timeout_s=0.2)
     t0 = time.monotonic()
     with pytest.raises(PlannerError, match="frame not read within camera.frame_read_timeout_s = 0.2 s"):

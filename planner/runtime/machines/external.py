@@ -24,7 +24,7 @@ from pathlib import Path
 
 import planner
 from planner.errors import PlannerError
-from planner.runtime import camera as cam
+from planner.runtime.camera.frame_files import load_frame
 from planner.runtime.machines import protocol as pm
 from planner.runtime.machines.base import Capabilities, LayerDone, MachineError, Snapshot
 
@@ -301,8 +301,8 @@ class ExternalMachine:
         frame = None
         if res["frame"] is not None:
             try:
-                frame = cam.load_frame(res["frame"], self.cfg.camera,
-                                       dtype=self.info.frame_dtype if self.info is not None else None)
+                frame = load_frame(res["frame"], self.cfg.camera,
+                                   dtype=self.info.frame_dtype if self.info is not None else None)
             except PlannerError as exc:
                 # An unreadable frame is a camera fault like a dropped one: the run loop retries.
                 self._note(f"frame dropped: {exc.message}")

@@ -366,7 +366,7 @@ def serve_stdio(opts: ServerOptions) -> int:
 
 def parse_camera_faults(values: list[str]) -> dict[int, str]:
     """``--camera-fault INDEX:KIND`` (repeatable) -> {snapshot index: kind}."""
-    from planner.runtime.camera import FAULT_KINDS
+    from planner.runtime.virtual.frame_faults import FAULT_KINDS
 
     out = {}
     for v in values:

@@ -21,9 +21,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.artefacts.layers import LayerTable
+from planner.config.camera import CameraParams
 from planner.config.virtual import VirtualParams
-from planner.runtime import camera as cam
+from planner.runtime.camera.radiometry import calibration
+from planner.runtime.camera.homography import camera_homography
+from planner.runtime.camera.roi import RoiError, roi_from_section
 from planner.runtime.machines.base import Capabilities, LayerDone, LayerInterrupted, MachineError, Snapshot
+from planner.runtime.virtual.camera import make_background, render_frame
+from planner.runtime.virtual.frame_faults import FaultInjector
 from planner.runtime.virtual.plate import Interrupted, PlateState, VirtualPlate
 
 
@@ -36,10 +41,10 @@ class Latencies:
 
 class VirtualMachine:
     def __init__(self, table: LayerTable, loops_by_layer: dict[str, list[list[np.ndarray]]], *,
-                 params: VirtualParams | None = None, camera_params: cam.CameraParams | None = None,
+                 params: VirtualParams | None = None, camera_params: CameraParams | None = None,
                  latencies: Latencies = Latencies(), seed: int = 0, power_min_w: float = 140.0,
                  power_max_w: float = 200.0, support_power_w: float = 150.0, order: list[str] | None = None,
-                 faults: cam.FaultInjector | None = None):
+                 faults: FaultInjector | None = None):
         self.table = table
         self.params = params or VirtualParams(recoat_s=latencies.recoat_s)
         self.plate = VirtualPlate(table, self.params, seed)
@@ -47,10 +52,10 @@ class VirtualMachine:
         self.latencies = latencies
         self.order = list(order or table.parts)
         self.loops = loops_by_layer
-        self.camera_params = camera_params or cam.CameraParams()
-        self.homography = cam.camera_homography(self.camera_params)
-        self.calib = cam.calibration(self.camera_params, "powder")
-        self.background = cam.make_background(self.homography, self.calib, self.camera_params)
+        self.camera_params = camera_params or CameraParams()
+        self.homography = camera_homography(self.camera_params)
+        self.calib = calibration(self.camera_params, "powder")
+        self.background = make_background(self.homography, self.calib, self.camera_params)
         n = self.camera_params.width_px * self.camera_params.height_px
         bank_rng = np.random.default_rng([self.seed, 0x5EED])
         # Noise of noise_bank_frames frames, already scaled; a frame adds a window of it at an
@@ -175,8 +180,8 @@ class VirtualMachine:
             for part in self.table.parts:
                 loops = self.loops[part]
                 try:
-                    rois.append(cam.roi_from_section(part, loops[min(k, len(loops)) - 1], self.homography, self.camera_params))
-                except cam.RoiError:
+                    rois.append(roi_from_section(part, loops[min(k, len(loops)) - 1], self.homography, self.camera_params))
+                except RoiError:
                     pass  # too small for the camera to resolve: it sees powder there
             self._rois = tuple(rois)
             self._rois_layer = k
@@ -185,8 +190,8 @@ class VirtualMachine:
     def _render(self) -> np.ndarray:
         surface = self.plate.surface_k()
         powder = self.params.powder_far_temperature_k
-        frame = cam.render_frame(self.rois(), surface, powder, self.calib, None, noise_k=0.0,
-                                 background=self.background, params=self.camera_params)
+        frame = render_frame(self.rois(), surface, powder, self.calib, None, noise_k=0.0,
+                             background=self.background, params=self.camera_params)
         if self.camera_params.noise_k > 0:
             rng = np.random.default_rng([self.seed, self._layer, self._seq])
             n = frame.size
