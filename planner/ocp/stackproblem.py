@@ -35,6 +35,7 @@ import numpy as np
 from planner.errors import PlannerError
 from planner.ocp.problem import DPOWER_UNIT_W, ENERGY_UNIT_J, IDT_SCALE_S, T_SCALE_K, TRACK_UNIT, Bounds, Weights
 from planner.thermal import stack as st
+from planner.tracking import within_band
 
 
 @dataclass(frozen=True)
@@ -684,6 +685,17 @@ def _kept(plate: StackPlate, tried: list, settled: bool, outer: int, sol: dict) 
     return outer, sol, plate.simulate(sol["power_w"], idt_s=sol["idt_s"])
 
 
+def _tracks_every_layer(plate: StackPlate, traj: st.PlateTrajectory) -> bool:
+    """Whether a trajectory holds every tracked layer (after the buffer) within 1 % of T_ref: a
+    switched rule's start whose active set is then the optimum's, so that IPOPT warm from its
+    estimated multipliers converges in a few iterations (the totem: 5 against 28 cold). Where
+    the rule misses layers (the pyramid, 98.7 % within; the bracket, 60 %) the warm start fails
+    its DUAL_START_MAX_ITER iterations and the same cold solve follows (docs/benchmarks.md)."""
+    tracked = plate.active.copy()
+    tracked[:, : plate.buffer_layers] = False
+    return bool(np.all(within_band(traj.ilt_k.T[tracked], np.broadcast_to(plate.t_ref_k[:, None], plate.shape)[tracked])))
+
+
 def _start(plate: StackPlate, bounds: Bounds, swept: bool, start_power_w, start_idt_s):
     """The outer solves' first reference: (its exact trajectory, its powers (P, N) [W])."""
     n_p, n_l = plate.shape
@@ -746,8 +758,8 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
         # moved (the first solve's power changes all become pauses), IPOPT from a small barrier
         # crawls along the bounds (a 4-part plate: 200 iterations without converging).
         far = assumed is not None and np.count_nonzero(pauses != assumed) > max(FAR_PAUSE_SHARE * n_l, FAR_PAUSE_LAYERS)
-        sol = problem.solve(plate, coef, bounds, weights, x0, w0, lam_g, lam_x, left, hold, estimate_duals=swept,
-                            far=far)
+        sol = problem.solve(plate, coef, bounds, weights, x0, w0, lam_g, lam_x, left, hold,
+                            estimate_duals=swept and _tracks_every_layer(plate, start), far=far)
         assumed = pauses
         total_solve += sol["solve_s"]
         if not sol["success"] and best is not None:
