@@ -5,7 +5,7 @@
     .venv/bin/python benchmarks/mpc.py --model lumped --horizons 200 --layers 300 --online-model
     .venv/bin/python benchmarks/mpc.py --model lumped --solver ipopt --no-peer   # IPOPT every layer
 
-``--model stack`` (:class:`planner.runtime.stackmpc.StackMpcController`): every layer after the
+``--model stack`` (:class:`planner.runtime.stackmpc.StackMpcLaw`): every layer after the
 buffer is one step; the "machine" is the stack model itself (a second
 :class:`planner.thermal.stack.PlateStepper`, cooling to T_ref after each recoat, 1.5 K of camera
 noise). step = the state's advance and the offset (``_innovate``) plus the window's
@@ -19,7 +19,7 @@ The peers run on the first ``--peer-layers`` (100) steps.
 ``--model lumped``:
 In one process (imports, slicing and the problem's build not timed). The totem
 (``examples/stl/totem.stl``, 1000 layers) is sliced into a temporary workspace by planner's own
-``run_slice``; the controller is :class:`planner.runtime.mpc.MpcController` as
+``run_slice``; the controller is :class:`planner.runtime.mpc.MpcLaw` as
 ``planner run --closed-loop --mpc`` builds it (default model, weights, window, T_ref 650 C,
 buffer 100 layers), for a 200-layer window and for the full remaining horizon (900 layers).
 
@@ -35,7 +35,7 @@ cooling mode's snapshots do). Per layer:
   it does not converge or there is no warm start (``--solver ipopt``: IPOPT every layer);
 - overhead = the rest of the step: the one-step bias and (``--online-model``) the RLS update
   (``_innovate``), the window's data, the warm start's shift, the parameter vector and bounds
-  (``MpcController._solve``'s wall time less the solver's, plus ``_innovate``);
+  (``MpcLaw._solve``'s wall time less the solver's, plus ``_innovate``);
 - step = both.
 
 The peer, do-mpc (``pip install -e .[bench]``; skipped if absent or ``--no-peer``), runs the
@@ -65,14 +65,17 @@ NOISE_K = 1.5
 
 
 def _controller(ws, cfg, horizon: int, online: bool, solver: str = "newton", model: str = "lumped"):
+    """The MPC's heating law as `planner run --closed-loop --mpc` builds it (the switched
+    controller's part; the benchmarks drive the law alone)."""
     from planner.artefacts.layers import LayerTable
     from planner.runtime import stage as st
+    from planner.runtime.options import MpcOptions
 
     table = LayerTable.from_csv(ws.path("layers.csv"))
     ctx = st._context(table, cfg, {p: T_REF_K for p in table.parts}, st._loops(ws, cfg))
-    opts = st.RunOptions("closed-loop", t_ref_k={"": T_REF_K}, mpc=True, mpc_horizon=horizon, online_model=online,
-                         mpc_solver=solver, mpc_model=model)
-    return st._policy(opts, cfg, ws, table, ctx)
+    opts = st.RunOptions("closed-loop", t_ref_k={"": T_REF_K}, mpc=True,
+                         mpc_options=MpcOptions(horizon=horizon, online_model=online, solver=solver, model=model))
+    return st._policy(opts, cfg, ws, table, ctx).law
 
 
 def _machine_step(ctl, j: int, ilt: float, power: float, rng) -> tuple[float, float]:
@@ -88,8 +91,11 @@ def _machine_step(ctl, j: int, ilt: float, power: float, rng) -> tuple[float, fl
 
 
 def bench(ctl, first: int, last: int, seed: int = 0) -> dict:
+    from planner.runtime.controller import PartState
+
     rng = np.random.default_rng(seed)
     part = ctl.parts[0]
+    states = {p: PartState() for p in ctl.parts}  # the switched controller's, as the law reads them
     ilt = T_REF_K + 5.0
     rows = {"solver_ms": [], "overhead_ms": [], "step_ms": [], "iterations": [], "status": [], "solver": [],
             "warm": []}
@@ -97,9 +103,9 @@ def bench(ctl, first: int, last: int, seed: int = 0) -> dict:
         t0 = time.perf_counter()
         ctl._innovate(layer, {part: ilt})
         t_inn = time.perf_counter() - t0
-        ctl.part_states[part].history = [ilt]
+        states[part].history = [ilt]
         ctl._record = {}
-        ctl._solve(layer)
+        ctl._solve(layer, states)
         t = ctl.last_timing
         solver, total = t["solve_s"], t["total_s"] + t_inn
         rows["solver_ms"].append(1e3 * solver)
@@ -233,15 +239,17 @@ def dompc_peer(ctl, first: int, last: int, seed: int = 0) -> dict | None:
 def bench_stack(ctl, first: int, last: int, peers: int, seed: int = 0) -> dict:
     """The stack window's steps on the stack model as the machine (see the module); the peers
     on the first ``peers`` steps."""
+    from planner.runtime.controller import PartState, feedforward_at
     from planner.thermal import stack as st
 
     rng = np.random.default_rng(seed)
     part = ctl.parts[0]
+    states = {p: PartState() for p in ctl.parts}  # the switched controller's, as the law reads them
     sp = ctl.sp
     machine = st.PlateStepper(sp.systems, sp.recoat_s, sp.shape[1])
     rows = {"step_ms": [], "step_cpu_ms": [], "solver_ms": [], "iterations": [], "status": [], "qpoases_ms": [],
             "bvls_ms": []}
-    power = float(ctl.feedforward_w(part, 1))
+    power = feedforward_at(ctl.feedforward[part], 1)
     last_power = power
     for layer in range(1, last + 1):
         i = layer - 1
@@ -251,8 +259,8 @@ def bench_stack(ctl, first: int, last: int, peers: int, seed: int = 0) -> dict:
             t0 = time.perf_counter()
             ctl._record = {}
             ctl._innovate(layer, {part: ilt})
-            ctl.part_states[part].power_w = last_power
-            ctl._solve(layer)
+            states[part].power_w = last_power
+            ctl._solve(layer, states)
             t1 = time.perf_counter()
             rows["step_ms"].append(1e3 * (t1 - t0))
             rows["step_cpu_ms"].append(1e3 * (time.process_time() - c0))
@@ -267,7 +275,7 @@ def bench_stack(ctl, first: int, last: int, peers: int, seed: int = 0) -> dict:
                 rows["bvls_ms"].append(b)
         else:
             ctl._innovate(layer, {part: ilt})
-            power = float(ctl.feedforward_w(part, layer))
+            power = feedforward_at(ctl.feedforward[part], layer)
         pause = sp.controller_pause_s if i > 0 and abs(power - last_power) > 1e-9 else 0.0
         machine.expose(np.array([power]), sp.exposure_s[:, i], sp.other_laser_s[:, i], sp.active[:, i], pause)
         idt = float(np.clip(np.nan_to_num(machine.dwell_needed_s(sp.t_ref_k)[0], posinf=600.0), 0.0, 600.0))
@@ -316,7 +324,7 @@ def main_stack(args, ws, cfg) -> None:
         t0 = time.perf_counter()
         ctl = _controller(ws, cfg, h, args.online_model, model="stack")
         build = time.perf_counter() - t0
-        first = ctl.params.buffer_layers + 1
+        first = ctl.buffer_layers + 1
         last = min(first + args.layers - 1, ctl.sp.shape[1] - 1)
         rows = bench_stack(ctl, first, last, args.peer_layers if args.peer else 0)
         name = f"stack window {ctl.horizon_layers} layers" + (" (full)" if h == 0 else "")
@@ -377,7 +385,7 @@ def main() -> None:
             t0 = time.perf_counter()
             ctl = _controller(ws, cfg, h, args.online_model, args.solver)
             build = time.perf_counter() - t0
-            first = ctl.params.buffer_layers + 1
+            first = ctl.buffer_layers + 1
             last = min(first + args.layers - 1, ctl.plate.area_m2.shape[1])
             rows = bench(ctl, first, last)
             name = f"window {ctl.horizon_layers} layers" + (" (full)" if h == 0 else "")

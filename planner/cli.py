@@ -30,8 +30,9 @@ if __name__ in ("planner.cli", "__main__"):
 import typer  # noqa: E402
 
 from planner.errors import PlannerError
-from planner.runtime.options import (DEFAULT_MPC_BUDGET_S, DEFAULT_MPC_HORIZON, DEFAULT_MPC_MAX_OFFSET_K,
-                                     DEFAULT_MPC_MODEL, DEFAULT_MPC_SOLVER)
+from planner.runtime.options import MpcOptions
+
+_MPC = MpcOptions()  # the --mpc-* flags' defaults
 
 # What each option's value is, for the help (typer's default shows Python types: <list[str]>).
 _VALUE_NAMES = {
@@ -676,14 +677,14 @@ def run_cmd(
     machine: Annotated[str, typer.Option(help="'virtual' (in process) or 'exec:COMMAND' (docs/machine-protocol.md).")] = "virtual",
     run_id: Annotated[Optional[str], typer.Option("--id", help="Name of the run (default: time stamp and mode).")] = None,
     mpc: Annotated[bool, typer.Option("--mpc", help="With --closed-loop: heating mode re-solves a receding window of the plan's NLP every layer.")] = False,
-    mpc_horizon: Annotated[int, typer.Option("--mpc-horizon", help="MPC window [layers]; 0: the full remaining horizon.")] = DEFAULT_MPC_HORIZON,
-    mpc_budget: Annotated[float, typer.Option("--mpc-budget", help="Latency budget of one MPC solve [s] (wall clock); a later or failed solve falls back to the feedback law.")] = DEFAULT_MPC_BUDGET_S,
-    mpc_replan_dwell: Annotated[bool, typer.Option("--mpc-replan-dwell", help="With --mpc: the MPC's planned dwells [s] replace the remaining plan's expected dwell.")] = False,
-    online_model: Annotated[bool, typer.Option("--online-model", help="With --mpc: update the conductance model G(A) [W/K] from every measured layer (RLS); the window's power gain is corrected to the heating model's steady-state gain [K/W].")] = False,
-    mpc_model_gain: Annotated[bool, typer.Option("--mpc-model-gain", help="With --online-model: plan with the planning model's own power gain (no correction to the heating model's).")] = False,
-    mpc_solver: Annotated[str, typer.Option("--mpc-solver", help="With --mpc: 'newton' (an active-set Newton method from the last layer's solution, IPOPT when it does not converge) or 'ipopt' (IPOPT every layer).")] = DEFAULT_MPC_SOLVER,
-    mpc_max_offset: Annotated[float, typer.Option("--mpc-max-offset", help="With --mpc: while the model's one-step error is above this [K], heating uses the feedback law instead of the window; inf: never.")] = DEFAULT_MPC_MAX_OFFSET_K,
-    mpc_model: Annotated[str, typer.Option("--mpc-model", help="With --mpc: the window's model: 'stack' (the layer-stack planning model), 'lumped' (the conductance model G(A)) or 'auto' (model.json's planning family).")] = DEFAULT_MPC_MODEL,
+    mpc_horizon: Annotated[int, typer.Option("--mpc-horizon", help="MPC window [layers]; 0: the full remaining horizon.")] = _MPC.horizon,
+    mpc_budget: Annotated[float, typer.Option("--mpc-budget", help="Latency budget of one MPC solve [s] (wall clock); a later or failed solve falls back to the feedback law.")] = _MPC.budget_s,
+    mpc_replan_dwell: Annotated[bool, typer.Option("--mpc-replan-dwell", help="With --mpc: the MPC's planned dwells [s] replace the remaining plan's expected dwell.")] = _MPC.replan_dwell,
+    online_model: Annotated[bool, typer.Option("--online-model", help="With --mpc: update the conductance model G(A) [W/K] from every measured layer (RLS); the window's power gain is corrected to the heating model's steady-state gain [K/W].")] = _MPC.online_model,
+    mpc_model_gain: Annotated[bool, typer.Option("--mpc-model-gain", help="With --online-model: plan with the planning model's own power gain (no correction to the heating model's).")] = _MPC.model_gain,
+    mpc_solver: Annotated[str, typer.Option("--mpc-solver", help="With --mpc: 'newton' (an active-set Newton method from the last layer's solution, IPOPT when it does not converge) or 'ipopt' (IPOPT every layer).")] = _MPC.solver,
+    mpc_max_offset: Annotated[float, typer.Option("--mpc-max-offset", help="With --mpc: while the model's one-step error is above this [K], heating uses the feedback law instead of the window; inf: never.")] = _MPC.max_offset_k,
+    mpc_model: Annotated[str, typer.Option("--mpc-model", help="With --mpc: the window's model: 'stack' (the layer-stack planning model), 'lumped' (the conductance model G(A)) or 'auto' (model.json's planning family).")] = _MPC.model,
     on_camera_loss: Annotated[Optional[str], typer.Option("--on-camera-loss", help="After controller.camera_loss_layers layers in a row without a reading: 'stop' the run (resumable) or build on the 'plan' until the camera reads again (default: controller.on_camera_loss).")] = None,
 ):
     """Build on the virtual (or an external) machine, layer by layer; journal in WORK/runs/<id>/."""
@@ -698,38 +699,26 @@ def run_cmd(
     ws = Workspace(work)
     if on_camera_loss not in (None, "stop", "plan"):
         raise PlannerError(f"--on-camera-loss {on_camera_loss}: expected 'stop' or 'plan'")
+    m = MpcOptions(horizon=mpc_horizon or None, budget_s=mpc_budget, solver=mpc_solver,
+                   max_offset_k=None if mpc_max_offset == math.inf else mpc_max_offset, model=mpc_model,
+                   replan_dwell=mpc_replan_dwell, model_gain=mpc_model_gain, online_model=online_model)
     with _progress(console, as_json) as progress:
         if resume is not None:
             # The run's settings given again: resume_run refuses those that differ from its journal.
             values = {"--closed-loop": closed_loop, "--heating-only": heating_only, "--open-loop": open_loop,
                       "--uncontrolled": uncontrolled, "--static-idt": static_idt, "--excite": excite,
                       "--seed": seed, "--t-ref": (t_ref, _t_ref_map(t_ref, None)), "--buffer-layers": buffer_layers,
-                      "--machine": machine, "--id": run_id, "--mpc": mpc, "--mpc-horizon": mpc_horizon or None,
-                      "--mpc-budget": mpc_budget, "--mpc-replan-dwell": mpc_replan_dwell,
-                      "--online-model": online_model, "--mpc-model-gain": mpc_model_gain, "--mpc-solver": mpc_solver,
+                      "--machine": machine, "--id": run_id, "--mpc": mpc, "--mpc-horizon": m.horizon,
+                      "--mpc-budget": m.budget_s, "--mpc-replan-dwell": m.replan_dwell,
+                      "--online-model": m.online_model, "--mpc-model-gain": m.model_gain, "--mpc-solver": m.solver,
                       "--mpc-max-offset": None if math.isinf(mpc_max_offset) else mpc_max_offset,
-                      "--mpc-model": mpc_model,
-                      "--on-camera-loss": on_camera_loss}
-            given = {opt: value for opt, value in values.items()
-                     if ctx.get_parameter_source(opt[2:].replace("-", "_") if opt != "--id" else "run_id").name
-                     in ("COMMANDLINE", "ENVIRONMENT")}
+                      "--mpc-model": m.model, "--on-camera-loss": on_camera_loss}
             summary = resume_run(ws, cfg, None if resume == "latest" else resume, progress, notify,
-                                 config_source=source, given=given)
+                                 config_source=source, given=_given(ctx, values))
         else:
-            modes = [m for m, on in (("closed-loop", closed_loop), ("heating-only", heating_only),
-                                     ("open-loop", open_loop), ("uncontrolled", uncontrolled),
-                                     ("static-idt", static_idt is not None), ("excite", excite)) if on]
-            if len(modes) != 1:
-                raise PlannerError("give one mode: --closed-loop, --heating-only, --open-loop, --uncontrolled, "
-                                   "--static-idt SECONDS or --excite")
-            opts = RunOptions(mode=modes[0], seed=seed,
-                              static_idt_s=RunOptions.static_idt_s if static_idt is None else static_idt,
-                              buffer_layers=buffer_layers, machine=machine, run_id=run_id, mpc=mpc,
-                              mpc_horizon=mpc_horizon or None, online_model=online_model, mpc_budget_s=mpc_budget,
-                              mpc_replan_dwell=mpc_replan_dwell, mpc_model_gain=mpc_model_gain,
-                              mpc_solver=mpc_solver,
-                              mpc_max_offset_k=None if mpc_max_offset == math.inf else mpc_max_offset,
-                              mpc_model=mpc_model,
+            opts = RunOptions(mode=_run_mode(closed_loop, heating_only, open_loop, uncontrolled, static_idt, excite),
+                              seed=seed, static_idt_s=RunOptions.static_idt_s if static_idt is None else static_idt,
+                              buffer_layers=buffer_layers, machine=machine, run_id=run_id, mpc=mpc, mpc_options=m,
                               on_camera_loss=on_camera_loss)
             opts.validate(cfg.machine.max_idt_s)  # before --t-ref is read (the order of the checks)
             opts = replace(opts, t_ref_k=_t_ref_map(t_ref, cfg.optimize.t_ref_k))
@@ -739,6 +728,25 @@ def run_cmd(
     _emit(as_json, summary)
     if not summary["finished"]:  # stopped after a complete layer; resumable
         raise typer.Exit(143 if summary.get("stopped_by") == "SIGTERM" else 130)
+
+
+def _given(ctx: typer.Context, values: dict) -> dict:
+    """The options of ``values`` (CLI spelling -> value) given on the command line or in the environment."""
+    return {opt: value for opt, value in values.items()
+            if ctx.get_parameter_source(opt[2:].replace("-", "_") if opt != "--id" else "run_id").name
+            in ("COMMANDLINE", "ENVIRONMENT")}
+
+
+def _run_mode(closed_loop: bool, heating_only: bool, open_loop: bool, uncontrolled: bool, static_idt: float | None,
+              excite: bool) -> str:
+    """The one mode of `planner run` its flags give."""
+    modes = [m for m, on in (("closed-loop", closed_loop), ("heating-only", heating_only), ("open-loop", open_loop),
+                             ("uncontrolled", uncontrolled), ("static-idt", static_idt is not None), ("excite", excite))
+             if on]
+    if len(modes) != 1:
+        raise PlannerError("give one mode: --closed-loop, --heating-only, --open-loop, --uncontrolled, "
+                           "--static-idt SECONDS or --excite")
+    return modes[0]
 
 
 def _interrupted(exc: BaseException, command: str | None, work: Path | None, run_id: str | None) -> tuple[str, int]:
@@ -1038,7 +1046,7 @@ def study_control_cmd(
     part: Annotated[Path, typer.Argument(help="STL of the part, built six times: three controllers, two machines.")],
     t_ref: Annotated[Optional[str], typer.Option("--t-ref", help="Reference ILT with a unit, e.g. 620C (default: config).")] = None,
     mismatch: Annotated[float, typer.Option("--mismatch", help="Mismatch case: virtual powder conductivity lower and absorptivity higher by this fraction [1] (0.3 = 30 %).")] = 0.3,
-    mpc_horizon: Annotated[int, typer.Option("--mpc-horizon", help="MPC window [layers]; 0: the full remaining horizon.")] = DEFAULT_MPC_HORIZON,
+    mpc_horizon: Annotated[int, typer.Option("--mpc-horizon", help="MPC window [layers]; 0: the full remaining horizon.")] = _MPC.horizon,
     seed: Annotated[int, typer.Option(help="Seed of the virtual machine and camera (every build).")] = 0,
     seeds: Annotated[int, typer.Option("--seeds", help="Seeds per build, from --seed on: every build runs once per seed, the table gives each and the MPC + online minus switched spread [1].")] = 1,
     supports: Annotated[str, typer.Option(help="'none', 'lines' (generate breakaway line supports) or an STL of the supports; results in WORK/study-control/<part>-supported/.")] = "none",

@@ -90,8 +90,8 @@ def test_online_model_converges_in_closed_loop_on_a_machine_that_is_the_model(cu
     is the planning model with known (alpha, beta), ends with those values and no bias; with
     ``curves`` the camera's readings of every wait reach the estimator as cooling curves, as
     planner run's loop gives them (run.py, observe_curve)."""
-    from planner.runtime.controller import ControllerParams, load_heating_model
-    from planner.runtime.mpc import MpcController, MpcParams, PlateGrid
+    from planner.runtime.controller import ControllerParams, SwitchedController, load_heating_model
+    from planner.runtime.mpc import MpcLaw, MpcParams, PlateGrid
     from planner.thermal.model import layer_map, off_time_s
 
     n, buffer, t_ref, cycle_s = 260, 20, 893.15, 0.8
@@ -101,9 +101,9 @@ def test_online_model_converges_in_closed_loop_on_a_machine_that_is_the_model(cu
     plate = PlateGrid(area[None, :], te[None, :], np.zeros((1, n)), np.ones((1, n), bool))
     start = AREA_START
     est = ConductanceEstimator(start, MAT)
-    ctl = MpcController(["p"], {"p": t_ref}, {"p": np.full(n, 150.0)}, None, load_heating_model(None),
-                        ControllerParams(buffer_layers=buffer), 140.0, 200.0, plate=plate, mat=MAT, model=start,
-                        mpc=MpcParams(horizon=30), estimator=est)
+    ctl = SwitchedController(["p"], {"p": t_ref}, {"p": np.full(n, 150.0)}, None, load_heating_model(None),
+                             ControllerParams(buffer_layers=buffer), 140.0, 200.0)
+    ctl.law = MpcLaw(ctl, plate=plate, mat=MAT, model=start, mpc=MpcParams(horizon=30), estimator=est)
 
     def machine(ilt, j, power, idt):
         return float(layer_map(ilt, area[j], power, te[j], off_time_s(idt, MAT), effective_g(TRUE, area[j]), MAT))
@@ -126,7 +126,7 @@ def test_online_model_converges_in_closed_loop_on_a_machine_that_is_the_model(cu
     assert {"heating", "cooling"} <= modes
     assert est.model.alpha == pytest.approx(TRUE.alpha, rel=0.02)
     assert est.model.beta == pytest.approx(TRUE.beta, rel=0.02)
-    assert abs(ctl.bias["p"]) < 0.5  # the (learned) model predicts the machine: nothing left to correct
+    assert abs(ctl.law.bias["p"]) < 0.5  # the (learned) model predicts the machine: nothing left to correct
     assert (est.curve_updates > 50) == curves
 
 

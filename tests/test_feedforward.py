@@ -14,7 +14,8 @@ from planner.runtime.controller import (BUFFER, COOLING, HEATING, ControllerPara
                                         load_heating_model)
 from planner.artefacts.layers import LayerTable
 from planner.runtime.journal import Journal
-from planner.runtime.run import Decision
+from planner.runtime.options import MpcOptions
+from planner.runtime.policy import Decision
 from planner.runtime.stage import RunOptions, resume_run, start_run
 from planner.slicing.stage import PartSpec, run_slice
 from planner.workspace import Workspace
@@ -180,19 +181,8 @@ class MainController(SwitchedController):
     """The switched controller as main had it (f1b9a37), before the feed-forward acted: its law
     went on from the last power at the switches (buffer -> heating, cooling -> heating)."""
 
-    def heating_power(self, part, layer):
-        st = self.part_states[part]
-        cb = self.model.cb_k_per_w
-        q, r, alpha = self.params.q, self.params.r, self.params.step
-        y_hat = float(np.mean(st.history)) if st.history else self.t_ref_k[part]
-        grad = cb * q * (y_hat - self.t_ref_k[part]) + r * st.u_w
-        u = st.u_w - alpha * grad / (cb * q * cb + r)
-        ff = float(self.feedforward[part][layer - 1])
-        u = float(np.clip(u, self.power_min_w - ff, self.power_max_w - ff))
-        st.u_w = u
-        return ff + u
-
     def decide(self, layer, ilt_k):
+        self.law.begin(layer, ilt_k)
         power, mode = {}, {}
         for part in self.parts:
             st = self.part_states[part]
@@ -222,9 +212,12 @@ class MainController(SwitchedController):
             mode[part] = st.mode
         cooling = any(m == COOLING for m in mode.values())
         expected = float(self.plan_idt[layer - 1]) if self.plan_idt is not None and layer <= len(self.plan_idt) else 0.0
-        return Decision(power_w=power, mode=mode, wait_for_t_ref=cooling, expected_idt_s=expected)
+        decision = Decision(power_w=power, mode=mode, wait_for_t_ref=cooling, expected_idt_s=expected)
+        self.law.end(layer, ilt_k, decision)
+        return decision
 
     def observe(self, layer, decision, snapshots):
+        self.law.observe(layer, decision)
         for part in self.parts:
             st = self.part_states[part]
             st.power_w = float(decision.power_w[part])
@@ -266,19 +259,15 @@ def _dump(ws, run_id):
     dict(ws="plate", mode="closed-loop", t_ref_k={"a": 893.15, "b": 873.15}, buffer_layers=30, max_layers=200),
     # a budget no loaded machine misses: a solve that ran late in one build and not the other
     # would fall back to the feedback law there, and the journals would differ for the clock's sake
-    dict(ws="pyramid", mode="closed-loop", t_ref_k={"": 893.15}, mpc=True, mpc_replan_dwell=True, max_layers=200,
-         mpc_model="lumped", mpc_budget_s=600.0),
+    dict(ws="pyramid", mode="closed-loop", t_ref_k={"": 893.15}, mpc=True, max_layers=200,
+         mpc_options=MpcOptions(replan_dwell=True, model="lumped", budget_s=600.0)),
 ], ids=["pyramid-closed-loop", "pyramid-heating-only", "plate-buffer-30", "pyramid-mpc-replan-dwell"])
 def test_without_a_plan_the_closed_loop_journals_what_mains_did(case, pyramid_ws, plate_ws, monkeypatch):
-    from planner.runtime import mpc
-
     ws = pyramid_ws if case.pop("ws") == "pyramid" else plate_ws
     assert not ws.path("plan.csv").exists()
     name = "-".join([case["mode"], str(case.get("buffer_layers")), str(case.get("max_layers")), str(case.get("mpc"))])
     start_run(ws, Config(), "defaults", RunOptions(run_id=f"{name}-now", **case))
-    monkeypatch.setattr(ctl, "SwitchedController", MainController)
-    # the MPC on main's switched controller: its super() calls reach MainController
-    monkeypatch.setattr(mpc, "MpcController", type("MainMpc", (mpc.MpcController, MainController), {}))
+    monkeypatch.setattr(ctl, "SwitchedController", MainController)  # with --mpc, the MPC's law is its part
     start_run(ws, Config(), "defaults", RunOptions(run_id=f"{name}-main", **case))
     now, main = _dump(ws, f"{name}-now"), _dump(ws, f"{name}-main")
     if not case.get("mpc"):

@@ -19,6 +19,7 @@ from journal_probe import committed_layers
 from planner.cli import app
 from planner.config import Config
 from planner.runtime.journal import Journal
+from planner.runtime.options import MpcOptions
 from planner.runtime.stage import RunOptions, resume_run, start_run
 from planner.thermal.modelfile import DEFAULT_MODEL, read_model
 from planner.workspace import Workspace
@@ -125,7 +126,8 @@ def test_a_failing_solver_falls_back(pyramid, monkeypatch):
 
     monkeypatch.setattr(PlateProblem, "solve", broken)
     s = start_run(Workspace(pyramid), Config(), "defaults",
-                  RunOptions("closed-loop", seed=3, t_ref_k={"": 893.15}, run_id="broken", mpc=True, mpc_model="lumped"))
+                  RunOptions("closed-loop", seed=3, t_ref_k={"": 893.15}, run_id="broken", mpc=True,
+                             mpc_options=MpcOptions(model="lumped")))
     assert s["finished"]
     with _journal(pyramid, "broken") as j:
         pl, records = j.part_layers(), j.policy_layers()
@@ -137,8 +139,9 @@ def test_a_failing_solver_falls_back(pyramid, monkeypatch):
 
 def test_stop_and_resume_with_the_online_model_equals_uninterrupted(pyramid):
     ws, cfg = Workspace(pyramid), Config()
-    opts = dict(seed=5, t_ref_k={"": 893.15}, mpc=True, mpc_model="lumped", mpc_horizon=60, online_model=True, mpc_replan_dwell=True,
-                mpc_budget_s=600.0)  # no solve late on a loaded machine: the two builds must decide alike
+    # no solve late on a loaded machine: the two builds must decide alike
+    mpc = MpcOptions(model="lumped", horizon=60, online_model=True, replan_dwell=True, budget_s=600.0)
+    opts = dict(seed=5, t_ref_k={"": 893.15}, mpc=True, mpc_options=mpc)
     start_run(ws, cfg, "defaults", RunOptions("closed-loop", run_id="on-full", **opts))
     part = start_run(ws, cfg, "defaults", RunOptions("closed-loop", run_id="on-cut", max_layers=140, **opts))
     assert part["last_layer"] == 140 and not part["finished"]
@@ -226,11 +229,11 @@ def test_the_window_is_the_plate_sliced(pyramid):
     ws, cfg = Workspace(pyramid), Config()
     table = LayerTable.from_csv(ws.path("layers.csv"))
     ctx = st._context(table, cfg, {p: 893.15 for p in table.parts}, st._loops(ws, cfg))
-    ctl = st._policy(RunOptions("closed-loop", mpc=True, mpc_model="lumped", mpc_horizon=50), cfg, ws, table, ctx)
-    ctl.bias = {p: -23.0 for p in ctl.parts}
+    ctl = st._policy(RunOptions("closed-loop", mpc=True, mpc_options=MpcOptions(model="lumped", horizon=50)), cfg, ws, table, ctx)
+    ctl.law.bias = {p: -23.0 for p in ctl.parts}
     for layer in (101, 300, 333):
-        data, coef = ctl._window(layer, np.array([900.0]))
-        own = data.coefficients(ctl.mat)
+        data, coef = ctl.law._window(layer, np.array([900.0]))
+        own = data.coefficients(ctl.law.mat)
         for f in ("slope", "offset_k", "gain_k_per_w", "t_inf_k", "tau_s"):
             np.testing.assert_allclose(getattr(coef, f), getattr(own, f), rtol=1e-12)
         assert data.active[0].sum() == min(50, 333 - layer + 1)
@@ -243,12 +246,12 @@ def test_replan_dwell_puts_the_windows_dwells_into_the_plan(pyramid):
     ws, cfg = Workspace(pyramid), Config()
     table = LayerTable.from_csv(ws.path("layers.csv"))
     ctx = st._context(table, cfg, {p: 893.15 for p in table.parts}, st._loops(ws, cfg))
-    ctl = st._policy(RunOptions("closed-loop", mpc=True, mpc_model="lumped", mpc_horizon=40, mpc_replan_dwell=True), cfg, ws, table, ctx)
+    ctl = st._policy(RunOptions("closed-loop", mpc=True, mpc_options=MpcOptions(model="lumped", horizon=40, replan_dwell=True)), cfg, ws, table, ctx)
     part = ctl.parts[0]
     assert not ctl.plan_idt.any()  # no plan.csv: nothing expected yet
     ctl.part_states[part].history = [893.15 + 40.0]  # hot: the window plans dwell after its first layer
-    ctl._solve(200)
-    assert not ctl._fell_back
+    ctl.law._solve(200, ctl.part_states)
+    assert not ctl.law._fell_back
     planned = ctl.plan_idt[199:239]
     assert planned[0] == 0.0 and planned.max() > 0.0  # heating mode holds no dwell; later layers may
     d = ctl.decide(201, {part: 893.15})
@@ -262,8 +265,8 @@ def _online_controller(pyramid, horizon=50, model_gain=False):
     ws, cfg = Workspace(pyramid), Config()
     table = LayerTable.from_csv(ws.path("layers.csv"))
     ctx = st._context(table, cfg, {p: 893.15 for p in table.parts}, st._loops(ws, cfg))
-    return st._policy(RunOptions("closed-loop", mpc=True, mpc_model="lumped", online_model=True, mpc_horizon=horizon,
-                                 mpc_model_gain=model_gain), cfg, ws, table, ctx)
+    return st._policy(RunOptions("closed-loop", mpc=True, mpc_options=MpcOptions(
+        model="lumped", online_model=True, horizon=horizon, model_gain=model_gain)), cfg, ws, table, ctx)
 
 
 def test_the_online_models_window_has_the_heating_models_steady_state_gain(pyramid):
@@ -279,13 +282,13 @@ def test_the_online_models_window_has_the_heating_models_steady_state_gain(pyram
     for _ in range(3000):  # unit step of the LTI model xi+ = A xi + B u, y = C xi
         xi = hm.a @ xi + hm.b
         y = float(hm.c @ xi)
-    assert ctl.mpc.dc_gain_k_per_w == pytest.approx(y, rel=1e-9)
+    assert ctl.law.mpc.dc_gain_k_per_w == pytest.approx(y, rel=1e-9)
     assert 0.5 < y / hm.cb_k_per_w  # a settled gain above the one-step gain: the heat stays
-    ctl.bias = {p: 0.0 for p in ctl.parts}
+    ctl.law.bias = {p: 0.0 for p in ctl.parts}
     part = ctl.parts[0]
     for layer in (101, 200, 300):
-        data, coef = ctl._window(layer, np.array([900.0]))
-        own = data.coefficients(ctl.constants())
+        data, coef = ctl.law._window(layer, np.array([900.0]))
+        own = data.coefficients(ctl.law.constants())
         act = data.active[0]
         i = 0  # the window's first layer, at no dwell
         ff = float(ctl.feedforward[part][layer - 1])
@@ -302,7 +305,7 @@ def test_the_online_models_window_has_the_heating_models_steady_state_gain(pyram
         assert (t_hi - t_lo) / 10.0 == pytest.approx(y, rel=1e-6)
         # the estimator's and bias's power: the planning model's map at it is the corrected one
         j = layer - 1
-        p_model = ctl._model_power(0, j, 180.0, ff)
+        p_model = ctl.law._model_power(0, j, 180.0, ff)
         assert next_ilt(base, 900.0, p_model, 3.0) == pytest.approx(next_ilt(cell, 900.0, 180.0, 3.0), abs=1e-6)
         # cells without a layer keep the plate's coefficients
         np.testing.assert_array_equal(np.asarray(coef.gain_k_per_w)[0, ~act], np.asarray(own.gain_k_per_w)[0, ~act])
@@ -320,12 +323,12 @@ def test_keep_heating_gives_p_low_only_when_the_plan_cools_a_hot_part(pyramid, d
     keep_heating_margin_k (4 K) above T_ref (893.15 K); otherwise the heating mode continues
     2 mW above P_low."""
     ctl = _online_controller(pyramid)
-    assert ctl.mpc.keep_heating and ctl.mpc.keep_heating_margin_k == 4.0
+    assert ctl.law.mpc.keep_heating and ctl.law.mpc.keep_heating_margin_k == 4.0
     part = ctl.parts[0]
     ctl.part_states[part].history = [ilt_k]
-    ctl.bias = {part: 0.0}
-    ctl._solved_layer, ctl._fell_back = 150, False
-    ctl._power, ctl._stays_low = {part: ctl.power_min_w + 1e-4}, {part: dwells_next}
+    ctl.law.bias = {part: 0.0}
+    ctl.law._solved_layer, ctl.law._fell_back = 150, False
+    ctl.law._power, ctl.law._stays_low = {part: ctl.power_min_w + 1e-4}, {part: dwells_next}
     p = ctl.heating_power(part, 150)
     assert (p == ctl.power_min_w) is cooling and ctl.power_min_w <= p <= ctl.power_min_w + 2.001e-3
 
@@ -339,15 +342,15 @@ def test_keep_heating_gives_p_low_only_when_the_plan_cools_a_hot_part(pyramid, d
 def test_the_applied_power_takes_a_fraction_of_the_windows_step(pyramid, window_w, last_w, applied_w):
     """MpcParams.power_filter_gain (0.7): last + 0.7 (window - last), except at the bounds."""
     ctl = _online_controller(pyramid)
-    assert ctl.mpc.power_filter_gain == 0.7
+    assert ctl.law.mpc.power_filter_gain == 0.7
     part = ctl.parts[0]
     ctl.part_states[part].history, ctl.part_states[part].power_w = [893.15], last_w
-    ctl.bias = {part: 0.0}
-    ctl._solved_layer, ctl._fell_back = 150, False
-    ctl._power, ctl._stays_low = {part: window_w}, {part: False}
+    ctl.law.bias = {part: 0.0}
+    ctl.law._solved_layer, ctl.law._fell_back = 150, False
+    ctl.law._power, ctl.law._stays_low = {part: window_w}, {part: False}
     assert ctl.heating_power(part, 150) == pytest.approx(applied_w, abs=1e-9)
     # Algorithm 1's switch is never filtered away: the window's P_low for a hot part that the plan cools
-    ctl.part_states[part].history, ctl._power, ctl._stays_low = [900.0], {part: ctl.power_min_w}, {part: True}
+    ctl.part_states[part].history, ctl.law._power, ctl.law._stays_low = [900.0], {part: ctl.power_min_w}, {part: True}
     assert ctl.heating_power(part, 150) == ctl.power_min_w
 
 
@@ -361,12 +364,12 @@ def test_p_high_is_kept_while_the_part_is_just_below_t_ref(pyramid, last_w, ilt_
     """MpcParams.keep_high_within_rel (1 %): a window that steps off P_high (to 194 W here) is
     not followed while the part is measured below T_ref (893.15 K) but within 1 % of it."""
     ctl = _online_controller(pyramid)
-    assert ctl.mpc.keep_high_within_rel == 0.01
+    assert ctl.law.mpc.keep_high_within_rel == 0.01
     part = ctl.parts[0]
     ctl.part_states[part].history, ctl.part_states[part].power_w = [ilt_k], last_w
-    ctl.bias = {part: 0.0}
-    ctl._solved_layer, ctl._fell_back = 150, False
-    ctl._power, ctl._stays_low = {part: 194.0}, {part: False}
+    ctl.law.bias = {part: 0.0}
+    ctl.law._solved_layer, ctl.law._fell_back = 150, False
+    ctl.law._power, ctl.law._stays_low = {part: 194.0}, {part: False}
     assert ctl.heating_power(part, 150) == pytest.approx(applied_w, abs=1e-9)
 
 
@@ -374,30 +377,28 @@ def test_p_high_is_kept_while_the_part_is_just_below_t_ref(pyramid, last_w, ilt_
 def test_a_model_far_off_hands_heating_to_the_feedback_law(pyramid, offset_k):
     """MpcParams.max_offset_k (50 K): with a larger offset the heating mode's power is the
     switched controller's law (the same state gives the same power), recorded as ``law``."""
-    from planner.runtime.controller import SwitchedController
-
     ctl = _online_controller(pyramid)
     part = ctl.parts[0]
     ctl.part_states[part].history, ctl.part_states[part].power_w, ctl.part_states[part].u_w = [880.0], 170.0, 20.0
-    ctl.bias = {part: offset_k}
-    ctl._solved_layer, ctl._fell_back, ctl._record = 150, False, {}
-    ctl._power, ctl._stays_low = {part: 141.0}, {part: True}
+    ctl.law.bias = {part: offset_k}
+    ctl.law._solved_layer, ctl.law._fell_back, ctl.law._record = 150, False, {}
+    ctl.law._power, ctl.law._stays_low = {part: 141.0}, {part: True}
     p = ctl.heating_power(part, 150)
     ctl.part_states[part].u_w = 20.0
-    assert p == SwitchedController.heating_power(ctl, part, 150)
-    assert ctl._record["law"] == [part] and part not in ctl._fallback_parts
-    ctl.bias, ctl._record, ctl.part_states[part].u_w = {part: 0.5 * offset_k}, {}, 20.0
-    assert ctl.heating_power(part, 150) != p and "law" not in ctl._record
+    assert p == ctl.law.fallback.power(part, 150, ctl.part_states)[0]  # the switched controller's feedback law
+    assert ctl.law._record["law"] == [part] and part not in ctl.law._fallback_parts
+    ctl.law.bias, ctl.law._record, ctl.part_states[part].u_w = {part: 0.5 * offset_k}, {}, 20.0
+    assert ctl.heating_power(part, 150) != p and "law" not in ctl.law._record
 
 
 def test_mpc_model_gain_turns_the_correction_off(pyramid):
     """--mpc-model-gain: the online model plans with the planning model's own gain, as --mpc alone."""
     ctl = _online_controller(pyramid, model_gain=True)
-    assert ctl.mpc.dc_gain_k_per_w is None
-    ctl.bias = {p: 0.0 for p in ctl.parts}
-    data, coef = ctl._window(150, np.array([900.0]))
-    np.testing.assert_allclose(coef.gain_k_per_w, data.coefficients(ctl.constants()).gain_k_per_w, rtol=1e-12)
-    assert ctl._model_power(0, 149, 180.0, 150.0) == 180.0
+    assert ctl.law.mpc.dc_gain_k_per_w is None
+    ctl.law.bias = {p: 0.0 for p in ctl.parts}
+    data, coef = ctl.law._window(150, np.array([900.0]))
+    np.testing.assert_allclose(coef.gain_k_per_w, data.coefficients(ctl.law.constants()).gain_k_per_w, rtol=1e-12)
+    assert ctl.law._model_power(0, 149, 180.0, 150.0) == 180.0
 
 
 def test_mpc_solver_ipopt_solves_every_layer_with_ipopt(pyramid):

@@ -18,6 +18,7 @@ from planner.ocp.problem import DPOWER_UNIT_W, ENERGY_UNIT_J, TRACK_UNIT, Weight
 from planner.ocp.stackproblem import StackPlate
 from planner.ocp.stackwindow import box_qp, solve_window, solve_window_pair, window_maps, window_response
 from planner.runtime.journal import Journal
+from planner.runtime.options import MpcOptions
 from planner.runtime.stackrefit import RefitParams, StackRefit
 from planner.runtime.stage import RunOptions, resume_run, start_run
 from planner.thermal import stack as st
@@ -189,7 +190,7 @@ def test_the_stack_window_heats_every_heating_layer_and_tracks_no_worse(pyramid)
 
 def test_the_online_stack_model_refits_and_resumes_as_if_uninterrupted(pyramid):
     ws, cfg = Workspace(pyramid), Config()
-    opts = dict(seed=5, t_ref_k={"": 893.15}, mpc=True, mpc_horizon=60, online_model=True, mpc_budget_s=30.0)
+    opts = dict(seed=5, t_ref_k={"": 893.15}, mpc=True, mpc_options=MpcOptions(horizon=60, online_model=True, budget_s=30.0))
     full = start_run(ws, cfg, "defaults", RunOptions("closed-loop", run_id="st-full", **opts))
     assert full["finished"]
     part = start_run(ws, cfg, "defaults", RunOptions("closed-loop", run_id="st-cut", max_layers=160, **opts))

@@ -81,10 +81,10 @@ def _change_markdown(change: dict) -> str:
 
 # -- `planner study control PART.stl` ---------------------------------------------------------
 
-CONTROLLERS = (  # run id suffix, legend, RunOptions fields
-    ("switched", "switched (Algorithm 1)", {}),
-    ("mpc", "switched + MPC", {"mpc": True}),
-    ("mpc-online", "switched + MPC + online model", {"mpc": True, "online_model": True}),
+CONTROLLERS = (  # run id suffix, legend, (--mpc, --online-model)
+    ("switched", "switched (Algorithm 1)", (False, False)),
+    ("mpc", "switched + MPC", (True, False)),
+    ("mpc-online", "switched + MPC + online model", (True, True)),
 )
 CONTROL_COLUMNS = (  # key, CSV column (with its unit)
     ("case", "case"), ("controller", "controller"), ("layers_within_1pct", "layers_within_1pct [layers]"),
@@ -104,6 +104,7 @@ def _control_row(case: str, name: str, seed: int, path: Path, part_id: str) -> d
 
     from planner.runtime.journal import Journal
     from planner.runtime.metrics import mpc_law_layers, run_metrics
+    from planner.runtime.policy import HEATING
 
     with Journal(path) as j:
         m = run_metrics(j)
@@ -111,7 +112,7 @@ def _control_row(case: str, name: str, seed: int, path: Path, part_id: str) -> d
         pl = j.part_layers(part_id)
         records = j.policy_layers()
     steps = [r["mpc"]["total_ms"] for r in records.values() if "mpc" in r]
-    heating = pl["mode"] == "heating"
+    heating = pl["mode"] == HEATING
     pm = m["parts"][part_id]
     return {"case": case, "controller": name, "layers_within_1pct": pm["layers_within_1pct"],
             "rise_time_layers": pm["rise_time_layers"], "total_idt_min": m["total_idt_min"],

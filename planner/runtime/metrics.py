@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from planner.runtime.journal import Journal
+from planner.runtime.policy import COOLING, HEATING
 from planner.tracking import WITHIN_REL, within_band
 
 WITHIN = WITHIN_REL
@@ -27,8 +28,8 @@ def part_metrics(layer: np.ndarray, ilt_k: np.ndarray, t_ref_k: float, mode: np.
     return {
         "layers_within_1pct": int(within.sum()),
         "rise_time_layers": rise,
-        "heating_layers": int(np.sum(mode == "heating")),
-        "cooling_layers": int(np.sum(mode == "cooling")),
+        "heating_layers": int(np.sum(mode == HEATING)),
+        "cooling_layers": int(np.sum(mode == COOLING)),
         "max_ilt_k": float(np.nanmax(ilt_k)) if np.isfinite(ilt_k).any() else None,
         "max_overshoot_pct": float(100 * np.nanmax((ilt_k - t_ref_k) / t_ref_k)) if np.isfinite(ilt_k).any() else None,
         "unsaturated_after_rise": int(unsaturated.sum()),
@@ -68,8 +69,8 @@ def run_metrics(journal: Journal) -> dict:
         "power_changes": int(np.sum(layers["power_changed"])) if n else 0,
         "energy_kj": energy,
         "build_time_h": build_s / 3600,
-        "heating_layers": int(np.sum(layers["mode"] == "heating")) if n else 0,
-        "cooling_layers": int(np.sum(layers["mode"] == "cooling")) if n else 0,
+        "heating_layers": int(np.sum(layers["mode"] == HEATING)) if n else 0,
+        "cooling_layers": int(np.sum(layers["mode"] == COOLING)) if n else 0,
         "within_1pct_unit": "relative error of the ILT in kelvin: |T - T_ref| / T_ref <= 0.01",
     }
     # The single-part headline figures, as the paper's table (the plate's worst part if several).
@@ -102,6 +103,6 @@ def mpc_law_layers(journal: Journal) -> dict[str, tuple[int, int]]:
     out = {}
     for part in journal.meta()["parts"]:
         pl = journal.part_layers(part)
-        heating = [int(k) for k, m in zip(pl["layer"], pl["mode"]) if m == "heating"]
+        heating = [int(k) for k, m in zip(pl["layer"], pl["mode"]) if m == HEATING]
         out[part] = (sum(part in records.get(k, {}).get("law", ()) for k in heating), len(heating))
     return out

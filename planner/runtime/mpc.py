@@ -1,5 +1,5 @@
-"""Predictive heating mode (issue 8): :class:`MpcController`, Algorithm 1 with its heating law
-replaced by a receding-horizon solve of the optimize stage's NLP (:class:`planner.ocp.problem.PlateProblem`)
+"""Predictive heating mode (issue 8): :class:`MpcLaw`, the switched controller's heating law as
+a receding-horizon solve of the optimize stage's NLP (:class:`planner.ocp.problem.PlateProblem`)
 over the next H plate layers from the measured ILT, corrected for the model's offset, warm
 started, and falling back to the feedback law when a solve fails or is late; how it fares on
 the virtual machine is in docs/control-study.md.
@@ -17,19 +17,21 @@ import numpy as np
 from planner.ocp.problem import Bounds, PlateData, Weights, cached_problem
 from planner.ocp.stage import WINDOW_TOL_W
 from planner.thermal.affine import LayerCoefficients, next_ilt
-from planner.runtime.controller import HEATING, SwitchedController
+from planner.runtime.controller import HeatingLaw, PartState, SwitchedController
 from planner.runtime.estimator import ConductanceEstimator
-from planner.runtime.options import DEFAULT_MPC_BUDGET_S, DEFAULT_MPC_HORIZON, DEFAULT_MPC_MAX_OFFSET_K
+from planner.runtime.policy import HEATING, Decision
+from planner.runtime.options import MpcOptions, RunOptions
 from planner.thermal.model import ConductanceModel, ThermalConstants, effective_g
 
 _PLAN_DWELL_S = 0.1  # a planned dwell above this counts as one [s] (IPOPT leaves ~1e-9 s where none is)
 _OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+_GIVEN = MpcOptions()  # the defaults of the options the command line gives
 
 
 @dataclass(frozen=True)
 class MpcParams:
-    horizon: int | None = DEFAULT_MPC_HORIZON  # window [layers]; None: the full remaining horizon
-    budget_s: float = DEFAULT_MPC_BUDGET_S  # latency budget of one layer's solve, wall clock [s]
+    horizon: int | None = _GIVEN.horizon  # window [layers]; None: the full remaining horizon
+    budget_s: float = _GIVEN.budget_s  # latency budget of one layer's solve, wall clock [s]
     weights: Weights = Weights()
     plan_dwell: bool = True  # the window may plan dwell after its first layer (cooling ahead)
     replan_dwell: bool = False  # the window's dwells replace the remaining plan's expected dwell
@@ -38,7 +40,7 @@ class MpcParams:
     # Steady-state power gain of the window's layer map [K/W]: each layer's gain is set to
     # dc_gain (1 - slope), so that gain / (1 - slope) (the ILT's settled response to a held power
     # change) is this, e.g. the identified heating model's C (I - A)^-1 B; None: the planning
-    # model's own gain. The offset keeps the map's level at the feed-forward (MpcController._scaled).
+    # model's own gain. The offset keeps the map's level at the feed-forward (MpcLaw._scaled).
     dc_gain_k_per_w: float | None = None
     # Algorithm 1 switches to cooling when the heating law gives P_low. The window says more: its
     # first power is P_low, but does its plan dwell next? With keep_heating, P_low itself (the
@@ -67,7 +69,7 @@ class MpcParams:
     # Algorithm 1's feedback law instead of the window: a plan from a model that far off is no
     # guide to the heat ahead (the inverted pyramid's offset: docs/control-study.md, "Against
     # the acceptance"). None: never.
-    max_offset_k: float | None = DEFAULT_MPC_MAX_OFFSET_K
+    max_offset_k: float | None = _GIVEN.max_offset_k
     # Warm-started layers try the active-set Newton method (planner.ocp.newton) before IPOPT.
     newton: bool = True
 
@@ -90,11 +92,13 @@ class PlateGrid:
     active: np.ndarray
 
 
-class MpcController(SwitchedController):
-    """Algorithm 1 with the heating law replaced by a receding-horizon solve.
+class MpcLaw(HeatingLaw):
+    """The switched controller's heating law as a receding-horizon solve.
 
     In HEATING mode the window's first power is applied; the switching (HEATING -> COOLING at
-    P_low, back when no wait was needed) is the parent class's and stays as it is.
+    P_low, back when no wait was needed) is the switched controller's and stays as it is. The
+    law keeps its own state (the window's, the bias, the online model) and reads the
+    controller's per-part state (the ILTs measured, the last power) without writing it.
 
     * One problem shape for the whole run: the window is always H layers; past the plate's last
       layer it is padded with cells without a layer (inactive: no dynamics, not tracked, no
@@ -140,32 +144,36 @@ class MpcController(SwitchedController):
       the remaining plan's expected dwell (what a cooling layer falls back on when the camera
       cannot tell, and what the dwell warning compares with).
 
+    Built from the switched controller it is a part of (``base``: its parts, T_ref, feed-forward,
+    plan, buffer and power window, and its feedback law, the fallback).
+
     Per-layer record (``Decision.record``, journaled in ``policy_layers``): the solve's status,
     solve and total milliseconds, iterations, warm start, fallback; the bias [K] per part; with
     the online model its parameters. A fallback is also a warning of the layer.
     """
 
-    name = "closed-loop-mpc"
     window = "lumped"  # the model the window predicts with
+    has_state = True
 
-    def __init__(self, *args, plate: PlateGrid, mat: ThermalConstants, model: ConductanceModel,
+    def __init__(self, base: SwitchedController, *, plate: PlateGrid, mat: ThermalConstants, model: ConductanceModel,
                  mpc: MpcParams = MpcParams(), power_nominal_w: float = 150.0, max_idt_s: float = 600.0,
-                 estimator: ConductanceEstimator | None = None, **kwargs):
-        super().__init__(*args, **kwargs)
+                 estimator: ConductanceEstimator | None = None):
+        self._take_base(base)
         self.plate = plate
         self.mat = mat
         self.base_model = model
         self.mpc = mpc
         self.estimator = estimator
         n_p, n_l = plate.area_m2.shape
-        self.horizon_layers = window_layers(mpc.horizon, n_l - self.params.buffer_layers, least=2)
+        self.horizon_layers = window_layers(mpc.horizon, n_l - self.buffer_layers, least=2)
         self.problem = cached_problem(n_p, self.horizon_layers, mat, self.power_min_w, self.power_max_w, mpc.max_iter)
         self.bounds = Bounds(self.power_min_w, self.power_max_w, power_nominal_w, max_idt_s, no_dwell=not mpc.plan_dwell,
                              no_first_dwell=True)
+        self.plan_idt = None  # the expected dwell [s] per plate layer the window replans (replan_dwell)
         if mpc.replan_dwell:
             planned = np.zeros(n_l)
-            if self.plan_idt is not None:
-                planned[: min(n_l, len(self.plan_idt))] = self.plan_idt[:n_l]
+            if self.plan_dwell_s is not None:
+                planned[: min(n_l, len(self.plan_dwell_s))] = self.plan_dwell_s[:n_l]
             self.plan_idt = planned
         self._warm = None  # (layer, x, lam_x, lam_g) of the last successful solve
         self._padded = None  # the padded plate data (_geometry)
@@ -173,8 +181,18 @@ class MpcController(SwitchedController):
         self._pad_coef = None  # G and coefficients of a padding column (_padding)
         self._init_decision_state()
 
+    def _take_base(self, base: SwitchedController) -> None:
+        """What the law reads of the controller it is a part of, and the fallback: its law."""
+        self.parts, self.t_ref_k, self.feedforward = base.parts, base.t_ref_k, base.feedforward
+        self.plan_dwell_s, self.buffer_layers = base.plan_dwell_s, base.params.buffer_layers
+        self.power_min_w, self.power_max_w = base.power_min_w, base.power_max_w
+        self.fallback = base.law  # the feedback law: heats when a solve fails or the model is far off
+
+    def expected_idt_s(self, plan_idt_s: np.ndarray | None) -> np.ndarray | None:
+        return self.plan_idt if self.mpc.replan_dwell else plan_idt_s
+
     def _init_decision_state(self) -> None:
-        """What heating_power and decide carry from layer to layer, whatever the window's model."""
+        """What power and the decision's hooks carry from layer to layer, whatever the window's model."""
         self._solved_layer = -1
         self._power: dict[str, float] = {}
         self._stays_low: dict[str, bool] = {}
@@ -384,12 +402,12 @@ class MpcController(SwitchedController):
 
         return split(x), split(lam_x), shift(lam_g, h - 1).ravel()
 
-    def _solve(self, layer: int) -> None:
-        """Solve this layer's window once (for all parts); set _power or _fell_back."""
+    def _solve(self, layer: int, states: dict[str, PartState]) -> None:
+        """Solve this layer's window once (for all parts, from their ``states``); set _power or _fell_back."""
         t0 = time.perf_counter()
         self._solved_layer = layer
         self._power, self._fell_back = {}, True
-        ilt0 = np.array([self.part_states[p].history[-1] if self.part_states[p].history else self.t_ref_k[p] for p in self.parts], float)
+        ilt0 = np.array([states[p].history[-1] if states[p].history else self.t_ref_k[p] for p in self.parts], float)
         data, coef = self._window(layer, ilt0)
         x0, lam_x, lam_g = self._shifted(layer)
         status, solve_s, iters, cold_retry, solver = "exception", 0.0, -1, False, "ipopt"
@@ -411,7 +429,7 @@ class MpcController(SwitchedController):
             if (sol.success or sol.status in _OK) and total <= self.mpc.budget_s:
                 self._power = {p: float(sol.power_w[i, 0]) for i, p in enumerate(self.parts)}
                 # Whether the plan dwells after this layer (the plate's dwell: every part; see
-                # heating_power); a one-layer window has no next layer to tell
+                # power); a one-layer window has no next layer to tell
                 nxt_dwell = float(sol.idt_s[1]) if sol.idt_s.size > 1 else math.inf
                 self._stays_low = {p: nxt_dwell > _PLAN_DWELL_S for p in self.parts}
                 self._fell_back = False
@@ -433,20 +451,20 @@ class MpcController(SwitchedController):
                                "total_ms": round(1000 * total, 3), "iterations": iters,
                                "fallback": self._fell_back, "warm": x0 is not None, "cold_retry": cold_retry}
 
-    # -- the policy interface ----------------------------------------------------------------
+    # -- the law ------------------------------------------------------------------------------
 
-    def heating_power(self, part: str, layer: int) -> float:
+    def power(self, part: str, layer: int, states: dict[str, PartState]) -> tuple[float, float]:
         if self._solved_layer != layer:
-            self._solve(layer)
+            self._solve(layer, states)
         if self._fell_back or part not in self._power:
             self._fallback_parts.add(part)
-            return super().heating_power(part, layer)
+            return self.fallback.power(part, layer, states)
         if self.mpc.max_offset_k is not None and abs(self.bias[part]) > self.mpc.max_offset_k:
             self._record.setdefault("law", []).append(part)  # not a fallback: the solve was fine
-            return super().heating_power(part, layer)
+            return self.fallback.power(part, layer, states)
         ff = float(self.feedforward[part][layer - 1])
         power = float(np.clip(self._power[part], self.power_min_w, self.power_max_w))
-        hist, ref, last = self.part_states[part].history, self.t_ref_k[part], self.part_states[part].power_w
+        hist, ref, last = states[part].history, self.t_ref_k[part], states[part].power_w
         # An interior point stops a hair inside its bounds: snap, or Algorithm 1 would not see
         # P_low (no switch to cooling) and every layer at P_high would cost the machine's pause.
         if power <= self.power_min_w + WINDOW_TOL_W:
@@ -463,14 +481,14 @@ class MpcController(SwitchedController):
             # (clipped above P_low: only the window's own P_low is Algorithm 1's switch)
             power = float(np.clip(last + self.mpc.power_filter_gain * (power - last), self.power_min_w + 2 * WINDOW_TOL_W,
                                   self.power_max_w))
-        self.part_states[part].u_w = power - ff  # the law continues from here should a later layer fall back
-        return power
+        return power, power - ff  # the feedback law continues from here should a later layer fall back
 
-    def decide(self, layer: int, ilt_k: dict[str, float | None]):
+    def begin(self, layer: int, ilt_k: dict[str, float | None]) -> None:
         self._record = {}
         self._innovate(layer, ilt_k)
         self._fallback_parts = set()
-        decision = super().decide(layer, ilt_k)
+
+    def end(self, layer: int, ilt_k: dict[str, float | None], decision: Decision) -> None:
         for part in self._fallback_parts:
             if decision.mode.get(part) == HEATING:
                 decision.fallback[part] = True
@@ -485,11 +503,9 @@ class MpcController(SwitchedController):
             self._record["bias_k"] = dict(self.bias)
         decision.record = {**(decision.record or {}), **self._record}  # (the feed-forward's, with a plan)
         self._prev = (layer, {p: ilt_k.get(p) for p in self.parts}, dict(decision.power_w))
-        return decision
 
-    def warn_dwell(self, layer: int, idt_s: float) -> str | None:
+    def observe_dwell(self, layer: int, idt_s: float) -> None:
         self._idt = float(idt_s)  # run_layers reports the dwell of every waiting layer here
-        return super().warn_dwell(layer, idt_s)
 
     def observe_curve(self, layer: int, readings: dict[str, tuple[list, list]]) -> None:
         """The camera's readings of this layer after its recoat, per part: (times [s], ILT [K]),
@@ -498,14 +514,14 @@ class MpcController(SwitchedController):
         if self.estimator is not None:
             self._curve = (layer, {p: (list(map(float, t)), list(map(float, v))) for p, (t, v) in readings.items()})
 
-    def observe(self, layer: int, decision, snapshots) -> None:
+    def observe(self, layer: int, decision: Decision) -> None:
         if not decision.wait_for_t_ref:
             self._idt = float(decision.idt_s)
-        super().observe(layer, decision, snapshots)
 
     def state(self) -> dict:
-        out = {"parts": super().state(),
-               "mpc": {**self._decision_state(),
+        """{"mpc": the window's state, "estimator": the online model's (if any)}, beside the
+        controller's "parts" in the journal's policy state."""
+        out = {"mpc": {**self._decision_state(),
                        "warm": None if self._warm is None else [self._warm[0]] + [v.tolist() for v in self._warm[1:]],
                        "plan_idt_s": None if not self.mpc.replan_dwell else self.plan_idt.tolist()}}
         if self.estimator is not None:
@@ -513,7 +529,6 @@ class MpcController(SwitchedController):
         return out
 
     def restore(self, state: dict) -> None:
-        super().restore(state["parts"])
         m = state["mpc"]
         self._restore_decision_state(m)
         w = m["warm"]
@@ -524,40 +539,37 @@ class MpcController(SwitchedController):
             self.estimator.restore(state["estimator"])
 
 
-def mpc_policy(opts, cfg, ctx, plan, workspace, table, base: SwitchedController) -> MpcController:
-    """The controller for `planner run --closed-loop --mpc [--mpc-horizon N] [--online-model [--mpc-model-gain]]`,
-    with the switched controller's own parameters (``base``)."""
+def mpc_law(opts: RunOptions, cfg, workspace, table, base: SwitchedController) -> MpcLaw:
+    """The heating law of `planner run --closed-loop --mpc [--mpc-horizon N] [--online-model
+    [--mpc-model-gain]]` for the switched controller ``base`` (its parameters, and its feedback
+    law as the fallback)."""
     from planner.errors import PlannerError
     from planner.ocp.stage import arrange, other_laser_s
-    from planner.runtime.estimator import ConductanceEstimator
     from planner.thermal.modelfile import load_model
 
-    plate = arrange(table, tuple(ctx.parts))
+    o, m = cfg.optimize, opts.mpc_options
+    plate = arrange(table, tuple(base.parts))
     mf = load_model(workspace.root)
-    o = cfg.optimize
     weights = Weights(o.weight_track, o.weight_idt_per_s, o.weight_energy_per_kj, o.weight_dpower)
-    window = opts.mpc_model if opts.mpc_model != "auto" else ("stack" if mf.planning is mf.stack else "lumped")
+    window = m.model if m.model != "auto" else ("stack" if mf.planning is mf.stack else "lumped")
     if window == "stack":
-        from planner.runtime.stackmpc import stack_mpc_policy
+        from planner.runtime.stackmpc import stack_mpc_law
 
         if mf.stack is None:
             raise PlannerError("--mpc-model stack: model.json has no stack model (fit one: planner fit LOG.csv "
                                "--family stack), or give --mpc-model lumped")
-        if opts.mpc_replan_dwell:
+        if m.replan_dwell:
             raise PlannerError("--mpc-replan-dwell: the stack model's window holds the plan's dwells; give "
                                "--mpc-model lumped with it")
-        params = MpcParams(horizon=opts.mpc_horizon or None, weights=weights, budget_s=opts.mpc_budget_s,
-                           max_offset_k=opts.mpc_max_offset_k)
-        return stack_mpc_policy(cfg, params, mf, table, plate, other_laser_s(plate), bool(opts.online_model), base)
+        params = MpcParams(horizon=m.horizon or None, weights=weights, budget_s=m.budget_s, max_offset_k=m.max_offset_k)
+        return stack_mpc_law(cfg, params, mf, table, plate, other_laser_s(plate), m.online_model, base)
     grid = PlateGrid(plate.area_m2, plate.exposure_s, other_laser_s(plate), plate.active)
     # The online model comes with the gain correction to the heating model's DC gain unless
     # --mpc-model-gain (docs/control-study.md, "Gain correction"); Algorithm 1's switching stays.
-    corrected = bool(opts.online_model) and not opts.mpc_model_gain
+    corrected = m.online_model and not m.model_gain
     dc = base.model.dc_gain_k_per_w if corrected else None
-    params = MpcParams(horizon=opts.mpc_horizon or None, weights=weights, budget_s=opts.mpc_budget_s,
-                       replan_dwell=opts.mpc_replan_dwell, dc_gain_k_per_w=dc,
-                       newton=opts.mpc_solver == "newton", max_offset_k=opts.mpc_max_offset_k)
-    est = ConductanceEstimator(mf.model, mf.constants) if opts.online_model else None
-    return MpcController(base.parts, base.t_ref_k, base.feedforward, base.plan_idt, base.model, base.params, base.power_min_w, base.power_max_w,
-                         plate=grid, mat=mf.constants, model=mf.model, mpc=params,
-                         power_nominal_w=cfg.process.power_nominal_w, max_idt_s=cfg.machine.max_idt_s, estimator=est)
+    params = MpcParams(horizon=m.horizon or None, weights=weights, budget_s=m.budget_s, replan_dwell=m.replan_dwell,
+                       dc_gain_k_per_w=dc, newton=m.solver == "newton", max_offset_k=m.max_offset_k)
+    est = ConductanceEstimator(mf.model, mf.constants) if m.online_model else None
+    return MpcLaw(base, plate=grid, mat=mf.constants, model=mf.model, mpc=params,
+                  power_nominal_w=cfg.process.power_nominal_w, max_idt_s=cfg.machine.max_idt_s, estimator=est)

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner.runtime.run import Decision
+from planner.runtime.policy import Decision, Policy
 
 
-class Schedule:
+class Schedule(Policy):
     """``uncontrolled`` (nominal power, no dwell), ``static-idt`` (nominal power, a fixed dwell),
     ``open-loop`` (the plan as it is), ``excite`` (a PRBS of the power in the window)."""
 
@@ -25,14 +25,8 @@ class Schedule:
             idt_s=float(self.idt_s[k]),
         )
 
-    def observe(self, layer: int, decision: Decision, snapshots) -> None:
-        pass
-
-    def state(self) -> dict:
-        return {}
-
-    def restore(self, state: dict) -> None:
-        pass
+    def scheduled_power_w(self) -> dict[str, np.ndarray]:
+        return self.power_w
 
 
 def prbs(n_layers: int, seed: int, low_w: float, high_w: float, min_hold: int = 3, max_hold: int = 12,

@@ -6,18 +6,18 @@ Per plate layer k (docs/domain.md, "The switched controller")::
     (exposure of each part, recoat)  ->  snapshot: pre-dwell temperature  ->  dwell, in
     snapshot cycles; the last reading is ILT_{k+1}  ->  commit layer k to the journal
 
-The policy (what power, how long to dwell) is a :class:`Policy`: a fixed schedule for the
-open-loop modes, the switched controller for the closed-loop ones. The loop does no I/O but
-the journal's one commit per layer; everything needed to continue after a kill (machine
-state, policy state, the pending ILT) is in that commit.
+The policy (what power, how long to dwell) is a :class:`planner.runtime.policy.Policy`: a
+fixed schedule for the open-loop modes, the switched controller for the closed-loop ones. The
+loop does no I/O but the journal's one commit per layer; everything needed to continue after a
+kill (machine state, policy state, the pending ILT) is in that commit.
 """
 
 from __future__ import annotations
 
 import math
 import signal
-from dataclasses import dataclass, field
-from typing import Callable, Protocol
+from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -26,33 +26,9 @@ from planner.runtime import camera as cam
 from planner.runtime.blind import CameraLoss, CameraLost
 from planner.runtime.journal import Journal, LayerRecord
 from planner.runtime.machines.base import LayerInterrupted, Snapshot
+from planner.runtime.policy import COOLING, MIXED, Decision, Policy
 
 MAX_READ_RETRIES = 3
-
-
-@dataclass
-class Decision:
-    power_w: dict[str, float]
-    mode: dict[str, str]  # per part: "open-loop", "buffer", "heating", "cooling", ...
-    wait_for_t_ref: bool = False  # cooling: hold in snapshot cycles until every cooling part <= T_ref
-    idt_s: float = 0.0  # a fixed dwell to hold (open loop); 0 for the controller
-    expected_idt_s: float = 0.0  # what the plan expects (closed loop): the fallback on camera faults
-    fallback: dict[str, bool] = field(default_factory=dict)
-    record: dict | None = None  # the policy's record of the layer, journaled in policy_layers
-    notes: list[str] = field(default_factory=list)  # warnings of the policy about the layer
-
-
-class Policy(Protocol):
-    name: str
-
-    def decide(self, layer: int, ilt_k: dict[str, float | None]) -> Decision: ...
-
-    def observe(self, layer: int, decision: Decision, snapshots: dict[str, int]) -> None:
-        """After the layer: per part, the snapshots N_l until it was at or below T_ref."""
-
-    def state(self) -> dict: ...
-
-    def restore(self, state: dict) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -253,7 +229,7 @@ def _cooling_dwell(machine, reader: Reader, ctx: RunContext, k: int, rec: LayerR
     """Cooling mode (Algorithm 1): a snapshot every cycle until every cooling part is at or below
     its T_ref, at most machine.max_idt_s; the plan's dwell where the camera cannot tell."""
     cycle = ctx.snapshot_s
-    cooling = [p for p in active if decision.mode.get(p) == "cooling"]
+    cooling = [p for p in active if decision.mode.get(p) == COOLING]
     while any(dw.last.get(p) is None or dw.last[p] > ctx.t_ref_k[p] for p in cooling):
         if machine.now_s() - dw.start_s + cycle > ctx.max_idt_s + 1e-9:
             rec.warn(machine.now_s(), f"dwell capped at machine.max_idt_s = {ctx.max_idt_s:g} s")
@@ -296,12 +272,11 @@ def _record(machine, policy: Policy, ctx: RunContext, k: int, rec: LayerRecord, 
         rec.warn(rec.t_start_s, note)
     rec.idt_s = max(machine.now_s() - dw.start_s, 0.0)
     rec.t_end_s = machine.now_s()
-    warn = getattr(policy, "warn_dwell", None)
-    message = warn(k, rec.idt_s) if warn is not None and decision.wait_for_t_ref else None
+    message = policy.warn_dwell(k, rec.idt_s) if decision.wait_for_t_ref else None
     if message:
         rec.warn(rec.t_end_s, message)
     modes = {decision.mode.get(p, policy.name) for p in active}
-    rec.mode = modes.pop() if len(modes) == 1 else "mixed"
+    rec.mode = modes.pop() if len(modes) == 1 else MIXED
     for p in active:
         te = float(ctx.exposure_s[p][k - 1])
         rec.parts[p] = {
@@ -309,9 +284,7 @@ def _record(machine, policy: Policy, ctx: RunContext, k: int, rec: LayerRecord, 
             "energy_j": power[p] * te + float(ctx.support_energy_j[p][k - 1]),
             "mode": decision.mode.get(p, policy.name), "fallback": decision.fallback.get(p, False),
         }
-    curve = getattr(policy, "observe_curve", None)
-    if curve is not None:
-        curve(k, _readings(rec, active))
+    policy.observe_curve(k, _readings(rec, active))
     policy.observe(k, decision, {p: dw.needed.get(p, dw.snapshots) for p in active})
     rec.policy = decision.record
 

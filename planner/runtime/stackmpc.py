@@ -1,9 +1,9 @@
 """The predictive heating mode on the layer-stack model (issue 14: one physics in every stage).
 
-Algorithm 1's switching is the switched controller's, and the shaping of the window's power
-(snapping at the bounds, keep-heating, the power filter, P_high kept just below T_ref, the
-feedback law while the model is far off) is :class:`planner.runtime.mpc.MpcController`'s; what
-differs is the model the window predicts with:
+Algorithm 1's switching is the switched controller's, whose heating law this is, and the
+shaping of the window's power (snapping at the bounds, keep-heating, the power filter, P_high
+kept just below T_ref, the feedback law while the model is far off) is
+:class:`planner.runtime.mpc.MpcLaw`'s; what differs is the model the window predicts with:
 
 * The build's state: every part's stack nodes (:class:`planner.thermal.stack.PlateStepper`)
   follow the build with what was applied (each layer's powers, the machine's power-change pause,
@@ -35,22 +35,23 @@ import numpy as np
 
 from planner.ocp.stackproblem import StackPlate
 from planner.ocp.stackwindow import WindowMaps, solve_window_pair, window_maps
-from planner.runtime.controller import SwitchedController
-from planner.runtime.mpc import _PLAN_DWELL_S, MpcController, MpcParams, window_layers
+from planner.runtime.controller import PartState, SwitchedController, feedforward_at
+from planner.runtime.mpc import _PLAN_DWELL_S, MpcLaw, MpcParams, window_layers
+from planner.runtime.policy import Decision
 from planner.runtime.stackrefit import PlateHistory, StackRefit
 from planner.thermal import stack as st
 from planner.tracking import WITHIN_REL
 
 
-class StackMpcController(MpcController):
-    """Algorithm 1 with the heating law a receding-horizon window on the stack model."""
+class StackMpcLaw(MpcLaw):
+    """Algorithm 1's heating law as a receding-horizon window on the stack model."""
 
-    name = "closed-loop-mpc"
     window = "stack"
 
-    def __init__(self, *args, plate: StackPlate, stacks: list[st.PartStack], mat, stack_model: st.StackModel,
-                 mpc: MpcParams = MpcParams(), max_idt_s: float = 600.0, refit: StackRefit | None = None, **kwargs):
-        SwitchedController.__init__(self, *args, **kwargs)
+    def __init__(self, base: SwitchedController, *, plate: StackPlate, stacks: list[st.PartStack], mat,
+                 stack_model: st.StackModel, mpc: MpcParams = MpcParams(), max_idt_s: float = 600.0,
+                 refit: StackRefit | None = None):
+        self._take_base(base)
         self.sp = plate
         self._stacks = stacks  # the parts' geometry, plate order (the systems again for new parameters)
         self._mat = mat
@@ -59,7 +60,7 @@ class StackMpcController(MpcController):
         self.estimator = refit
         self.max_idt_s = max_idt_s
         n_p, n_l = plate.shape
-        self.horizon_layers = window_layers(mpc.horizon, n_l - self.params.buffer_layers, least=1)
+        self.horizon_layers = window_layers(mpc.horizon, n_l - self.buffer_layers, least=1)
         self.stepper = st.PlateStepper(plate.systems, plate.recoat_s, n_l)
         self.history = PlateHistory.empty(plate.exposure_s.T.copy(), plate.other_laser_s.T.copy())
         self.pauses = np.zeros(n_l)  # the machine's pause before each plate layer [s] (applied)
@@ -168,8 +169,8 @@ class StackMpcController(MpcController):
 
     # -- the window ------------------------------------------------------------------------
 
-    def _solve(self, layer: int) -> None:
-        """This layer's window for every part with a layer; set _power or _fell_back."""
+    def _solve(self, layer: int, states: dict[str, PartState]) -> None:
+        """This layer's window for every part with a layer (from their ``states``); set _power or _fell_back."""
         t0 = time.perf_counter()
         self._solved_layer = layer
         self._power, self._fell_back = {}, True
@@ -184,10 +185,10 @@ class StackMpcController(MpcController):
                 h = min(self.horizon_layers, n_own - i)
                 tracked = i + 1 + np.arange(h) < n_own
                 if not tracked.any():  # the part's last layer: nothing after it to hold
-                    self._power[part] = float(self.feedforward_w(part, layer))
+                    self._power[part] = feedforward_at(self.feedforward[part], layer)
                     continue
-                last = self.part_states[part].power_w
-                last = float(self.feedforward_w(part, layer)) if last is None else float(last)
+                last = states[part].power_w
+                last = feedforward_at(self.feedforward[part], layer) if last is None else float(last)
                 args = (self._maps[j], i, h, self.stepper.states_k[j], float(self.t_ref_k[part]), float(self.bias[part]),
                         last, self.sp.exposure_s[j, i:i + h], self.power_min_w, self.power_max_w, self.mpc.weights, tracked,
                         self._warm_start(part, layer, h), False, WITHIN_REL)
@@ -227,18 +228,17 @@ class StackMpcController(MpcController):
         p = w[1][1:]
         return np.concatenate([p, np.repeat(p[-1:], h - len(p))])[:h] if h > len(p) else p[:h]
 
-    def observe(self, layer: int, decision, snapshots) -> None:
+    def observe(self, layer: int, decision: Decision) -> None:
         # The build's state follows what was built: the run may have replaced this policy's
         # powers (the plan's, while the camera was lost: planner.runtime.blind).
         if self._prev is not None and self._prev[0] == layer:
             self._prev = (layer, self._prev[1], {p: float(decision.power_w[p]) for p in self.parts})
-        super().observe(layer, decision, snapshots)
+        super().observe(layer, decision)
 
     # -- resume ------------------------------------------------------------------------------
 
     def state(self) -> dict:
-        out = {"parts": SwitchedController.state(self),
-               "mpc": {"model": "stack", **self._decision_state(), "stepper": self.stepper.to_json_dict(),
+        out = {"mpc": {"model": "stack", **self._decision_state(), "stepper": self.stepper.to_json_dict(),
                        "history": self.history.to_json_dict(self.stepper.layer + 1),
                        "pauses_s": self.pauses[: self.stepper.layer].tolist(),
                        "warm": {p: [k, w.tolist()] for p, (k, w) in self._warm.items()}}}
@@ -247,7 +247,6 @@ class StackMpcController(MpcController):
         return out
 
     def restore(self, state: dict) -> None:
-        SwitchedController.restore(self, state["parts"])
         m = state["mpc"]
         self._restore_decision_state(m)
         self.history.restore(m["history"])
@@ -260,11 +259,11 @@ class StackMpcController(MpcController):
         self.stepper.restore(m["stepper"])
 
 
-def stack_mpc_policy(cfg, params: MpcParams, mf, table, plate, other_laser_s, online: bool,
-                     base: SwitchedController) -> StackMpcController:
-    """The controller for `planner run --closed-loop --mpc` with a stack model (``mf``, a
+def stack_mpc_law(cfg, params: MpcParams, mf, table, plate, other_laser_s, online: bool,
+                  base: SwitchedController) -> StackMpcLaw:
+    """The heating law of `planner run --closed-loop --mpc` with a stack model (``mf``, a
     ModelFile): the plate as the optimize stage arranges it (``plate``, its ``other_laser_s``
-    (P, N) [s]), the switched controller's own parameters (``base``)."""
+    (P, N) [s]), for the switched controller ``base``."""
     parts = list(base.parts)
     stacks = [st.PartStack.from_table(table, p) for p in parts]
     systems = [st.stack_system(s, mf.stack.params, mf.constants, mf.stack.layout) for s in stacks]
@@ -272,6 +271,5 @@ def stack_mpc_policy(cfg, params: MpcParams, mf, table, plate, other_laser_s, on
                     np.array([base.t_ref_k[p] for p in parts], float), base.params.buffer_layers, mf.constants.recoat_s,
                     cfg.machine.controller_pause_s)
     refit = StackRefit(mf.stack, mf.constants, stacks, parts) if online else None
-    return StackMpcController(base.parts, base.t_ref_k, base.feedforward, base.plan_idt, base.model, base.params, base.power_min_w, base.power_max_w,
-                              plate=sp, stacks=stacks, mat=mf.constants, stack_model=mf.stack, mpc=params,
-                              max_idt_s=cfg.machine.max_idt_s, refit=refit)
+    return StackMpcLaw(base, plate=sp, stacks=stacks, mat=mf.constants, stack_model=mf.stack, mpc=params,
+                       max_idt_s=cfg.machine.max_idt_s, refit=refit)

@@ -19,8 +19,8 @@ from planner.runtime.export import resolve_run, runs_dir
 from planner.runtime.journal import Journal
 from planner.runtime.machines.base import MachineError
 from planner.runtime.metrics import mpc_law_layers, run_metrics
-from planner.runtime.options import (DEFAULT_MPC_BUDGET_S, DEFAULT_MPC_HORIZON, DEFAULT_MPC_MAX_OFFSET_K,
-                                     DEFAULT_MPC_SOLVER, PLAN_MODES, RunOptions)
+from planner.runtime.options import PLAN_MODES, MpcOptions, RunOptions
+from planner.runtime.policy import Policy
 from planner.runtime.blind import CameraLoss, CameraLost
 from planner.runtime.run import GracefulStop, Reader, RunContext, StopRequested, run_layers
 from planner.workspace import Workspace, sha256_file
@@ -61,7 +61,7 @@ def _context(table: LayerTable, cfg: Config, t_ref_k: dict[str, float], loops) -
     )
 
 
-def _policy(opts: RunOptions, cfg: Config, workspace: Workspace, table: LayerTable, ctx: RunContext):
+def _policy(opts: RunOptions, cfg: Config, workspace: Workspace, table: LayerTable, ctx: RunContext) -> Policy:
     from planner.runtime.policies import Schedule, prbs
 
     parts, n = ctx.parts, max(ctx.n_layers.values())
@@ -83,9 +83,9 @@ def _policy(opts: RunOptions, cfg: Config, workspace: Workspace, table: LayerTab
 
     policy = switched_policy(opts, cfg, ctx, plan, workspace)
     if opts.mpc:
-        from planner.runtime.mpc import mpc_policy
+        from planner.runtime.mpc import mpc_law
 
-        policy = mpc_policy(opts, cfg, ctx, plan, workspace, table, policy)
+        policy.law = mpc_law(opts, cfg, workspace, table, policy)  # the feedback law its fallback
     return policy
 
 
@@ -187,11 +187,7 @@ def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOp
                 layers_sha256=sha256_file(layers_path),
                 plan_sha256=sha256_file(workspace.path("plan.csv")) if workspace.path("plan.csv").exists() else None,
                 buffer_layers=opts.buffer_layers, faults=opts.faults, planner_version=planner.__version__,
-                mpc={"mpc": opts.mpc, "mpc_horizon": opts.mpc_horizon, "online_model": opts.online_model,
-                     "mpc_budget_s": opts.mpc_budget_s, "mpc_replan_dwell": opts.mpc_replan_dwell,
-                     "mpc_model_gain": opts.mpc_model_gain, "mpc_solver": opts.mpc_solver,
-                     "mpc_max_offset_k": opts.mpc_max_offset_k,
-                     "mpc_model": getattr(policy, "window", opts.mpc_model)},
+                mpc=opts.mpc_options.meta(opts.mpc, policy.window),
                 inputs=_inputs(workspace, opts), on_camera_loss=_camera_loss(opts, cfg, policy).action,
                 created=dt.datetime.now().isoformat(timespec="seconds"), finished=False,
             )
@@ -298,20 +294,16 @@ def _conflicts(meta: dict, cfg: Config, given: dict) -> list[tuple[str, str]]:
     """(given, the journal's) for each option of `planner run` given with --resume that differs
     from the run's journal. ``given``: option -> value as the run command takes it (--t-ref:
     (texts, {part or '': kelvin or None}); --mpc-horizon 0 and --mpc-max-offset inf as None)."""
-    mpc = meta.get("mpc") or {}
+    ran_mpc, mpc = MpcOptions.from_meta(meta.get("mpc"))
     mode = meta["mode"]
     ran = MODE_FLAGS[mode] + (f" {float(meta['static_idt_s']):g}" if mode == "static-idt" else "")
     journal = {"--seed": meta["seed"], "--machine": meta["machine"], "--id": meta["run"],
                "--buffer-layers": cfg.controller.buffer_layers if meta.get("buffer_layers") is None
                else meta["buffer_layers"],
-               "--mpc": mpc.get("mpc", False), "--mpc-horizon": mpc.get("mpc_horizon", DEFAULT_MPC_HORIZON),
-               "--mpc-budget": mpc.get("mpc_budget_s", DEFAULT_MPC_BUDGET_S),
-               "--mpc-replan-dwell": mpc.get("mpc_replan_dwell", False),
-               "--online-model": mpc.get("online_model", False), "--mpc-model-gain": mpc.get("mpc_model_gain", False),
-               "--mpc-solver": mpc.get("mpc_solver", DEFAULT_MPC_SOLVER),
-               "--mpc-max-offset": mpc.get("mpc_max_offset_k", DEFAULT_MPC_MAX_OFFSET_K),
-               # a journal from before --mpc-model ran the lumped window
-               "--mpc-model": mpc.get("mpc_model", "lumped")}
+               "--mpc": ran_mpc, "--mpc-horizon": mpc.horizon, "--mpc-budget": mpc.budget_s,
+               "--mpc-replan-dwell": mpc.replan_dwell, "--online-model": mpc.online_model,
+               "--mpc-model-gain": mpc.model_gain, "--mpc-solver": mpc.solver, "--mpc-max-offset": mpc.max_offset_k,
+               "--mpc-model": mpc.model}
     shown = {"--mpc-horizon": lambda v: "0" if v is None else str(v), "--mpc-max-offset": lambda v: "inf" if v is None else f"{v:g}"}
     out = []
     for opt, value in given.items():
@@ -450,10 +442,11 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
             table = LayerTable.from_csv(layers_path)
             loops = _loops(workspace, cfg)
             _check_sliced(layers_path, table, loops)
+            ran_mpc, mpc = MpcOptions.from_meta(meta.get("mpc"))
             opts = RunOptions(mode=meta["mode"], seed=int(meta["seed"]), static_idt_s=float(meta["static_idt_s"]),
                               t_ref_k=meta["t_ref_k"], buffer_layers=meta.get("buffer_layers"), machine=meta["machine"],
-                              run_id=meta["run"], faults=meta.get("faults"), max_layers=max_layers,
-                              **{"mpc_model": "lumped", **(meta.get("mpc") or {})})
+                              run_id=meta["run"], faults=meta.get("faults"), max_layers=max_layers, mpc=ran_mpc,
+                              mpc_options=mpc)
             ctx = _context(table, cfg, {p: float(v) for p, v in meta["t_ref_k"].items()}, loops)
             policy = _policy(opts, cfg, workspace, table, ctx)
         machine = make_machine(opts, cfg, table, loops)
@@ -487,7 +480,7 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
         held.close()
 
 
-def _check_bounds(machine, policy, ctx: RunContext, first: int) -> None:
+def _check_bounds(machine, policy: Policy, ctx: RunContext, first: int) -> None:
     """Before the first layer: every power the run may ask from layer ``first`` on [W] within the
     bounds the machine's handshake gave (issue 18: a machine narrower than the plan stopped the
     run at layer 101, after 100 layers were built). A schedule asks its own powers; a controller
@@ -495,8 +488,8 @@ def _check_bounds(machine, policy, ctx: RunContext, first: int) -> None:
     caps = machine.capabilities()
     lo, hi = caps.power_min_w, caps.power_max_w
     tol = 1e-9
-    schedule = getattr(policy, "power_w", None)
-    if isinstance(schedule, dict):
+    schedule = policy.scheduled_power_w()
+    if schedule is not None:
         for p in ctx.parts:
             power = np.asarray(schedule[p], dtype=float)[first - 1:]
             bad = np.flatnonzero((power < lo - tol) | (power > hi + tol))
@@ -512,16 +505,16 @@ def _check_bounds(machine, policy, ctx: RunContext, first: int) -> None:
                            "process.power_min_w and process.power_max_w inside the machine's bounds")
 
 
-def _camera_loss(opts: RunOptions, cfg: Config, policy) -> CameraLoss:
+def _camera_loss(opts: RunOptions, cfg: Config, policy: Policy) -> CameraLoss:
     """What the run does when the camera is lost (planner.runtime.blind): the controller's modes
     fall back on the plan they were given (its power and dwell); the schedules are their own plan."""
     action = opts.on_camera_loss or cfg.controller.on_camera_loss
     plan = None
     if opts.mode in ("closed-loop", "heating-only") and action == "plan":
-        if getattr(policy, "plan_dwell_s", None) is None:
+        plan = policy.plan()
+        if plan is None:
             raise PlannerError("--on-camera-loss plan: there is no plan.csv to build on when the camera is lost; run "
                                "`planner optimize` first, or give --on-camera-loss stop")
-        plan = (policy.feedforward, policy.plan_dwell_s)
     return CameraLoss(limit=cfg.controller.camera_loss_layers, action=action, plan=plan)
 
 

@@ -52,7 +52,7 @@ def run_control_study(part: Path, workspace: Workspace, cfg: Config, config_sour
     than 0.3: :func:`control_folder`); run ids ``<case>-<controller>`` for the first seed and
     ``<case>-<controller>-seed<N>`` for the others."""
     from planner.runtime.controller import DEFAULT_HEATING_MODEL
-    from planner.runtime.stage import RunOptions
+    from planner.runtime.options import MpcOptions, RunOptions
     from planner.slicing.stage import PartSpec, run_slice
 
     part = Path(part)
@@ -60,7 +60,7 @@ def run_control_study(part: Path, workspace: Workspace, cfg: Config, config_sour
         raise PlannerError(f"{part}: no such STL file")
     if not -1.0 < mismatch_rel < 1.0:
         raise PlannerError(f"--mismatch {mismatch_rel:g}: must be a fraction in (-1, 1) (0.3 is 30 %)")
-    RunOptions(mode="closed-loop", seed=seed, mpc=True, mpc_horizon=horizon).validate(cfg.machine.max_idt_s)
+    RunOptions(mode="closed-loop", seed=seed, mpc=True, mpc_options=MpcOptions(horizon=horizon)).validate(cfg.machine.max_idt_s)
     if seeds < 1:
         raise PlannerError(f"--seeds {seeds}: must be at least 1 (builds per controller and machine)")
     t_ref = cfg.optimize.t_ref_k if t_ref_k is None else float(t_ref_k)
@@ -103,12 +103,12 @@ def run_control_study(part: Path, workspace: Workspace, cfg: Config, config_sour
     keys, builds = [], []
     for s in range(seed, seed + seeds):
         for case, case_cfg in cases.items():
-            for name, legend, fields in CONTROLLERS:
+            for name, legend, (mpc, online) in CONTROLLERS:
                 rid = f"{case}-{name}" + (f"-seed{s}" if s != seed else "")
                 drop_run(sub, rid)
                 keys.append((case, name, s))
                 builds.append((f"{case}: {legend}, T_ref {t_ref - 273.15:.1f} °C" + (f", seed {s}" if seeds > 1 else ""),
-                               sub, case_cfg, RunOptions(mode="closed-loop", seed=s, t_ref_k={"": t_ref}, run_id=rid,
-                                                         mpc_horizon=horizon, **fields)))
+                               sub, case_cfg, RunOptions(mode="closed-loop", seed=s, t_ref_k={"": t_ref}, run_id=rid, mpc=mpc,
+                                                         mpc_options=MpcOptions(horizon=horizon, online_model=online))))
     journals = dict(zip(keys, run_builds(builds, config_source, scheduler, workers, progress, notify)))
     return control_outputs(base, part, part_id, journals, t_ref, mismatch_rel, horizon, notes)
