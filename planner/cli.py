@@ -416,19 +416,16 @@ def optimize_cmd(
     """Plan the laser power and dwell of every layer (CasADi + IPOPT): plan.csv, plan.json."""
     from dataclasses import replace
 
-    from planner.ocp.problem import Weights
-    from planner.ocp.stage import OptimizeOptions, run_optimize
+    from planner.ocp.stage import options_from_config, run_optimize
     from planner.thermal.modelfile import load_model
     from planner.workspace import Workspace
 
     cfg, source = _load(work, config)
     o = cfg.optimize
-    opts = OptimizeOptions(
-        t_ref_k={"": o.t_ref_k}, buffer_layers=o.buffer_layers if buffer_layers is None else buffer_layers,
-        max_idt_s=cfg.machine.max_idt_s if max_idt is None else max_idt, weights=Weights(), idt_only=idt_only,
-        power_only=power_only, order=tuple(s.strip() for s in order.split(",")) if order else None,
-        time_limit_s=o.time_limit_s if time_limit is None else time_limit, max_iter=o.max_iter, warm_start=not cold,
-    )
+    given = {k: v for k, v in (("buffer_layers", buffer_layers), ("max_idt_s", max_idt), ("time_limit_s", time_limit))
+             if v is not None}  # the config's where not given
+    opts = options_from_config(cfg, idt_only=idt_only, power_only=power_only, warm_start=not cold,
+                               order=tuple(s.strip() for s in order.split(",")) if order else None, **given)
     opts.validate()  # before --t-ref and --weights are read (the order of the checks)
     opts = replace(opts, t_ref_k=_t_ref_map(t_ref, o.t_ref_k), weights=_weights(weights, cfg))
     console = _console()
