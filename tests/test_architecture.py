@@ -46,10 +46,8 @@ def test_an_import_that_runs_back_up_breaks_the_contract(tmp_path, module, line,
 
 
 MAX_FUNCTION_LINES = 80
-# Being split on other branches at the same time (issue 16); this list is emptied once they are merged.
-SPLIT_ELSEWHERE = {
-    ("planner/cli.py", "run_cmd"),
-}
+# Functions being split on other branches (file, qualified name): none now.
+SPLIT_ELSEWHERE: set[tuple[str, str]] = set()
 _LONG = re.compile(r"#\s*long:\s*\S")
 
 
