@@ -83,6 +83,8 @@ def test_plate_of_four_uses_the_shared_layer_time(tmp_path, examples_dir):
     assert [p["t_ref_k"] for p in s["parts"]] == pytest.approx([923.15, 923.15, 893.15, 893.15])
     meta = json.loads((work / "plan.json").read_text())
     assert "sequential" in meta["summary"]
+    method = meta["summary"]["solver"]["method"]  # how many outer solves, and which was kept if unsettled
+    assert method.startswith("ipopt (stack model, ") and "solve(s)" in method
 
 
 def test_export_cli_powers_match_plan(totem_work, tmp_path):

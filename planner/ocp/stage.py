@@ -308,6 +308,7 @@ def _optimize(workspace: Workspace, cfg: Config, config_source: str, model: Mode
             "status": sol.status, "success": sol.success, "iterations": sol.iterations,
             "solve_s": sol.solve_s, "build_s": sol.build_s, "objective": sol.objective,
             "warm_start": x0 is not None, "variables": int(len(sol.x)),
+            "method": sol.solver,
         },
         "switched_rule": {
             "total_idt_min": rule_m["total_idt_min"], "build_time_h": rule_m["build_time_h"],
