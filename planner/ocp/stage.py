@@ -9,6 +9,7 @@ import numpy as np
 from planner.artefacts.layers import LayerTable
 from planner.artefacts.plan import COLUMNS, Plan
 from planner.config import Config
+from planner.config.optimize import Optimize
 from planner.errors import PlannerError
 from planner.ocp.problem import Bounds, PlateData, Solution, Weights, cached_problem
 from planner.ocp.rule import switched_rule
@@ -34,7 +35,7 @@ class OptimizeOptions:
     power_only: bool = False
     order: tuple[str, ...] | None = None
     time_limit_s: float | None = None
-    max_iter: int = 200
+    max_iter: int = Optimize.max_iter  # the [optimize] section's default: IPOPT's iteration limit
     compare_sequential: bool = True
     warm_start: bool = True
 
