@@ -22,7 +22,10 @@ from scipy.optimize import brentq
 
 from planner.thermal.fit import fit_log
 from planner.thermal.loggeometry import log_geometry
-from planner.thermal.model import ConductanceModel, ThermalConstants, g_from_ilt_pair, layer_map, off_time_s
+from planner.thermal.constants import ThermalConstants
+from planner.thermal.conductance import ConductanceModel
+from planner.thermal.inverse import g_from_ilt_pair
+from planner.thermal.model import layer_map, off_time_s
 from planner.thermal.predict import predict, simulated_log
 from planner.thermal.synthetic import totem_table
 

@@ -9,7 +9,8 @@ from typer.testing import CliRunner
 from planner.artefacts.layers import LayerTable
 from planner.cli import app
 from planner.config import Config
-from planner.thermal.model import ConductanceModel, ThermalConstants
+from planner.thermal.constants import ThermalConstants
+from planner.thermal.conductance import ConductanceModel
 from planner.thermal.predict import simulated_log
 
 runner = CliRunner()

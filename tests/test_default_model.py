@@ -13,7 +13,8 @@ import json
 import pytest
 
 from planner.config import Config
-from planner.thermal.model import ConductanceModel, ThermalConstants
+from planner.thermal.constants import ThermalConstants
+from planner.thermal.conductance import ConductanceModel
 from planner.thermal.modelfile import DEFAULT_MODEL, read_model
 from planner.tools import make_default_model as mdm
 

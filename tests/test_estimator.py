@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from planner.runtime.estimator import ConductanceEstimator, EstimatorParams
-from planner.thermal.model import ConductanceModel, ThermalConstants, effective_g, simulate
+from planner.thermal.constants import ThermalConstants
+from planner.thermal.conductance import ConductanceModel, effective_g
+from planner.thermal.model import simulate
 from planner.thermal.modelfile import DEFAULT_MODEL, read_model
 
 MAT = ThermalConstants()

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from planner.ocp.newton import ActiveSetNewton
 from planner.ocp.problem import Bounds, PlateData, PlateProblem, Weights
-from planner.thermal.model import ThermalConstants
+from planner.thermal.constants import ThermalConstants
 
 MAT = ThermalConstants()
 N = 40

@@ -12,7 +12,8 @@ from planner.ocp.problem import (DPOWER_UNIT_W, ENERGY_UNIT_J, TRACK_UNIT, Bound
 from planner.ocp.rule import switched_rule
 from planner.ocp.stage import resimulate
 from planner.thermal.affine import layer_coefficients, next_ilt
-from planner.thermal.model import ThermalConstants, layer_map
+from planner.thermal.constants import ThermalConstants
+from planner.thermal.model import layer_map
 
 MAT = ThermalConstants()
 

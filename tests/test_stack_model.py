@@ -18,7 +18,7 @@ from planner.config import Config
 from planner.errors import PlannerError
 from planner.thermal import stack as st
 from planner.thermal import stackfit as sf
-from planner.thermal.model import ThermalConstants
+from planner.thermal.constants import ThermalConstants
 
 MAT = ThermalConstants.from_config(Config())
 LAYOUT = st.StackLayout((0.15e-3, 0.45e-3, 1.2e-3))  # small nodes: short test parts still fill them

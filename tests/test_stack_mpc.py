@@ -22,7 +22,7 @@ from planner.runtime.options import MpcOptions
 from planner.runtime.stackrefit import RefitParams, StackRefit
 from planner.runtime.stage import RunOptions, resume_run, start_run
 from planner.thermal import stack as st
-from planner.thermal.model import ThermalConstants
+from planner.thermal.constants import ThermalConstants
 from planner.workspace import Workspace
 
 runner = CliRunner()

@@ -10,7 +10,7 @@ from planner.config import Config
 from planner.ocp.problem import Bounds, Weights
 from planner.ocp import stackproblem as sp
 from planner.thermal import stack as st
-from planner.thermal.model import ThermalConstants
+from planner.thermal.constants import ThermalConstants
 
 MAT = ThermalConstants.from_config(Config())
 LAYOUT = st.StackLayout((0.15e-3, 0.45e-3, 1.2e-3))

@@ -15,14 +15,9 @@ from planner.artefacts.layers import LayerTable
 from planner.errors import PlannerError
 from planner.thermal.fit import fit_log
 from planner.thermal.loggeometry import log_geometry
-from planner.thermal.model import (
-    ConductanceModel,
-    ThermalConstants,
-    idt_to_cool,
-    layer_map,
-    phase_end,
-    simulate,
-)
+from planner.thermal.constants import ThermalConstants
+from planner.thermal.conductance import ConductanceModel
+from planner.thermal.model import idt_to_cool, layer_map, phase_end, simulate
 from planner.thermal.predict import predict, simulated_log
 from planner.thermal.synthetic import square_layer_table, totem_area_mm2, totem_table
 

@@ -8,7 +8,8 @@ import pytest
 from planner.artefacts.buildlog import BuildLog
 from planner.errors import PlannerError
 from planner.thermal.loggeometry import log_geometry
-from planner.thermal.model import ConductanceModel, ThermalConstants
+from planner.thermal.constants import ThermalConstants
+from planner.thermal.conductance import ConductanceModel
 from planner.thermal.predict import simulated_log
 from planner.thermal.synthetic import square_layer_table, totem_table
 

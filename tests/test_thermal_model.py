@@ -14,22 +14,10 @@ from scipy.integrate import solve_ivp
 
 from planner.config import Config
 from planner.errors import PlannerError
-from planner.thermal.model import (
-    ConductanceModel,
-    ThermalConstants,
-    effective_g,
-    g_from_ilt_pair,
-    idt_reason,
-    idt_to_cool,
-    layer_affine,
-    layer_map,
-    off_asymptote_k,
-    phase_end,
-    post_exposure_k,
-    pre_dwell_k,
-    simulate,
-    simulate_cooled,
-)
+from planner.thermal.constants import ThermalConstants
+from planner.thermal.conductance import ConductanceModel, effective_g
+from planner.thermal.inverse import g_from_ilt_pair
+from planner.thermal.model import (idt_reason, idt_to_cool, layer_affine, layer_map, off_asymptote_k, phase_end, post_exposure_k, pre_dwell_k, simulate, simulate_cooled)
 
 MAT = ThermalConstants()
 SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])

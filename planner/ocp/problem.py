@@ -33,7 +33,8 @@ from planner.errors import PlannerError
 from planner.ocp.rule import switched_rule
 from planner.thermal.affine import (LayerCoefficients, dwell_to_reach, layer_coefficients, next_ilt,
                                    power_to_reach, pre_dwell)
-from planner.thermal.model import ThermalConstants, off_phase_k
+from planner.thermal.constants import ThermalConstants
+from planner.thermal.model import off_phase_k
 
 T_SCALE_K = 1000.0
 IDT_SCALE_S = 10.0

@@ -15,7 +15,8 @@ from planner.ocp.problem import Bounds, PlateData, Solution, Weights, cached_pro
 from planner.ocp.rule import switched_rule
 from planner.thermal import scan_order
 from planner.thermal.affine import next_ilt
-from planner.thermal.model import ThermalConstants, effective_g
+from planner.thermal.constants import ThermalConstants
+from planner.thermal.conductance import effective_g
 from planner.thermal.modelfile import ModelFile
 from planner.thermal.stack import power_change_pauses
 from planner.tracking import relative_error, within_band

@@ -605,7 +605,7 @@ def _g_fits(a, fit, pr: _PartRows) -> list[np.ndarray]:
     if fit.fits["area"].converged:
         al, be = fit.fits["area"].params["alpha"], fit.fits["area"].params["beta"]
         g_raw = (al / (area_mm2 * 1e-6) + be) * 1e3
-        g_a = np.maximum(g_raw, 0.0)  # what prediction uses (thermal.model.effective_g)
+        g_a = np.maximum(g_raw, 0.0)  # what prediction uses (thermal.conductance.effective_g)
         floored = " (floored at 0 as\nthe model uses it)" if np.any(g_raw < 0) else ""
         a.plot(x, g_a, color=FIT_COLORS["area"], linewidth=1.3,
                label=f"area fit: G = α/A + β{floored}\nα = {al:.3g} W m²/K, β = {be * 1e3:.3g} mW/K")

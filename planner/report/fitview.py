@@ -21,7 +21,10 @@ import numpy as np
 
 from planner.artefacts.buildlog import BuildLog
 from planner.thermal.loggeometry import log_geometry
-from planner.thermal.model import MODEL_PARAMS, ConductanceModel, ThermalConstants, g_from_ilt_pair, off_time_s
+from planner.thermal.constants import ThermalConstants
+from planner.thermal.conductance import ConductanceModel, MODEL_PARAMS
+from planner.thermal.inverse import g_from_ilt_pair
+from planner.thermal.model import off_time_s
 from planner.thermal.predict import predict_log_forward
 from planner.thermal.stack import StackModel
 

@@ -11,7 +11,10 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from planner.thermal.model import ConductanceModel, ThermalConstants, g_from_ilt_pair, layer_map, off_time_s, phase_end
+from planner.thermal.constants import ThermalConstants
+from planner.thermal.conductance import ConductanceModel
+from planner.thermal.inverse import g_from_ilt_pair
+from planner.thermal.model import layer_map, off_time_s, phase_end
 
 A_REF_M2 = 1e-4  # 100 mm^2: scales alpha so that both parameters are W/K of the same order
 # Relative step of the finite difference for dT/dG; the map is smooth (exponentials) in G.
@@ -66,7 +69,7 @@ class ConductanceEstimator:
       error is in kelvin, where the camera's noise is (about) the same on every layer; a layer
       whose ILT hardly depends on G (a large, slow element) gets a small regressor and so little
       weight, as it should.
-    * ``"g"``: the inverse-identified G_k itself (:func:`planner.thermal.model.g_from_ilt_pair`),
+    * ``"g"``: the inverse-identified G_k itself (:func:`planner.thermal.inverse.g_from_ilt_pair`),
       y_k = G_k = phi_k . theta. Simple, but 1 K of noise on a slow layer is a large error in G.
 
     Cooling curves (``cooling_curves``, on; residual method): in a cooling-mode layer the camera

@@ -21,7 +21,8 @@ from planner.runtime.controller import HeatingLaw, PartState, SwitchedController
 from planner.runtime.estimator import ConductanceEstimator
 from planner.runtime.policy import HEATING, Decision
 from planner.runtime.options import MpcOptions, RunOptions
-from planner.thermal.model import ConductanceModel, ThermalConstants, effective_g
+from planner.thermal.constants import ThermalConstants
+from planner.thermal.conductance import ConductanceModel, effective_g
 
 _PLAN_DWELL_S = 0.1  # a planned dwell above this counts as one [s] (IPOPT leaves ~1e-9 s where none is)
 _OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level")

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.thermal import stack as st
-from planner.thermal.model import ThermalConstants
+from planner.thermal.constants import ThermalConstants
 
 
 @dataclass(frozen=True)

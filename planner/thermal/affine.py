@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner.thermal.model import (ThermalConstants, _dwell_core, layer_map, layer_slope, off_asymptote_k,
-                                   off_phase_k)
+from planner.thermal.constants import ThermalConstants
+from planner.thermal.model import _dwell_core, layer_map, layer_slope, off_asymptote_k, off_phase_k
 
 
 @dataclass(frozen=True)

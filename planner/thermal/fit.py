@@ -14,16 +14,10 @@ from scipy.optimize import least_squares
 from planner.artefacts.buildlog import BuildLog
 from planner.errors import PlannerError
 from planner.thermal.loggeometry import LogGeometry, log_geometry
-from planner.thermal.model import (
-    MODEL_PARAMS,
-    PARAM_UNITS,
-    ConductanceModel,
-    ThermalConstants,
-    conductance_problem,
-    g_from_ilt_pair,
-    layer_map,
-    off_time_s,
-)
+from planner.thermal.constants import ThermalConstants
+from planner.thermal.conductance import ConductanceModel, MODEL_PARAMS, PARAM_UNITS, conductance_problem
+from planner.thermal.inverse import g_from_ilt_pair
+from planner.thermal.model import layer_map, off_time_s
 from planner.thermal.predict import predict_log_forward  # noqa: F401  (re-exported: its home before)
 
 RESIDUALS = ("ilt", "g")
@@ -156,7 +150,7 @@ def fit_log(
     fitted jointly: one material, one model).
 
     1. Inverse identification: G_k for every consecutive layer pair of every part of the log
-       (:func:`planner.thermal.model.g_from_ilt_pair`); pairs without a solution are listed.
+       (:func:`planner.thermal.inverse.g_from_ilt_pair`); pairs without a solution are listed.
     2. Least squares (``scipy.optimize.least_squares(method="lm")``) over the pairs (k, k+1) with
        FIRST <= k < LAST (so ``--layers 100:300`` uses the 200 pairs whose two ILTs are both in
        100..300, the paper's "first 200 layers"), for G = gamma and G = alpha / A + beta (the

@@ -8,7 +8,8 @@ from pathlib import Path
 
 from planner.artefacts.modeljson import MODEL_JSON, model_family, read_model_json
 from planner.errors import PlannerError
-from planner.thermal.model import ConductanceModel, ThermalConstants
+from planner.thermal.constants import ThermalConstants
+from planner.thermal.conductance import ConductanceModel
 from planner.thermal.stack import StackModel
 
 DEFAULT_MODEL = Path(__file__).with_name("default_model.json")
@@ -52,7 +53,7 @@ def _check_conductance(path: Path, model: ConductanceModel, fit_area_m2) -> None
     """The file's lumped model must be a physical conductance where it was fitted (``fit_area_m2``,
     [smallest, largest] area [m^2]; G is monotone in A for every kind, so the ends tell); a file
     without the range (older fits, the built-in one) over a 1 mm^2 layer for G = gamma."""
-    from planner.thermal.model import conductance_problem
+    from planner.thermal.conductance import conductance_problem
 
     ok_range = (isinstance(fit_area_m2, list) and len(fit_area_m2) == 2
                 and all(isinstance(a, (int, float)) and not isinstance(a, bool) and a > 0 for a in fit_area_m2))

@@ -24,17 +24,9 @@ import numpy as np
 from planner.artefacts.buildlog import BuildLog
 from planner.errors import PlannerError
 from planner.thermal.loggeometry import LogGeometry
-from planner.thermal.model import (
-    ConductanceModel,
-    ThermalConstants,
-    effective_g,
-    unserved,
-    idt_reason,
-    layer_affine,
-    off_time_s,
-    simulate,
-    simulate_cooled,
-)
+from planner.thermal.constants import ThermalConstants
+from planner.thermal.conductance import ConductanceModel, effective_g, unserved
+from planner.thermal.model import idt_reason, layer_affine, off_time_s, simulate, simulate_cooled
 from planner.thermal.scan_order import table_other_laser_s
 from planner.thermal.stack import StackModel, power_change_pauses, simulate_plate
 

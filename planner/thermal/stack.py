@@ -47,7 +47,7 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 
 from planner.errors import PlannerError
-from planner.thermal.model import ThermalConstants
+from planner.thermal.constants import ThermalConstants
 
 def _kernel():
     """The compiled per-layer physics (:mod:`planner.thermal.stackkernel`), imported on first use:

@@ -29,7 +29,7 @@ from planner.artefacts.buildlog import BuildLog
 from planner.errors import PlannerError
 from planner.thermal import stack as st
 from planner.thermal.loggeometry import log_geometry
-from planner.thermal.model import ThermalConstants
+from planner.thermal.constants import ThermalConstants
 
 
 @dataclass

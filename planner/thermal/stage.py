@@ -35,7 +35,7 @@ def run_fit(log_path: Path | list[Path], workspace: Workspace, cfg: Config, conf
     """
     from planner.thermal import stack as st
     from planner.thermal.fit import fit_log
-    from planner.thermal.model import ThermalConstants
+    from planner.thermal.constants import ThermalConstants
     from planner.thermal.stackfit import fit_stack, part_runs
 
     if family not in FAMILY_CHOICES:
@@ -177,8 +177,8 @@ def run_predict(workspace: Workspace, cfg: Config, config_source: str, model: Mo
 
 def _unserved(model: ModelFile, pred) -> dict:
     """The layers whose area the lumped fit cannot serve (its G there would be <= 0 or below the
-    fitted layers' least G per m^2), which the prediction bounds (thermal.model.effective_g)."""
-    from planner.thermal.model import ConductanceModel, unserved
+    fitted layers' least G per m^2), which the prediction bounds (thermal.conductance.effective_g)."""
+    from planner.thermal.conductance import ConductanceModel, unserved
 
     if not isinstance(model.planning, ConductanceModel):
         return {}

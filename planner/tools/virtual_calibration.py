@@ -134,7 +134,7 @@ def calibration_fit(run: OpenLoopRun, table: LayerTable, layers=CALIBRATION_FIT_
     from planner.artefacts.buildlog import BuildLog
     from planner.config import Config
     from planner.thermal.fit import fit_log
-    from planner.thermal.model import ThermalConstants
+    from planner.thermal.constants import ThermalConstants
 
     (part,) = run.ilt_k
     t = table.of_part(part)
