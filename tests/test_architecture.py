@@ -1,6 +1,7 @@
 """The pipeline's layering (pyproject.toml, [tool.importlinter]): kept by the source, and broken
-by an import that runs back up. And issue 16's "one house": no function in planner/ over
-MAX_FUNCTION_LINES lines unless a ``# long: <reason>`` comment at its head says why."""
+by an import that runs back up; no import cycle between any two modules. And issue 16's "one
+house": no function in planner/ over MAX_FUNCTION_LINES lines unless a ``# long: <reason>``
+comment at its head says why."""
 
 import ast
 import re
@@ -43,6 +44,58 @@ def test_an_import_that_runs_back_up_breaks_the_contract(tmp_path, module, line,
     proc = _lint(tmp_path, tmp_path)
     assert proc.returncode != 0
     assert broken in proc.stdout, proc.stdout
+
+
+# Every import of the package (at the top of a module or inside a function) as a graph, by
+# grimp (import-linter's own), and its strongly connected components of more than one module.
+_CYCLES = """
+import sys, grimp
+graph = grimp.build_graph("planner", cache_dir=None)
+adj = {m: sorted(graph.find_modules_directly_imported_by(m)) for m in sorted(graph.modules)}
+index, low, stack, on, cycles = {}, {}, [], set(), []
+sys.setrecursionlimit(10000)
+def visit(v):
+    index[v] = low[v] = len(index)
+    stack.append(v)
+    on.add(v)
+    for w in adj[v]:
+        if w not in index:
+            visit(w)
+            low[v] = min(low[v], low[w])
+        elif w in on:
+            low[v] = min(low[v], index[w])
+    if low[v] == index[v]:
+        comp = []
+        while not comp or comp[-1] != v:
+            comp.append(stack.pop())
+            on.discard(comp[-1])
+        if len(comp) > 1:
+            cycles.append(" <-> ".join(sorted(comp)))
+for m in adj:
+    if m not in index:
+        visit(m)
+print("\\n".join(cycles))
+"""
+
+
+def import_cycles(pythonpath: Path) -> list[str]:
+    """The import cycles among the modules of the ``planner`` found on ``pythonpath``."""
+    proc = subprocess.run([sys.executable, "-c", _CYCLES], env={"PYTHONPATH": str(pythonpath), "PATH": "/usr/bin:/bin"},
+                          cwd=pythonpath, capture_output=True, text=True)  # cwd: -c puts it first on sys.path
+    assert proc.returncode == 0, proc.stderr
+    return [line for line in proc.stdout.splitlines() if line]
+
+
+def test_no_module_imports_one_that_imports_it_back():
+    assert import_cycles(ROOT) == []
+
+
+def test_an_import_cycle_is_named(tmp_path):
+    shutil.copytree(ROOT / "planner", tmp_path / "planner", ignore=shutil.ignore_patterns("__pycache__"))
+    (tmp_path / "planner" / "ocp" / "_back.py").write_text("from planner.ocp import problem  # noqa\n")
+    problem = tmp_path / "planner" / "ocp" / "problem.py"
+    problem.write_text(problem.read_text() + "\n\ndef _late():\n    from planner.ocp import _back  # noqa\n")
+    assert import_cycles(tmp_path) == ["planner.ocp._back <-> planner.ocp.problem"]
 
 
 MAX_FUNCTION_LINES = 80

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner.ocp.problem import BoundFunction
+from planner.ocp.boundfunction import BoundFunction
 
 # Converged when the dynamics' defects are below this (scaled ILT: 1e-7 of 1000 K = 0.1 mK)...
 PRIMAL_TOL = 1e-7

@@ -30,6 +30,7 @@ from functools import lru_cache
 import numpy as np
 
 from planner.errors import PlannerError
+from planner.ocp.boundfunction import BoundFunction
 from planner.ocp.rule import switched_rule
 from planner.thermal.affine import (LayerCoefficients, dwell_to_reach, layer_coefficients, next_ilt,
                                    power_to_reach, pre_dwell)
@@ -228,32 +229,6 @@ def _sparse(ca, rows, cols, vals, shape, sign=None):
         nz = ca.mtimes(ca.DM(gather, np.ones(len(inv)) if sign is None else sign), vals)
     colind = np.searchsorted(keys // shape[0], np.arange(shape[1] + 1))
     return ca.MX(ca.Sparsity(shape[0], shape[1], colind.tolist(), (keys % shape[0]).tolist()), nz)
-
-
-class BoundFunction:
-    """A CasADi function with numpy argument and result arrays bound once (its FunctionBuffer).
-
-    Calling a CasADi function with numpy arrays converts every number on the way in and out,
-    ~0.1 us each: 3 ms of a totem's solve, 14 ms of a 4-totem plate's, for nothing. ``args``
-    are the input arrays in the function's input order (written in place by the caller);
-    ``res`` the output arrays (nonzeros), overwritten by every call.
-    """
-
-    def __init__(self, fn, args: list[np.ndarray]):
-        self.fn = fn
-        self.args = args
-        self.res = [np.zeros(fn.sparsity_out(i).nnz()) for i in range(fn.n_out())]
-        self.buffer, self.evaluate = fn.buffer()
-        for i, a in enumerate(args):
-            self.buffer.set_arg(i, memoryview(a))
-        for i, a in enumerate(self.res):
-            self.buffer.set_res(i, memoryview(a))
-
-    def __call__(self) -> list[np.ndarray]:
-        self.evaluate()
-        if self.buffer.ret():
-            raise RuntimeError(f"{self.fn.name()}: the evaluation failed")
-        return self.res
 
 
 class _Call:

@@ -83,7 +83,7 @@ def _policy(opts: RunOptions, cfg: Config, workspace: Workspace, table: LayerTab
 
     policy = switched_policy(opts, cfg, ctx, plan, workspace)
     if opts.mpc:
-        from planner.runtime.mpc import mpc_law
+        from planner.runtime.mpcsetup import mpc_law
 
         policy.law = mpc_law(opts, cfg, workspace, table, policy)  # the feedback law its fallback
     return policy

@@ -353,9 +353,6 @@ class StackMaps:
         return (self.modes_v * decay[:, None, :]) @ self.modes_w
 
 
-STEFAN_BOLTZMANN_W_PER_M2_K4 = 5.670374419e-8
-
-
 def radiation_w_per_m2_k(emissivity: float, t_k, ambient_k: float):
     """Radiation from a face at t_k [K] to surroundings at ambient_k [K] as a conductance per
     area [W/(m^2 K)]: eps sigma (T^2 + T_e^2)(T + T_e), exact at t_k (the secant of T^4)."""
@@ -403,11 +400,6 @@ class StackSystem:
     @property
     def n_nodes(self) -> int:
         return len(self.node_start)
-
-
-# The contact time given to a layer as it is fused [s]: it bounds the 1/sqrt(age) loss of the
-# newest layer (whose side face is a fraction of a percent of the top node's).
-POWDER_CONTACT_S = 1.0
 
 
 def powder_contact(age_s, params: StackParams):
@@ -670,11 +662,6 @@ def simulate_maps(maps: StackMaps, power_w, exposure_s, off_s, idt_s, x0, pause_
         x = A[k] @ x + c[k]
     states[n] = x
     return StackTrajectory(states[:n, 0].copy(), pre, states)
-
-
-# Dwells are searched on this grid [s] (then refined); beyond its end a layer counts as
-# unreachable within any dwell a machine allows.
-_DWELL_GRID_S = np.concatenate([[0.0], np.geomspace(1e-3, 1e5, 97)])
 
 
 def dwell_to_reach(V0, coef, rates, y_inf, y_target) -> float:

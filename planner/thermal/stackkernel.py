@@ -17,8 +17,16 @@ import math
 import numpy as np
 from numba import njit
 
-from planner.thermal.stack import _DWELL_GRID_S as DWELL_GRID_S
-from planner.thermal.stack import POWDER_CONTACT_S, STEFAN_BOLTZMANN_W_PER_M2_K4
+
+STEFAN_BOLTZMANN_W_PER_M2_K4 = 5.670374419e-8
+
+# The contact time given to a layer as it is fused [s]: it bounds the 1/sqrt(age) loss of the
+# newest layer (whose side face is a fraction of a percent of the top node's).
+POWDER_CONTACT_S = 1.0
+
+# Dwells are searched on this grid [s] (then refined); beyond its end a layer counts as
+# unreachable within any dwell a machine allows.
+DWELL_GRID_S = np.concatenate([[0.0], np.geomspace(1e-3, 1e5, 97)])
 
 _opts = dict(cache=True, nogil=True)
 
