@@ -1002,6 +1002,16 @@ study_app = typer.Typer(help="Studies: several builds on the virtual machine, co
 app.add_typer(study_app, name="study")
 
 
+def _study_start(work: Path, config: Path | None, seed: int, t_ref: str | None, as_json: bool):
+    """A study command's start: (config, its source, T_ref [K] or None, console, notifier)."""
+    from planner.units import parse_t_ref
+
+    cfg, source = _load(work, config)
+    _check_seed(seed)
+    console = _console()
+    return cfg, source, parse_t_ref(t_ref) if t_ref is not None else None, console, _notifier(console, as_json)
+
+
 @study_app.command("supports")
 @_command
 def study_supports_cmd(
@@ -1017,14 +1027,9 @@ def study_supports_cmd(
     """Supports against dwell: slice with and without line supports, run both closed-loop, compare."""
     from planner.report.tables import table_rows
     from planner.tools.supports_study import run_supports_study
-    from planner.units import parse_t_ref
     from planner.workspace import Workspace
 
-    cfg, source = _load(work, config)
-    _check_seed(seed)
-    t_ref_k = parse_t_ref(t_ref) if t_ref is not None else None
-    console = _console()
-    notify = _notifier(console, as_json)
+    cfg, source, t_ref_k, console, notify = _study_start(work, config, seed, t_ref, as_json)
     with _progress(console, as_json) as progress:
         summary = run_supports_study(part, Workspace(work), cfg, source, t_ref_k, progress, notify, seed, scheduler,
                                      workers)
@@ -1055,14 +1060,9 @@ def study_control_cmd(
 ):
     """Switched vs switched + MPC vs switched + MPC + online model, on the virtual machine and a mismatched one."""
     from planner.tools.control_study import run_control_study
-    from planner.units import parse_t_ref
     from planner.workspace import Workspace
 
-    cfg, source = _load(work, config)
-    _check_seed(seed)
-    t_ref_k = parse_t_ref(t_ref) if t_ref is not None else None
-    console = _console()
-    notify = _notifier(console, as_json)
+    cfg, source, t_ref_k, console, notify = _study_start(work, config, seed, t_ref, as_json)
     with _progress(console, as_json) as progress:
         summary = run_control_study(part, Workspace(work), cfg, source, t_ref_k, mismatch, mpc_horizon, progress,
                                     notify, seed, seeds, supports, scheduler, workers)
