@@ -108,9 +108,15 @@ class Executor:
                                    "or leave --scheduler out for a local cluster") from None
             self.describe()
             return self
+        import dask
+
         n = self.workers or default_workers()
-        self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
-                                     host="127.0.0.1", silence_logs=logging.CRITICAL)
+        # Dask's nanny starts its workers with MALLOC_TRIM_THRESHOLD_ set, which turns off glibc's
+        # adaptive mmap threshold: every camera frame and NLP array is then mapped and unmapped
+        # anew, and a build costs twice its CPU time in a worker (docs/layout.md, "Running on Dask").
+        with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+            self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
+                                         host="127.0.0.1", silence_logs=logging.CRITICAL)
         self.client = Client(self._cluster, set_as_default=False)
         return self
 

@@ -80,8 +80,8 @@ def capture_solver_args(prob: sp.StackProblem) -> dict:
     captured = {}
     real = prob._solver
 
-    def spy(limit, warm=False, max_iter=None):
-        s = real(limit, warm, max_iter)
+    def spy(*args, **kwargs):
+        s = real(*args, **kwargs)
 
         class Wrap:
             def __call__(self, **kw):

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
@@ -11,9 +11,9 @@ from planner.artefacts.plan import COLUMNS, Plan
 from planner.config import Config
 from planner.config.optimize import Optimize
 from planner.errors import PlannerError
+from planner.ocp.plate import WINDOW_TOL_W, Plate, arrange, other_laser_s
 from planner.ocp.problem import Bounds, PlateData, Solution, Weights, cached_problem
 from planner.ocp.rule import switched_rule
-from planner.thermal import scan_order
 from planner.thermal.affine import next_ilt
 from planner.thermal.constants import ThermalConstants
 from planner.thermal.conductance import effective_g
@@ -23,7 +23,6 @@ from planner.tracking import relative_error, within_band
 from planner.workspace import Workspace, read_sidecar, shown_path, sidecar, write_artefact
 
 PLAN_CSV = "plan.csv"
-WINDOW_TOL_W = 1e-3  # a power within this of a bound counts as at the bound
 
 
 @dataclass(frozen=True)
@@ -53,52 +52,6 @@ class OptimizeOptions:
             raise PlannerError(f"--buffer-layers {self.buffer_layers}: must be >= 0")
         if self.time_limit_s is not None and not self.time_limit_s > 0:
             raise PlannerError(f"--time-limit {self.time_limit_s}: must be > 0 seconds")
-
-
-@dataclass(frozen=True)
-class Plate:
-    """A layer table arranged as (part, layer) grids in exposure order."""
-
-    parts: list[str]
-    n_layers: np.ndarray  # (n_parts,)
-    area_m2: np.ndarray
-    exposure_s: np.ndarray
-    support_exposure_s: np.ndarray
-    support_energy_j: np.ndarray
-    active: np.ndarray
-    rows: list[np.ndarray] = field(default_factory=list)  # table row index of each part's layers
-
-    @property
-    def shape(self):
-        return self.area_m2.shape
-
-
-def arrange(table: LayerTable, order: tuple[str, ...] | None = None) -> Plate:
-    parts = list(order) if order else table.parts
-    unknown = [p for p in parts if p not in table.parts]
-    if unknown or (order and sorted(parts) != sorted(table.parts)):
-        raise PlannerError(
-            f"--order {','.join(parts)}: must name every part of the layer table once ({', '.join(table.parts)})"
-        )
-    rows = [np.nonzero(table.part == p)[0] for p in parts]
-    n = np.array([len(r) for r in rows])
-    n_l = int(n.max())
-    grids = {name: np.zeros((len(parts), n_l)) for name in ("area", "te", "ste", "sej")}
-    active = np.zeros((len(parts), n_l), dtype=bool)
-    for i, r in enumerate(rows):
-        layer = table.layer[r] - 1
-        grids["area"][i, layer] = table.area_m2[r]
-        grids["te"][i, layer] = table.exposure_s[r]
-        grids["ste"][i, layer] = table.support_exposure_s[r]
-        grids["sej"][i, layer] = table.support_energy_j[r]
-        active[i, layer] = table.area_mm2[r] > 0
-    return Plate(parts, n, grids["area"], grids["te"], grids["ste"], grids["sej"], active, rows)
-
-
-def other_laser_s(plate: Plate) -> np.ndarray:
-    """Laser time between a part's exposure and its next one, less recoat and dwell [s], (P, N):
-    :func:`planner.thermal.scan_order.other_laser_s` of the plate's grids."""
-    return scan_order.other_laser_s(plate.exposure_s, plate.support_exposure_s, plate.active)
 
 
 def plate_data(plate: Plate, model: ModelFile, cfg: Config, opts: OptimizeOptions) -> PlateData:

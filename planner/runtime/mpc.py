@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.ocp.problem import Bounds, PlateData, Weights, cached_problem
-from planner.ocp.stage import WINDOW_TOL_W
+from planner.ocp.plate import WINDOW_TOL_W
 from planner.thermal.affine import LayerCoefficients, next_ilt
 from planner.runtime.controller import HeatingLaw, PartState, SwitchedController
 from planner.runtime.estimator import ConductanceEstimator

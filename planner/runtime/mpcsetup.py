@@ -18,7 +18,7 @@ def mpc_law(opts: RunOptions, cfg, workspace, table, base: SwitchedController) -
     [--mpc-model-gain]]` for the switched controller ``base`` (its parameters, and its feedback
     law as the fallback)."""
     from planner.errors import PlannerError
-    from planner.ocp.stage import arrange, other_laser_s
+    from planner.ocp.plate import arrange, other_laser_s
     from planner.thermal.modelfile import load_model
 
     o, m = cfg.optimize, opts.mpc_options
