@@ -686,11 +686,15 @@ def _kept(plate: StackPlate, tried: list, settled: bool, outer: int, sol: dict) 
 
 
 def _tracks_every_layer(plate: StackPlate, traj: st.PlateTrajectory) -> bool:
-    """Whether a trajectory holds every tracked layer (after the buffer) within 1 % of T_ref: a
-    switched rule's start whose active set is then the optimum's, so that IPOPT warm from its
-    estimated multipliers converges in a few iterations (the totem: 5 against 28 cold). Where
-    the rule misses layers (the pyramid, 98.7 % within; the bracket, 60 %) the warm start fails
-    its DUAL_START_MAX_ITER iterations and the same cold solve follows (docs/benchmarks.md)."""
+    """Whether a single part's trajectory holds every tracked layer (after the buffer) within 1 %
+    of T_ref: a switched rule's start whose active set is then the optimum's, so that IPOPT warm
+    from its estimated multipliers converges in a few iterations (the totem: 5 against 28 cold).
+    Where the rule misses layers (the pyramid, 98.7 % within; the bracket, 60 %), and on a plate,
+    whose dwell the rule sets for the part that needs the most while the optimum trades it
+    against the others' power (2, 3 and 4 totems), the warm start fails its DUAL_START_MAX_ITER
+    iterations and the same cold solve follows (docs/benchmarks.md)."""
+    if plate.shape[0] > 1:
+        return False
     tracked = plate.active.copy()
     tracked[:, : plate.buffer_layers] = False
     return bool(np.all(within_band(traj.ilt_k.T[tracked], np.broadcast_to(plate.t_ref_k[:, None], plate.shape)[tracked])))
