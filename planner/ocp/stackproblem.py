@@ -671,18 +671,22 @@ def nlp_trajectory(plate: StackPlate, sol: dict, x0: np.ndarray) -> st.PlateTraj
     return st.PlateTrajectory(ilt, nan, nan.copy(), sol["idt_s"], fused, states)
 
 
-def _kept(plate: StackPlate, tried: list, settled: bool, outer: int, sol: dict) -> tuple[int, dict, st.PlateTrajectory]:
-    """The outer solve whose plan is kept (1-based), its result and its exact trajectory: the last
-    where the solves settled; else the one of least objective on the exact model of ``tried``
-    ((objective, outer, result, trajectory) of each successful solve), the later one on a tie."""
-    if not settled and tried:
-        # Unsettled (cycling over the pauses, out of solves, or a later one failed): each plan is
-        # ranked where it is what the machine would see.
-        _, kept, sol, traj = min(tried, key=lambda t: (t[0], -t[1]))
-        return kept, sol, traj
-    if tried and tried[-1][2] is sol:
-        return outer, sol, tried[-1][3]
-    return outer, sol, plate.simulate(sol["power_w"], idt_s=sol["idt_s"])
+def _kept(plate: StackPlate, problem: "StackProblem", tried: list, settled: bool, bounds: Bounds,
+          weights: Weights) -> tuple[int, dict, st.PlateTrajectory]:
+    """The outer solve whose plan is kept (1-based), its result and its exact trajectory, from
+    ``tried``, the (outer, result) of each successful solve: the last where the solves settled;
+    else the one of least objective on the exact model, the later one on a tie."""
+    if settled or len(tried) == 1:
+        outer, sol = tried[-1]
+        return outer, sol, plate.simulate(sol["power_w"], idt_s=sol["idt_s"])
+    # Unsettled (cycling over the pauses, out of solves, or a later one failed): each plan is
+    # ranked where it is what the machine would see.
+    ranked = []
+    for outer, sol in tried:
+        traj = plate.simulate(sol["power_w"], idt_s=sol["idt_s"])
+        ranked.append((problem.plan_objective(plate, traj, sol["power_w"], bounds, weights), -outer, outer, sol, traj))
+    _, _, outer, sol, traj = min(ranked, key=lambda r: r[:2])
+    return outer, sol, traj
 
 
 def _tracks_every_layer(plate: StackPlate, traj: st.PlateTrajectory) -> bool:
@@ -749,9 +753,7 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
     # power (hold), so the set of pauses can only shrink and the solves settle.
     hold = None
     assumed = None  # the pauses the last solve assumed
-    best = None  # the last solve that succeeded: a later one that fails (its time ran out) falls back to it
-    # the successful solves' plans on the exact model: (its objective there, outer, solve, trajectory)
-    tried = []
+    tried = []  # (outer, result) of each solve that succeeded; a later one that fails falls back on them
     settled = False
     t_start = time.perf_counter()
     for outer in range(1, max_outer + 1):
@@ -766,9 +768,9 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
                             estimate_duals=swept and _tracks_every_layer(plate, start), far=far)
         assumed = pauses
         total_solve += sol["solve_s"]
-        if not sol["success"] and best is not None:
+        if not sol["success"] and tried:
             history.append((sol["iterations"], None, round(sol["solve_s"], 3)))
-            sol, outer = best, outer - 1
+            outer -= 1
             break
         new = nlp_trajectory(plate, sol, x0)
         moved = float(np.nanmax(np.abs(np.where(act, new.ilt_k - ref.ilt_k, 0.0))))
@@ -780,14 +782,15 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
         # (a pause assumed and dropped is off by its cooling: a two-part plate by 15 K).
         settled = sol["success"] and moved <= tol_k and same_pauses
         if sol["success"]:
-            best = sol
-            exact = plate.simulate(sol["power_w"], idt_s=sol["idt_s"])
-            tried.append((problem.plan_objective(plate, exact, sol["power_w"], bounds, weights), outer, sol, exact))
+            tried.append((outer, sol))
         if not sol["success"] or settled:
             break
         ref, power = new, sol["power_w"]
         w0, lam_g, lam_x = sol["w"], sol["lam_g"], sol["lam_x"]
-    kept, sol, traj = _kept(plate, tried, settled, outer, sol)
+    if tried:
+        kept, sol, traj = _kept(plate, problem, tried, settled, bounds, weights)
+    else:  # the first solve failed: its result says how (the stage reports it)
+        kept, traj = outer, plate.simulate(sol["power_w"], idt_s=sol["idt_s"])
     drift = float(np.nanmax(np.abs(np.where(plate.active, traj.ilt_k.T - sol["ilt_k"], 0.0))))
     sol.update(traj=traj, start=start, outer=outer, kept=kept, drift_k=drift, build_s=problem.build_s, solve_s=total_solve,
                history=history)
