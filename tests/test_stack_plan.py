@@ -316,3 +316,34 @@ def test_unsettled_solves_keep_the_plan_best_on_the_exact_model(monkeypatch):
     settled = sp.plan_stack(pl, BOUNDS, Weights())
     assert settled["kept"] == settled["outer"] == len(plans)
     np.testing.assert_array_equal(settled["power_w"], plans[-1][0])
+
+
+def test_a_cold_solve_that_the_adaptive_barrier_does_not_finish_is_solved_with_the_monotone_one(monkeypatch):
+    """A cold solve stopped at ADAPTIVE_COLD_MAX_ITER is solved again cold with IPOPT's monotone
+    barrier rule, to the same optimum; its iterations count both solves."""
+    pl = plate((150,), (800.0,))
+    coef = sp.cell_coefficients(pl, pl.switched(BOUNDS), BOUNDS.power_min_w, BOUNDS.power_max_w - BOUNDS.power_min_w)
+    prob = sp.StackProblem(*pl.shape, pl.n_nodes)
+    ref = pl.switched(BOUNDS)
+    x0 = np.array([ref.states_k[0][0]])
+    w0 = sp.initial_guess(pl, ref, ref.power_w.T, BOUNDS)
+    free = prob.solve(pl, coef, BOUNDS, Weights(), x0, w0)
+    assert free["success"] and free["iterations"] > 3
+    asked = []
+    real = sp.StackProblem._solver
+
+    def spy(self, time_limit_s, warm=None, max_iter=None, barrier="adaptive"):
+        asked.append((warm, max_iter, barrier))
+        return real(self, time_limit_s, warm, max_iter, barrier)
+
+    monkeypatch.setattr(sp.StackProblem, "_solver", spy)
+    monkeypatch.setattr(sp, "ADAPTIVE_COLD_MAX_ITER", 3)
+    capped = prob.solve(pl, coef, BOUNDS, Weights(), x0, w0)
+    assert asked == [(None, 3, "adaptive"), (None, None, "monotone")]
+    assert capped["success"]
+    assert capped["objective"] == pytest.approx(free["objective"], rel=1e-7)
+    # the objective is flat in the powers to ~1e-9 over a few tenths of a watt (as in the plain test)
+    np.testing.assert_allclose(capped["power_w"], free["power_w"], atol=0.5)
+    np.testing.assert_allclose(capped["idt_s"], free["idt_s"], atol=1e-3)
+    mono_only = prob._solver(None, barrier="monotone").stats()["iter_count"]
+    assert capped["iterations"] == 3 + mono_only

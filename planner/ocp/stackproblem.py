@@ -466,6 +466,7 @@ class StackProblem:
         }
         self._nlp = {"x": w, "p": p, "f": cb["f"](w, p), "g": cb["g"](w, p)}
         self._solvers = {}
+        self.max_iter = max_iter
         self.n_g = cells.n_g
         self._solver(None)
         self.build_s = time.perf_counter() - t0
@@ -568,14 +569,16 @@ class StackProblem:
         if lam_g0 is not None:
             args.update(lam_g0=lam_g0, lam_x0=lam_x0)
         warm = None if lam_g0 is None else "far" if far else "near"
-        solver = self._solver(time_limit_s, warm=warm, max_iter=DUAL_START_MAX_ITER if estimated else None)
+        adaptive_cap = min(self.max_iter, ADAPTIVE_COLD_MAX_ITER)
+        cap = DUAL_START_MAX_ITER if estimated else adaptive_cap if warm is None else None
+        solver = self._solver(time_limit_s, warm=warm, max_iter=cap)
         res = solver(**args)
         stats = solver.stats()
 
         def again_cold(barrier: str = "adaptive"):
             """Solve once more from w0 without multipliers, in the time left; iterations summed."""
             left = None if time_limit_s is None else max(time_limit_s - (time.perf_counter() - t0), 1e-3)
-            cold = self._solver(left, barrier=barrier)
+            cold = self._solver(left, barrier=barrier, max_iter=adaptive_cap if barrier == "adaptive" else None)
             out = cold(**{k: v for k, v in args.items() if k not in ("lam_g0", "lam_x0")})
             return out, {**cold.stats(), "iter_count": cold.stats().get("iter_count", 0) + stats.get("iter_count", 0)}
 
@@ -616,6 +619,13 @@ FAR_PAUSE_SHARE, FAR_PAUSE_LAYERS = 0.01, 20
 # whose active set is far off (sphere_bores, a totem + pyramid plate) 70..120, where a cold
 # solve takes ~40 (docs/benchmarks.md).
 DUAL_START_MAX_ITER = 8
+
+# IPOPT's iterations for a cold solve with the adaptive barrier rule before it is solved again,
+# cold, with the monotone rule (which has the full iteration limit). Where the adaptive rule
+# converges, it has done so within this on every case measured; where it does not (a plate on which
+# most layers cannot reach T_ref), it crawls on to any limit, and the monotone rule converges
+# (docs/benchmarks.md, "Plates: the cold solve's budget").
+ADAPTIVE_COLD_MAX_ITER = 100
 
 # A power step smaller than this [W] is IPOPT's rounding, not a decision: the plan keeps the power
 # (the machine would pause for any change, and a pause that comes and goes with the last digit
