@@ -474,8 +474,19 @@ def _print_plan(console, s: dict) -> None:
     if s.get("plan_status") == "misses":
         shown = ", ".join(f"{o['part']}:{o['layer']} ({o['ilt_pred_k'] - 273.15:.0f} °C)" for o in s["outside_layers"][:8])
         more = " ..." if s["layers_outside_1pct"] > 8 else ""
-        console.print(f"[yellow]warning: the plan misses T_ref: {s['layers_outside_1pct']} tracked layer(s) predicted "
-                      f"outside the 1 % band by its own model: {shown}{more} (plan.json: outside_layers)[/yellow]")
+        console.print(f"warning: the plan misses T_ref: {s['layers_outside_1pct']} tracked layer(s) predicted "
+                      f"outside the 1 % band by its own model: {shown}{more} (plan.json: outside_layers)",
+                      style="yellow")
+
+
+def layout_misses(summary: dict) -> str:
+    """The line that says where the laid-out plate's plan misses T_ref, part by part."""
+    per_part = ", ".join(f"{p['part']} {p['plate_layers_tracked'] - p['plate_layers_within_1pct']} of "
+                         f"{p['plate_layers_tracked']}" for p in summary["parts"])
+    cold = sum(p["plate_layers_outside_cold_at_p_high"] for p in summary["parts"])
+    return (f"the plate's plan misses T_ref: {summary['layers_outside_1pct']} tracked layer(s) predicted outside "
+            f"the 1 % band by its own model ({per_part}); {cold} of them too cold with the layer before at P_high, "
+            "out of the power window's reach (a lower --t-ref PART=... holds those)")
 
 
 @app.command("layout")
@@ -536,6 +547,8 @@ def layout_cmd(
                       f"{summary['sequential_build_time_h']:.3f} h), dwell {summary['total_idt_min']:.1f} min, "
                       f"scan order {','.join(summary['order'])}; {summary['evaluated']} candidates evaluated "
                       f"({summary['where']}), {summary['cached']} cached, {summary['seconds']:.1f} s")
+        if summary["plan_status"] == "misses":
+            console.print(f"warning: {layout_misses(summary)}", style="yellow")
         console.print(f"workspace ready: {summary['layers_csv']}; next: planner optimize --work {work} "
                       f"--order {','.join(summary['order'])}")
     _emit(as_json, summary)
@@ -641,12 +654,13 @@ def predict_cmd(
         console.print(f"prediction -> {summary['prediction_csv']} ({summary['schedule']}, model {summary['model']})")
         if summary.get("unserved_layers"):
             first = ", ".join(f"{u['part']} {u['layer']}" for u in summary["unserved_first"])
-            console.print(f"[yellow]warning: {summary['unserved_layers']} layers lie outside the areas the fit can "
-                          f"serve (first: {first}); their G is bounded by the fitted layers' (see the note column)[/yellow]")
+            console.print(f"warning: {summary['unserved_layers']} layers lie outside the areas the fit can "
+                          f"serve (first: {first}); their G is bounded by the fitted layers' (see the note column)",
+                          style="yellow")
         if summary["supports_uncalibrated"]:
             from planner.thermal.stack import uncalibrated_supports_warning
 
-            console.print(f"[yellow]warning: {uncalibrated_supports_warning(summary['supports_uncalibrated'])}[/yellow]")
+            console.print(f"warning: {uncalibrated_supports_warning(summary['supports_uncalibrated'])}", style="yellow")
         console.print(
             f"dwell needed to cool every layer to {t_ref_k - 273.15:.1f} °C: {summary['idt_needed_min']:.1f} min "
             f"({summary['layers_needing_dwell']} layers); build {summary['build_time_cooled_min'] / 60:.2f} h"
@@ -791,9 +805,9 @@ class _progress:
             for msg in info.get("warnings", ()):
                 self._warned += 1
                 if self._warned <= self.MAX_WARNINGS:
-                    self.console.print(f"[yellow]layer {info['layer']}: warning: {msg}[/yellow]")
+                    self.console.print(f"layer {info['layer']}: warning: {msg}", style="yellow")
                 elif self._warned == self.MAX_WARNINGS + 1:
-                    self.console.print("[yellow]more warnings: see the journal (planner report)[/yellow]")
+                    self.console.print("more warnings: see the journal (planner report)", style="yellow")
         if self._progress is None:
             return
         if "tasks_done" in info:  # planner.tasks: candidates or builds run as independent tasks
@@ -835,8 +849,8 @@ def _print_run(console, s: dict) -> None:
                   f"build {s['build_time_h']:.2f} h (simulated)")
     if s.get("blind_layers"):
         lost = f", {s['camera_lost_layers']} of them built on the plan (camera lost)" if s.get("camera_lost_layers") else ""
-        console.print(f"[yellow]{s['blind_layers']} of {s['last_layer']} layers ran blind (no camera reading of a "
-                      f"part after the recoat){lost}[/yellow]")
+        console.print(f"{s['blind_layers']} of {s['last_layer']} layers ran blind (no camera reading of a "
+                      f"part after the recoat){lost}", style="yellow")
 
 
 @app.command("identify")

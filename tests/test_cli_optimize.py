@@ -2,6 +2,7 @@
 
 import csv
 import json
+import re
 
 import numpy as np
 import pytest
@@ -197,5 +198,6 @@ def test_plan_says_when_it_misses_t_ref(tmp_path, examples_dir):
         assert [o["layer"] for o in meta["outside_layers"]] == outside[:20]
         assert meta["plan_status"] == ("misses" if outside else "holds")
         assert ("warning: the plan misses T_ref" in res.output) == bool(outside)
+        assert not re.search(r"\[/?(yellow|red|green|bold)\]", res.output)  # the console prints no markup tags
         if extra == ["--power-only"]:
             assert outside, "without a dwell the pyramid cannot be held at 620 C"

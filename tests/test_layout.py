@@ -195,6 +195,29 @@ def test_every_candidate_is_ranked_and_the_chosen_plate_is_laid_out(serial):
 
 
 @pytest.mark.slow
+def test_a_plate_that_misses_t_ref_says_so_part_by_part(serial):
+    """The box cannot reach 600 C on this plate: layout.json and --json give each part's tracked
+    layers and those within 1 % on the plate, which add up to the plan's count outside, and
+    the terminal warns with the same numbers (the summary never reads as a plate that holds)."""
+    _, parts, work, s = serial
+    assert s["plan_status"] == "misses" and s["layers_outside_1pct"] > 0
+    outside = {p["part"]: p["plate_layers_tracked"] - p["plate_layers_within_1pct"] for p in s["parts"]}
+    assert sum(outside.values()) == s["layers_outside_1pct"]
+    assert all(0 <= p["plate_layers_outside_cold_at_p_high"] <= outside[p["part"]] for p in s["parts"])
+    meta = json.loads((work / "layout.json").read_text())["layout"]
+    assert [p["plate_layers_within_1pct"] for p in meta["parts"]] == [p["plate_layers_within_1pct"] for p in s["parts"]]
+    res = runner.invoke(app, ["layout", *map(str, parts), "--orientations", "3", "--t-ref", "600C", "--t-ref",
+                              "cup=590C", "--supports", "lines", "--workers", "0", "--work", str(work)])
+    assert res.exit_code == 0, res.output
+    text = " ".join(res.output.split())  # the console wraps long lines
+    assert f"warning: the plate's plan misses T_ref: {s['layers_outside_1pct']} tracked layer(s)" in text
+    for p in s["parts"]:
+        assert f"{p['part']} {outside[p['part']]} of {p['plate_layers_tracked']}" in text
+    cold = sum(p["plate_layers_outside_cold_at_p_high"] for p in s["parts"])
+    assert f"{cold} of them too cold with the layer before at P_high" in text
+
+
+@pytest.mark.slow
 def test_a_rerun_evaluates_nothing_and_writes_the_same_layout(serial):
     _, parts, work, s = serial
     before = (work / "layout.csv").read_bytes()

@@ -350,6 +350,12 @@ def _write(workspace, cfg, config_source, model, opts, lopts, ids, specs, table,
             "support_volume_mm3": row["support_volume_mm3"], "total_idt_min_alone": row["total_idt_min"],
         })
     plate = plate_results[best]
+    on_plate = {q["part"]: q for q in plate["parts"]}
+    for lp in layout_parts:
+        q = on_plate[lp["part"]]
+        lp.update(plate_layers_tracked=q["layers_tracked"], plate_layers_within_1pct=q["layers_within_1pct"],
+                  plate_layers_outside_cold_at_p_high=q["layers_outside_cold_at_p_high"],
+                  plate_max_tracking_error_pct=q["max_tracking_error_pct"])
     summary = {
         "layout_csv": str(workspace.path(LAYOUT_CSV)), "candidates": len(specs), "cached": cached,
         "evaluated": len(specs) - cached, "where": where, "plate_size_mm": cfg.machine.plate_size_mm,
