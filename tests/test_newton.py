@@ -75,8 +75,16 @@ def _check_same_optimum(prob, data, res, ref):
     # objective agreed to 1.6e-7 (relative) in the worst example seen
     assert _numpy_objective(prob, data, res.x) == pytest.approx(res.f, rel=1e-6, abs=1e-6)
     n_p = data.shape[0]
-    np.testing.assert_allclose(res.x[: n_p * N + N], ref.x[: n_p * N + N], atol=2e-3)
     space = prob.decision_space(data, BOUNDS)
+    # Powers and dwells agree to 2e-3 (0.12 W, 0.02 s). Where Newton sits on a bound, IPOPT's
+    # interior point may stay off it by its complementarity over the bound's multiplier (a last
+    # layer's power that only its energy pushes down, x z ~ 4e-7 in one example); there the two
+    # must agree in what the offset costs to first order, |lam| |dx|, against the objective.
+    k = n_p * N + N
+    dx = np.abs(res.x[:k] - ref.x[:k])
+    on_bound = (res.x[:k] <= space.lbx[:k] + 1e-12) | (res.x[:k] >= space.ubx[:k] - 1e-12)
+    assert np.all((dx <= 2e-3) | (on_bound & (np.abs(res.lam_x[:k]) * dx <= 1e-7 * max(1.0, abs(ref.objective))))), (
+        f"largest difference {dx.max():.3g} at {int(dx.argmax())}")
     assert np.all(res.x >= space.lbx) and np.all(res.x <= space.ubx)
     at_lo, at_hi = res.x <= space.lbx + 1e-12, res.x >= space.ubx - 1e-12
     assert np.all(res.lam_x[at_lo & ~at_hi] <= 1e-12) and np.all(res.lam_x[at_hi & ~at_lo] >= -1e-12)
@@ -111,6 +119,9 @@ def test_from_a_neighbouring_solution_it_reaches_ipopts_optimum(solved, dt_ref, 
 
 @settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(dt_ref=st.floats(-20.0, 20.0), dt0=st.floats(-100.0, 100.0), scale=st.floats(0.7, 1.3))
+# Two parts: the second's last-layer power, on P_low in Newton's solution, 0.0022 above it in
+# IPOPT's (see _check_same_optimum)
+@example(dt_ref=0.0, dt0=100.0, scale=0.98828125)
 def test_it_never_returns_a_wrong_solution(solved, dt_ref, dt0, scale):
     """Far from the start Newton (no globalisation) may fail; what it calls a solution is IPOPT's."""
     prob, nw, base, start = solved
