@@ -88,6 +88,29 @@ def test_plate_of_four_uses_the_shared_layer_time(tmp_path, examples_dir):
     assert method.startswith("ipopt (stack model, ") and "solve(s)" in method
 
 
+@pytest.mark.slow
+def test_a_plate_of_four_totems_settles_and_holds(tmp_path, examples_dir):
+    """Four totems at 650 C: the outer solves go on past their usual six while only the set of
+    power-change pauses still shrinks, until the plan pauses where its NLP assumed. Then the
+    NLP's ILT is the planning model's (within 1 K) and every tracked layer of plan.csv, the
+    model's own simulation of the plan, is within 1 % of T_ref."""
+    work = tmp_path / "plate"
+    res = run("slice", *[examples_dir / "totem.stl"] * 4, "--offset", "-60,0", "--offset", "-20,0",
+              "--offset", "20,0", "--offset", "60,0", "--work", work)
+    assert res.exit_code == 0, res.output
+    res = run("optimize", "--work", work, "--t-ref", "650C", "--json")
+    assert res.exit_code == 0, res.output
+    s = json.loads((work / "plan.json").read_text())["summary"]
+    method = s["solver"]["method"]
+    solves = int(re.search(r"(\d+) solve\(s\)", method).group(1))
+    assert solves > 6 and "kept solve" not in method, method
+    assert float(re.search(r"NLP vs model ([0-9.]+) K", method).group(1)) <= 1.0
+    rows = list(csv.DictReader((work / "plan.csv").open()))
+    t_ref = 650 + 273.15
+    outside = [r for r in rows if int(r["layer"]) > 100 and abs(float(r["ilt_pred_k"]) - t_ref) / t_ref > 0.01]
+    assert s["plan_status"] == "holds" and s["layers_outside_1pct"] == 0 and not outside
+
+
 def test_export_cli_powers_match_plan(totem_work, tmp_path):
     out = tmp_path / "job.cli"
     res = run("optimize", "--work", totem_work, "--model", _model(tmp_path, 0.006), "--export-cli", out)

@@ -627,6 +627,10 @@ DUAL_START_MAX_ITER = 8
 # (docs/benchmarks.md, "Plates: the cold solve's budget").
 ADAPTIVE_COLD_MAX_ITER = 100
 
+# Outer solves after max_outer, where the trajectory no longer moves and only the set of pauses
+# still shrinks (a few of a plate's hundreds each solve, each solve a few warm iterations).
+PAUSE_TAIL_SOLVES = 10
+
 # A power step smaller than this [W] is IPOPT's rounding, not a decision: the plan keeps the power
 # (the machine would pause for any change, and a pause that comes and goes with the last digit
 # keeps the outer solves from settling).
@@ -731,9 +735,10 @@ def _start(plate: StackPlate, bounds: Bounds, swept: bool, start_power_w, start_
 def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s=None, max_outer: int = 6,
                tol_k: float = 1.0, start_power_w=None, start_idt_s=None, max_iter: int = 300) -> dict:
     """Plan a plate with the stack model: the NLP along a reference trajectory, re-taken along its
-    own solution until that stops moving (``tol_k`` [K], at most ``max_outer`` solves): there the
-    radiation, the powder's ages and the pauses the NLP assumed are its plan's own, i.e. the
-    exact model's. The plan is then simulated exactly (:meth:`StackPlate.simulate`) once.
+    own solution until that stops moving (``tol_k`` [K], at most ``max_outer`` solves, and up to
+    PAUSE_TAIL_SOLVES more while the trajectory stays within ``tol_k`` and only the pauses move):
+    there the radiation, the powder's ages and the pauses the NLP assumed are its plan's own,
+    i.e. the exact model's. The plan is then simulated exactly (:meth:`StackPlate.simulate`) once.
 
     Starts from the given schedule, else from Algorithm 1's switched rule run on the model
     (:meth:`StackPlate.switched`; with the power fixed, the cooling mode at nominal power): its
@@ -766,7 +771,7 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
     tried = []  # (outer, result) of each solve that succeeded; a later one that fails falls back on them
     settled = False
     t_start = time.perf_counter()
-    for outer in range(1, max_outer + 1):
+    for outer in range(1, max_outer + PAUSE_TAIL_SOLVES + 1):
         pauses = plate.pauses(power) if outer > 1 or not swept else np.zeros(n_l)
         coef = cell_coefficients(plate, ref, bounds.power_min_w, span, pauses)
         left = None if time_limit_s is None else max(time_limit_s - (time.perf_counter() - t_start), 1e-3)
@@ -794,6 +799,10 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
         if sol["success"]:
             tried.append((outer, sol))
         if not sol["success"] or settled:
+            break
+        # Past max_outer only the pauses may still move: each solve drops the power changes too
+        # small to keep, holds those layers from then on, and so ends in a set of pauses it keeps.
+        if outer >= max_outer and moved > tol_k:
             break
         ref, power = new, sol["power_w"]
         w0, lam_g, lam_x = sol["w"], sol["lam_g"], sol["lam_x"]
