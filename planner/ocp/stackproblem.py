@@ -718,6 +718,17 @@ def _tracks_every_layer(plate: StackPlate, traj: st.PlateTrajectory) -> bool:
     return bool(np.all(within_band(traj.ilt_k.T[tracked], np.broadcast_to(plate.t_ref_k[:, None], plate.shape)[tracked])))
 
 
+def _far(pauses: np.ndarray, assumed) -> bool:
+    """Whether a solve assuming ``pauses`` (N,) [s] starts far from the last one's (which assumed
+    ``assumed``, None for none): a warm start near its last optimum serves a solve whose pauses
+    barely moved; where many moved (the first solve's power changes all become pauses), IPOPT
+    from a small barrier crawls along the bounds (a 4-part plate: 200 iterations without
+    converging)."""
+    if assumed is None:
+        return False
+    return bool(np.count_nonzero(pauses != assumed) > max(FAR_PAUSE_SHARE * len(pauses), FAR_PAUSE_LAYERS))
+
+
 def _start(plate: StackPlate, bounds: Bounds, swept: bool, start_power_w, start_idt_s):
     """The outer solves' first reference: (its exact trajectory, its powers (P, N) [W])."""
     n_p, n_l = plate.shape
@@ -775,12 +786,8 @@ def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s
         pauses = plate.pauses(power) if outer > 1 or not swept else np.zeros(n_l)
         coef = cell_coefficients(plate, ref, bounds.power_min_w, span, pauses)
         left = None if time_limit_s is None else max(time_limit_s - (time.perf_counter() - t_start), 1e-3)
-        # A warm start near its last optimum serves a solve whose pauses barely moved; where many
-        # moved (the first solve's power changes all become pauses), IPOPT from a small barrier
-        # crawls along the bounds (a 4-part plate: 200 iterations without converging).
-        far = assumed is not None and np.count_nonzero(pauses != assumed) > max(FAR_PAUSE_SHARE * n_l, FAR_PAUSE_LAYERS)
         sol = problem.solve(plate, coef, bounds, weights, x0, w0, lam_g, lam_x, left, hold,
-                            estimate_duals=swept and _tracks_every_layer(plate, start), far=far)
+                            estimate_duals=swept and _tracks_every_layer(plate, start), far=_far(pauses, assumed))
         assumed = pauses
         total_solve += sol["solve_s"]
         if not sol["success"] and tried:
