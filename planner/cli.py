@@ -474,8 +474,11 @@ def _print_plan(console, s: dict) -> None:
     if s.get("plan_status") == "misses":
         shown = ", ".join(f"{o['part']}:{o['layer']} ({o['ilt_pred_k'] - 273.15:.0f} °C)" for o in s["outside_layers"][:8])
         more = " ..." if s["layers_outside_1pct"] > 8 else ""
+        cold = s.get("layers_outside_1pct_window_limited", 0)
+        why = (f"; {cold} of them too cold with the layer before at P_high, out of the power window's reach"
+               if cold else "")
         console.print(f"warning: the plan misses T_ref: {s['layers_outside_1pct']} tracked layer(s) predicted "
-                      f"outside the 1 % band by its own model: {shown}{more} (plan.json: outside_layers)",
+                      f"outside the 1 % band by its own model: {shown}{more} (plan.json: outside_layers){why}",
                       style="yellow")
 
 

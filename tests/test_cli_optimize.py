@@ -222,5 +222,25 @@ def test_plan_says_when_it_misses_t_ref(tmp_path, examples_dir):
         assert meta["plan_status"] == ("misses" if outside else "holds")
         assert ("warning: the plan misses T_ref" in res.output) == bool(outside)
         assert not re.search(r"\[/?(yellow|red|green|bold)\]", res.output)  # the console prints no markup tags
+        cold = meta["layers_outside_1pct_window_limited"]
+        text = " ".join(res.output.split())
+        assert (f"; {cold} of them too cold with the layer before at P_high" in text) == bool(cold)
         if extra == ["--power-only"]:
             assert outside, "without a dwell the pyramid cannot be held at 620 C"
+
+
+def test_a_plan_out_of_the_windows_reach_says_why(tmp_path, examples_dir):
+    """At 900 C no power in the window holds the pyramid: the warning counts the layers too cold
+    with the layer before at P_high, plan.json's layers_outside_1pct_window_limited, recounted
+    here from plan.csv (its predicted ILT below T_ref by more than 1 %, the power before at P_high)."""
+    work = tmp_path / "w"
+    assert run("slice", examples_dir / "inverted_pyramid.stl", "--work", work).exit_code == 0
+    res = run("optimize", "--work", work, "--t-ref", "900C")
+    assert res.exit_code == 0, res.output
+    meta = json.loads((work / "plan.json").read_text())["summary"]
+    rows = list(csv.DictReader((work / "plan.csv").open()))
+    t_ref = 900 + 273.15
+    cold = sum(1 for prev, r in zip(rows, rows[1:]) if int(r["layer"]) > 100
+               and (t_ref - float(r["ilt_pred_k"])) / t_ref > 0.01 and float(prev["power_w"]) >= 200.0 - 1e-6)
+    assert cold > 0 and meta["layers_outside_1pct_window_limited"] == cold
+    assert f"; {cold} of them too cold with the layer before at P_high" in " ".join(res.output.split())
