@@ -83,9 +83,20 @@ def test_a_frame_of_another_dtype_than_the_handshake_is_not_read_as_kelvin(table
     m = ExternalMachine(fake(mode), Config(), table)
     try:
         m.start_job(1)
-        assert m.snapshot().frame is None  # a camera fault: retried, then the plan (run loop)
+        snap = m.snapshot()
+        assert snap.frame is None  # a camera fault: retried, then the plan (run loop)
         log = m.log_path.read_text()
         assert f"holds {mode}, the machine's handshake says float32" in log
+        # the reason reaches the readings (the journal's warning, a camera-loss stop), not only the
+        # machine log, which is deleted at the end of a run that cites it nowhere
+        assert f"holds {mode}, the machine's handshake says float32" in snap.dropped_why
+        from types import SimpleNamespace
+
+        from planner.runtime.camera import read_ilt
+
+        roi = SimpleNamespace(part="p", n_pixels=9)  # a dropped frame reads no pixel of it
+        reading = read_ilt(None, [roi], None, dropped_why=snap.dropped_why)["p"]
+        assert reading.reason == f"no frame from the camera (dropped: {snap.dropped_why})"
     finally:
         m.stop()
 
@@ -147,10 +158,14 @@ def test_a_fault_mid_build_stops_in_one_line_laser_off_journal_intact(work, tmp_
     assert proc.returncode == 4, proc.stderr[-2000:]
     assert "Traceback" not in proc.stderr
     lines = [s for s in proc.stderr.replace("\r", "\n").splitlines() if s.startswith("planner: ")]
-    assert len(lines) == 1 and words in lines[0] and lines[0].endswith("laser off, journal intact"), lines
+    # "laser off" only where the machine answered stop; one that exited (or broke off mid-line and
+    # exited) was not there to confirm it
+    gone = "exited" in words or "truncated" in fault
+    tail = "the machine did not confirm the laser off (check it), journal intact" if gone else "laser off, journal intact"
+    assert len(lines) == 1 and words in lines[0] and lines[0].endswith(tail), lines
     with Journal(work / "runs" / run_id / "journal.sqlite") as j:
         assert j.last_layer() == 4
-    if "exited" not in words and "truncated" not in fault:
+    if not gone:
         assert ops[-1] == "stop"  # the machine was still there: stop sent
     log = re.search(r"machine log (\S+?);?(?: |$)", lines[0])
     if log:

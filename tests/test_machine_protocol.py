@@ -57,7 +57,11 @@ def fails(ws, opts: RunOptions) -> str:
         start_run(ws, Config(), "defaults", opts)
     msg = err.value.message
     assert "\n" not in msg and err.value.exit_code == 4, msg
-    assert msg.startswith(f"run {opts.run_id}: machine virtual: ") and msg.endswith("laser off, journal intact")
+    # "laser off" only where the machine answered stop: one whose process exited, or that hangs,
+    # did not
+    gone = "the machine process exited" in msg or ": no reply to " in msg
+    tail = "the machine did not confirm the laser off (check it), journal intact" if gone else "laser off, journal intact"
+    assert msg.startswith(f"run {opts.run_id}: machine virtual: ") and msg.endswith(tail), msg
     drop_log(msg)
     return msg
 

@@ -73,8 +73,8 @@ class Reader:
 
     def read(self, snap: Snapshot, layer: int, request_s: float) -> dict[str, cam.Reading]:
         rois, unreadable = self.rois(max(layer, 1))
-        out = cam.read_ilt(snap.frame, rois, self.calib, params=self.params,
-                           frame_time_s=snap.time_s, request_time_s=request_s) if rois else {}
+        out = cam.read_ilt(snap.frame, rois, self.calib, params=self.params, frame_time_s=snap.time_s,
+                           request_time_s=request_s, dropped_why=snap.dropped_why) if rois else {}
         for p, why in unreadable.items():
             out[p] = cam.Reading(p, None, 0, 0, fault=cam.FEW_PIXELS, reason=why)
         return out

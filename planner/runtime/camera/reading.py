@@ -119,15 +119,17 @@ def read_roi(flat: np.ndarray, roi: Roi, calib: Calibration, params: CameraParam
 
 
 def read_ilt(frame, rois: Sequence[Roi], calib: Calibration, *, params: CameraParams = CameraParams(),
-             frame_time_s: float | None = None, request_time_s: float | None = None) -> dict[str, Reading]:
-    """Each part's ILT from a frame of radiant temperature [K] ((H, W), or None if dropped).
+             frame_time_s: float | None = None, request_time_s: float | None = None,
+             dropped_why: str | None = None) -> dict[str, Reading]:
+    """Each part's ILT from a frame of radiant temperature [K] ((H, W), or None if dropped;
+    ``dropped_why``: why, if known, for the readings' reason).
 
     ``calib`` is the powder calibration (frames are taken after recoating). With both time
     stamps given [s, same clock], a frame more than max_frame_age_s older than its request is
     late. Faults are per part; a frame-wide fault (dropped, bad, late) faults every part.
     """
     if frame is None:
-        return _all_fault(rois, DROPPED, "no frame from the camera (dropped)")
+        return _all_fault(rois, DROPPED, "no frame from the camera (dropped" + (f": {dropped_why})" if dropped_why else ")"))
     shape = (params.height_px, params.width_px)
     if not isinstance(frame, np.ndarray) or frame.shape != shape or frame.dtype.kind not in "fiu":
         what = f"{frame.dtype} {frame.shape}" if isinstance(frame, np.ndarray) else type(frame).__name__

@@ -44,11 +44,13 @@ class LayerDone:
 
 @dataclass(frozen=True)
 class Snapshot:
-    """One camera frame: radiant temperatures (H, W) float32, or None when the frame was dropped."""
+    """One camera frame: radiant temperatures (H, W) float32, or None when the frame was dropped
+    (``dropped_why``: why, where the planner refused the machine's file)."""
 
     frame: np.ndarray | None
     time_s: float
     seq: int
+    dropped_why: str | None = None
 
 
 class Machine(Protocol):
@@ -78,3 +80,7 @@ class Machine(Protocol):
 
     def stop(self) -> None:
         """Laser off, job stopped; safe to call twice."""
+
+    def laser_off_confirmed(self) -> bool:
+        """After :meth:`stop`: whether the machine confirmed it (an external machine that exited,
+        or did not answer ``stop``, has not: what its laser does is not known here)."""

@@ -64,6 +64,7 @@ class ExternalMachine:
         self._failed = False
         self._closed = False
         self._log_cited = False
+        self._stop_acknowledged = False
 
         fd, log = tempfile.mkstemp(prefix="planner-machine-", suffix=".log")
         self.log_path = Path(log)
@@ -197,9 +198,10 @@ class ExternalMachine:
                 raise MachineError(f"{self._who}: {exc.message}") from None
             if "time_s" in res:
                 t = float(res["time_s"])
-                if t < self._last_time_s - CLOCK_SLACK_S and op not in ("hello", "start"):
+                if t < self._last_time_s - CLOCK_SLACK_S and op not in ("hello", "start", "stop"):
                     # Layer times, dwells and the build time are differences of the machine's
-                    # clock: one that goes back journals impossible layers (issue 18).
+                    # clock: one that goes back journals impossible layers (issue 18). A stop's
+                    # reply journals nothing; what it says is that the laser is off.
                     self._failed = True
                     raise MachineError(f"{self._who}: {where}: time_s {t:g} s is {self._last_time_s - t:g} s before the last "
                                        f"reply's {self._last_time_s:g} s: the machine's clock must not go backwards")
@@ -298,15 +300,16 @@ class ExternalMachine:
 
     def snapshot(self) -> Snapshot:
         res = self._call("snapshot")
-        frame = None
+        frame = why = None
         if res["frame"] is not None:
             try:
                 frame = load_frame(res["frame"], self.cfg.camera,
                                    dtype=self.info.frame_dtype if self.info is not None else None)
             except PlannerError as exc:
                 # An unreadable frame is a camera fault like a dropped one: the run loop retries.
-                self._note(f"frame dropped: {exc.message}")
-        return Snapshot(frame, float(res["frame_time_s"]), int(res["seq"]))
+                why = exc.message
+                self._note(f"frame dropped: {why}")
+        return Snapshot(frame, float(res["frame_time_s"]), int(res["seq"]), why)
 
     def now_s(self) -> float:
         if self.info is not None and self.info.clock == "real":
@@ -341,6 +344,7 @@ class ExternalMachine:
                 timeout = STOP_AFTER_FAULT_S if self._failed else self._timeout("stop")
                 try:
                     self._call("stop", timeout=timeout, reason="after a fault" if self._failed else "end of run")
+                    self._stop_acknowledged = True
                 except MachineError as exc:
                     self._note(f"stop not acknowledged: {exc}")
                     self._failed = True
@@ -349,6 +353,9 @@ class ExternalMachine:
             self._kill()
             if not self._log_cited:
                 self.log_path.unlink(missing_ok=True)
+
+    def laser_off_confirmed(self) -> bool:
+        return self._stop_acknowledged
 
     def _kill(self) -> None:
         self._finalizer()

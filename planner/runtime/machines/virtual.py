@@ -170,6 +170,9 @@ class VirtualMachine:
     def stop(self) -> None:
         self.stopped = True
 
+    def laser_off_confirmed(self) -> bool:
+        return self.stopped
+
     # -- the camera ----------------------------------------------------------------------------
 
     def rois(self) -> tuple:
