@@ -5,6 +5,7 @@ import shlex
 import sys
 import textwrap
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -80,3 +81,56 @@ def test_a_machine_narrower_than_the_controllers_window_is_refused_before_layer_
     s = start_run(ws, Config(), "defaults", RunOptions("static-idt", static_idt_s=1.0, run_id="fits", max_layers=2,
                                                        machine="exec:" + shlex.join(served(ws, "--power-max", 190))))
     assert s["last_layer"] == 2
+
+
+# Between the planner and the served virtual machine: in a resumed session every time the machine
+# reports from its restore on is counted from the restore's, as a machine whose clock restarts at 0
+# would (the served machine's own clock goes on from its restored state).
+RESTART = textwrap.dedent("""
+    import json, subprocess, sys
+    child = subprocess.Popen(sys.argv[1:], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    zero = None
+    for line in sys.stdin:
+        child.stdin.write(line); child.stdin.flush()
+        m = json.loads(line)
+        while True:
+            r = json.loads(child.stdout.readline())
+            if m.get("op") == "restore" and "time_s" in r:
+                zero = r["time_s"]
+            if zero is not None:
+                for f in ("time_s", "t_start_s", "t_exposed_s", "t_recoated_s", "frame_time_s"):
+                    if isinstance(r.get(f), (int, float)):
+                        r[f] -= zero
+            print(json.dumps(r), flush=True)
+            if "ok" in r:
+                break
+""")
+
+
+def test_a_machine_clock_that_starts_again_on_resume_is_continued(ws):
+    """The build time and the layer times of a run resumed on a machine whose clock restarts are
+    those of the run built through in one go (the same served machine, its clock carried on)."""
+    from planner.runtime.stage import resume_run
+
+    (ws.root / "restart.py").write_text(RESTART)
+    machine = "exec:" + shlex.join([sys.executable, str(ws.root / "restart.py"), *served(ws)])
+    opts = RunOptions("static-idt", static_idt_s=2.0, run_id="restart", machine=machine, max_layers=6)
+    start_run(ws, Config(), "defaults", opts)
+    said = []
+    resume_run(ws, Config(), "restart", max_layers=12, notify=said.append)
+    whole = RunOptions("static-idt", static_idt_s=2.0, run_id="whole", machine="exec:" + shlex.join(served(ws)),
+                       max_layers=12)
+    start_run(ws, Config(), "defaults", whole)
+    with Journal(ws.root / "runs" / "restart" / "journal.sqlite") as j:
+        resumed, events = j.layers(), j.dump()["events"]
+    with Journal(ws.root / "runs" / "whole" / "journal.sqlite") as j:
+        once = j.layers()
+    assert len(resumed["t_end_s"]) == len(once["t_end_s"]) == 12
+    assert all(b >= a for a, b in zip(resumed["t_end_s"], resumed["t_end_s"][1:]))
+    # the resumed session starts where the state was saved (after layer 6's snapshot), a moment
+    # after layer 6 ended: its layers are that moment later than the run built in one go
+    late = resumed["t_end_s"][6:] - once["t_end_s"][6:]
+    assert np.all(late >= 0) and np.ptp(late) < 1e-6 and late[0] < 5.0
+    np.testing.assert_array_equal(resumed["t_end_s"][:6], once["t_end_s"][:6])
+    assert any("clock started again on resume" in e[3] for e in events if e[2] == "warning")
+    assert any("clock started again on resume" in m for m in said)

@@ -464,6 +464,12 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
         try:
             if last > 0:
                 machine.restore(mstate, last)
+                shift = machine.continue_clock(float(journal.layers()["t_end_s"][-1]))
+                if shift > 0:
+                    msg = (f"the machine's clock started again on resume: its times from layer {last + 1} on are "
+                           f"journaled {shift:.6g} s later, so layer times, pauses and the build time stay on one clock")
+                    journal.event(last, None, "warning", msg)
+                    notify(f"warning: {msg}")
                 policy.restore(cstate["policy"])
                 pending = cstate["pending_ilt"]
             else:

@@ -78,6 +78,11 @@ class Machine(Protocol):
 
     def restore(self, state: bytes | None, layer: int) -> None: ...
 
+    def continue_clock(self, after_s: float) -> float:
+        """After :meth:`restore`: the run's clock stood at ``after_s`` [s] (the journal's last
+        layer end); a machine whose own clock starts again below it reports its times from there.
+        Returns the seconds added to the machine's times (0 where its clock went on)."""
+
     def stop(self) -> None:
         """Laser off, job stopped; safe to call twice."""
 

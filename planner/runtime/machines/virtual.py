@@ -173,6 +173,10 @@ class VirtualMachine:
     def laser_off_confirmed(self) -> bool:
         return self.stopped
 
+    def continue_clock(self, after_s: float) -> float:
+        """Nothing to do: the restored state carries the clock on."""
+        return 0.0
+
     # -- the camera ----------------------------------------------------------------------------
 
     def rois(self) -> tuple:
