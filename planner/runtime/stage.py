@@ -397,7 +397,7 @@ def _remove_unstarted(path: Path) -> None:
         pass
 
 
-def laser_words(machine) -> str:
+def _laser_words(machine) -> str:
     """What a stop message may say of the laser: off only where the machine confirmed it."""
     if machine.laser_off_confirmed():
         return "laser off"
@@ -407,7 +407,7 @@ def laser_words(machine) -> str:
 def _machine_failed(machine, journal: Journal, run_id: str, exc: Exception):
     machine.stop()
     journal.event(journal.last_layer(), None, "error", str(exc))
-    raise PlannerError(f"run {run_id}: {exc}; stopped after layer {journal.last_layer()}, {laser_words(machine)}, "
+    raise PlannerError(f"run {run_id}: {exc}; stopped after layer {journal.last_layer()}, {_laser_words(machine)}, "
                        "journal intact", exit_code=4) from None
 
 
@@ -581,7 +581,7 @@ def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, f
             rid = journal.meta()["run"]
             journal.set_meta(finished=False, metrics=run_metrics(journal))
             raise PlannerError(f"run {rid}: {exc.message}: stopped after layer {journal.last_layer()}, "
-                               f"{laser_words(machine)}, journal intact; resume with `planner run --resume {rid}` once the camera reads (or "
+                               f"{_laser_words(machine)}, journal intact; resume with `planner run --resume {rid}` once the camera reads (or "
                                "with --on-camera-loss plan to build on the plan)", exit_code=4) from None
         except StopRequested as exc:
             finished = False
@@ -589,13 +589,13 @@ def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, f
                     if exc.redo_layer else "")
             machine.stop()
             safely = "safely " if machine.laser_off_confirmed() else ""
-            notify(f"stopped {safely}after layer {journal.last_layer()}, {laser_words(machine)}{redo}; resume with "
+            notify(f"stopped {safely}after layer {journal.last_layer()}, {_laser_words(machine)}{redo}; resume with "
                    f"`planner run --resume {journal.meta()['run']}`")
         except MachineError as exc:
             machine.stop()
             journal.event(journal.last_layer(), None, "error", str(exc))
             raise PlannerError(f"run {journal.meta()['run']}: {exc}; stopped after layer {journal.last_layer()}, "
-                               f"{laser_words(machine)}, journal intact", exit_code=4) from None
+                               f"{_laser_words(machine)}, journal intact", exit_code=4) from None
         finally:
             machine.stop()
     _say_unreadable(journal, reader, first, notify)
