@@ -80,6 +80,8 @@ def test_a_fifo_frame_through_the_protocol_does_not_hang_the_run(tmp_path, examp
         start_run(Workspace(w), Config(), "defaults", RunOptions("static-idt", static_idt_s=1.0, run_id="fifo",
                                                                  machine="exec:" + shlex.join(proxy)))
     assert "the camera read no ILT of inverted_pyramid in 5 layers in a row (3..7: dropped)" in err.value.message
+    # why, in the reading's own words: the planner gave up on the frame file
+    assert "; last reading: inverted_pyramid: no frame from the camera (dropped: " in err.value.message, err.value.message
     assert time.monotonic() - t0 < 120
 
 
