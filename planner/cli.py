@@ -234,11 +234,15 @@ def _redeliver(main_thread: int) -> None:
         time.sleep(0.2)
         if not _TERM["pending"]:
             return
-        ours = signal.getsignal(signal.SIGTERM) is _on_sigterm
-        signal.pthread_kill(main_thread, signal.SIGTERM)
-        if not ours:  # the run's GracefulStop has it now
+        handler = signal.getsignal(signal.SIGTERM)
+        if handler is not _on_sigterm:  # the run's GracefulStop has it now: one SIGTERM for it
+            # unless the last one sent already reached it (the handler changed between the check
+            # and the send): a second would be its "stop now", exit 130 instead of 143
+            if not getattr(getattr(handler, "__self__", None), "requested", False):
+                signal.pthread_kill(main_thread, signal.SIGTERM)
             _TERM["pending"] = False
             return
+        signal.pthread_kill(main_thread, signal.SIGTERM)
 
 
 EXIT_CODES = {0: "done", 1: "a bug (a traceback; please report it)", 2: "bad input or usage: the message says which",
