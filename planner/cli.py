@@ -486,7 +486,7 @@ def _print_plan(console, s: dict) -> None:
                       style="yellow")
 
 
-def layout_misses(summary: dict) -> str:
+def _layout_misses(summary: dict) -> str:
     """The line that says where the laid-out plate's plan misses T_ref, part by part."""
     per_part = ", ".join(f"{p['part']} {p['plate_layers_tracked'] - p['plate_layers_within_1pct']} of "
                          f"{p['plate_layers_tracked']}" for p in summary["parts"])
@@ -555,7 +555,7 @@ def layout_cmd(
                       f"scan order {','.join(summary['order'])}; {summary['evaluated']} candidates evaluated "
                       f"({summary['where']}), {summary['cached']} cached, {summary['seconds']:.1f} s")
         if summary["plan_status"] == "misses":
-            console.print(f"warning: {layout_misses(summary)}", style="yellow")
+            console.print(f"warning: {_layout_misses(summary)}", style="yellow")
         console.print(f"workspace ready: {summary['layers_csv']}; next: planner optimize --work {work} "
                       f"--order {','.join(summary['order'])}")
     _emit(as_json, summary)

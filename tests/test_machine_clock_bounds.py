@@ -18,19 +18,23 @@ from planner.workspace import Workspace
 
 runner = CliRunner()
 
-# Between the planner and the served virtual machine: from run_layer BACK on, every time the
-# machine reports is SHIFT seconds earlier (a clock set back by a time server, a restarted PLC).
+# Between the planner and the served virtual machine, a clock set back: `PROXY N SHIFT MACHINE...`
+# from run_layer N on reports every time SHIFT seconds earlier (a time server, a restarted PLC);
+# `PROXY restore 0 MACHINE...` counts every time from the restore's reply on from that reply's, as
+# a machine whose clock restarts at 0 on resume would (the served machine's own clock goes on).
 PROXY = textwrap.dedent("""
     import json, subprocess, sys
-    back, shift = int(sys.argv[1]), float(sys.argv[2])
+    when, shift = sys.argv[1], float(sys.argv[2])
     child = subprocess.Popen(sys.argv[3:], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     late = False
     for line in sys.stdin:
         child.stdin.write(line); child.stdin.flush()
         m = json.loads(line)
-        late = late or (m.get("op") == "run_layer" and m.get("layer") == back)
+        late = late or (when != "restore" and m.get("op") == "run_layer" and m.get("layer") == int(when))
         while True:
             r = json.loads(child.stdout.readline())
+            if when == "restore" and m.get("op") == "restore" and "time_s" in r:
+                late, shift = True, r["time_s"]
             if late:
                 for f in ("time_s", "t_start_s", "t_exposed_s", "t_recoated_s", "frame_time_s"):
                     if isinstance(r.get(f), (int, float)):
@@ -83,37 +87,12 @@ def test_a_machine_narrower_than_the_controllers_window_is_refused_before_layer_
     assert s["last_layer"] == 2
 
 
-# Between the planner and the served virtual machine: in a resumed session every time the machine
-# reports from its restore on is counted from the restore's, as a machine whose clock restarts at 0
-# would (the served machine's own clock goes on from its restored state).
-RESTART = textwrap.dedent("""
-    import json, subprocess, sys
-    child = subprocess.Popen(sys.argv[1:], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-    zero = None
-    for line in sys.stdin:
-        child.stdin.write(line); child.stdin.flush()
-        m = json.loads(line)
-        while True:
-            r = json.loads(child.stdout.readline())
-            if m.get("op") == "restore" and "time_s" in r:
-                zero = r["time_s"]
-            if zero is not None:
-                for f in ("time_s", "t_start_s", "t_exposed_s", "t_recoated_s", "frame_time_s"):
-                    if isinstance(r.get(f), (int, float)):
-                        r[f] -= zero
-            print(json.dumps(r), flush=True)
-            if "ok" in r:
-                break
-""")
-
-
 def test_a_machine_clock_that_starts_again_on_resume_is_continued(ws):
     """The build time and the layer times of a run resumed on a machine whose clock restarts are
     those of the run built through in one go (the same served machine, its clock carried on)."""
     from planner.runtime.stage import resume_run
 
-    (ws.root / "restart.py").write_text(RESTART)
-    machine = "exec:" + shlex.join([sys.executable, str(ws.root / "restart.py"), *served(ws)])
+    machine = "exec:" + shlex.join([sys.executable, str(ws.root / "proxy.py"), "restore", "0", *served(ws)])
     opts = RunOptions("static-idt", static_idt_s=2.0, run_id="restart", machine=machine, max_layers=6)
     start_run(ws, Config(), "defaults", opts)
     said = []

@@ -87,9 +87,8 @@ class CameraLoss:
         faults = sorted({fault for _, part, _, _, fault in rec.snapshots if part in blind and fault})
         what = (f"the camera read no ILT of {', '.join(blind)} in {self.limit} layers in a row "
                 f"({self.first_blind}..{layer}: {', '.join(faults) or 'no reading'})")
-        last = next((m for _, level, m in reversed(rec.events) if level == "warning" and m.startswith("camera: ")), None)
-        if last:  # the reading's own words: why the frame was dropped, which pixels failed
-            what += f"; last reading: {last[len('camera: '):].rsplit(' (try ', 1)[0]}"
+        if rec.camera_fault:  # the reading's own words: why the frame was dropped, which pixels failed
+            what += f"; last reading: {rec.camera_fault}"
         if self.action == "stop":
             rec.events.append((rec.t_end_s, "error", f"{what}: run stopped (--on-camera-loss stop)"))
             return what

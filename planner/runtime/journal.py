@@ -62,6 +62,7 @@ class LayerRecord:
     snapshots: list[tuple[int, str, float, float | None, str]] = field(default_factory=list)  # seq, part, t, ilt, fault
     events: list[tuple[float, str, str]] = field(default_factory=list)  # time, level, message
     policy: dict | None = None  # the policy's record of the layer (policy_layers), JSON-able
+    camera_fault: str = ""  # the last failed camera read's reasons, "part: reason; ..." (also in its warning)
 
     def warn(self, time_s: float, message: str) -> None:
         self.events.append((time_s, "warning", message))

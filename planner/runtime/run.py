@@ -114,8 +114,8 @@ def _snap_and_read(machine, reader: Reader, layer: int, rec: LayerRecord, seq0: 
         missing = [p for p, v in values.items() if v is None and p not in reader.rois(max(layer, 1))[1]]
         if not missing:
             return values, seq
-        faults = "; ".join(f"{p}: {readings[p].reason}" for p in missing)
-        rec.warn(snap.time_s, f"camera: {faults} (try {attempt + 1} of {1 + MAX_READ_RETRIES})")
+        rec.camera_fault = "; ".join(f"{p}: {readings[p].reason}" for p in missing)
+        rec.warn(snap.time_s, f"camera: {rec.camera_fault} (try {attempt + 1} of {1 + MAX_READ_RETRIES})")
     return values, seq
 
 

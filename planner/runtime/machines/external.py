@@ -59,7 +59,7 @@ class ExternalMachine:
         self.info: pm.MachineInfo | None = None
         self._id = 0
         self._last_time_s = 0.0
-        self.clock_offset_s = 0.0  # added to the machine's times: see continue_clock
+        self._clock_offset_s = 0.0  # added to the machine's times: see continue_clock
         self._t_mono = time.monotonic()
         self._next = 1
         self._failed = False
@@ -286,7 +286,7 @@ class ExternalMachine:
                                f"t_recoated_s {times[2]:g} and time_s {self._last_time_s:g} s are not in order: the machine's "
                                "clock must not go backwards")
         self._next = k + 1
-        return LayerDone(k, *(t + self.clock_offset_s for t in times))
+        return LayerDone(k, *(t + self._clock_offset_s for t in times))
 
     def hold(self, seconds: float, interrupt=None) -> bool:
         if interrupt is not None and interrupt():
@@ -310,12 +310,12 @@ class ExternalMachine:
                 # An unreadable frame is a camera fault like a dropped one: the run loop retries.
                 why = exc.message
                 self._note(f"frame dropped: {why}")
-        return Snapshot(frame, float(res["frame_time_s"]) + self.clock_offset_s, int(res["seq"]), why)
+        return Snapshot(frame, float(res["frame_time_s"]) + self._clock_offset_s, int(res["seq"]), why)
 
     def now_s(self) -> float:
         if self.info is not None and self.info.clock == "real":
-            return self._last_time_s + self.clock_offset_s + (time.monotonic() - self._t_mono)
-        return self._last_time_s + self.clock_offset_s
+            return self._last_time_s + self._clock_offset_s + (time.monotonic() - self._t_mono)
+        return self._last_time_s + self._clock_offset_s
 
     def continue_clock(self, after_s: float) -> float:
         """A resumed session whose clock starts below the run's (a machine without state that
@@ -323,10 +323,10 @@ class ExternalMachine:
         pauses and build time stay differences of one clock."""
         behind = float(after_s) - self._last_time_s
         if behind > CLOCK_SLACK_S:
-            self.clock_offset_s = behind
+            self._clock_offset_s = behind
             self._note(f"the machine's clock restarted at {self._last_time_s:g} s on resume; its times are taken "
                        f"from the run's {float(after_s):g} s on")
-        return self.clock_offset_s
+        return self._clock_offset_s
 
     def state(self) -> bytes | None:
         if not self.info.state:
