@@ -69,6 +69,14 @@ PARTS = {
     "sphere": ("sphere_bores.stl", "none", 650.0, "sphere with bores"),
     "bracket": ("bracket.stl", "none", 620.0, "bracket"),
 }
+# Real-world meshes nobody chose for this model (../shared/meshes, when it is beside the checkout):
+# forward prediction only (items 1 and 4), in tables of their own, not counted in the acceptance.
+# key: (file, --units, T_ref [C] (only --t-ref of predict: ILT is not tracked), label)
+MESH_DIR = ROOT.parent / "shared" / "meshes"
+MESHES = {
+    "frameguide": ("pyslm_frameGuide.stl", "mm", 650.0, "PySLM's frameGuide"),
+    "featuretype": ("trimesh_featuretype.STL", "in", 650.0, "trimesh's featuretype (inches)"),
+}
 CASES = [(150.0, 5.0), (150.0, 15.0), (150.0, 30.0), (140.0, 15.0), (200.0, 15.0)]  # (power W, static dwell s)
 CALIBRATION_CASE = (150.0, 15.0)  # the shipped model's fit: totem and coupon, 150 W, 15 s, seed 0
 COUPON_STL = "support_coupon.stl"  # the second calibration build: it identifies the path through supports
@@ -129,12 +137,19 @@ def write_config(work: Path, power_w: float | None = None, virtual: dict | None 
 
 
 def slice_part(work: Path, key: str) -> dict:
+    if key in MESHES:
+        name, units, _, _ = MESHES[key]
+        return planner(work, "slice", str(MESH_DIR / name), "--units", units)
     stl, supports, _, _ = PARTS[key]
     return planner(work, "slice", str(STL / stl), "--supports", supports)
 
 
+def label(key: str) -> str:
+    return (MESHES.get(key) or PARTS[key])[3]
+
+
 def t_ref_arg(key: str) -> str:
-    return f"{PARTS[key][2]:g}C"
+    return f"{(MESHES.get(key) or PARTS[key])[2]:g}C"
 
 
 def t_ref_k(key: str) -> float:
@@ -367,6 +382,7 @@ def shipped_stack() -> dict:
 
 def run_all(args, work: Path) -> dict:
     parts = list(PARTS) if not args.quick else ["totem", "pyramid"]
+    meshes = [k for k, m in MESHES.items() if (MESH_DIR / m[0]).is_file()] if not args.quick else []
     cases = CASES if not args.quick else [(150.0, 15.0), (200.0, 15.0)]
     ol_parts = [p for p in OPEN_LOOP_PARTS if p in parts]
     cfg = planner(work / "defaults", "config", "show")["config"]
@@ -376,7 +392,7 @@ def run_all(args, work: Path) -> dict:
     p_high = cfg["process"]["power_max_w"]
     res = {"started": dt.datetime.now().isoformat(timespec="seconds"), "machine": machine_info(),
            "quick": args.quick, "workers": args.workers, "shipped_stack": shipped_stack(), "parts": parts,
-           "cases": [list(c) for c in cases], "open_loop_parts": ol_parts,
+           "meshes": meshes, "cases": [list(c) for c in cases], "open_loop_parts": ol_parts,
            "p_high_w": p_high, "virtual_default": {k: v[k] for k in mismatch}, "virtual_mismatch": mismatch,
            "forward": {}, "mismatch": {}, "plan": {}, "noplan": {}, "study": {}, "errors": [], "jobs": []}
     t_start = time.perf_counter()
@@ -397,13 +413,13 @@ def run_all(args, work: Path) -> dict:
         for key in parts:
             submit(("plan", key), plan_chain, work / "plan" / key, key, key in ol_parts, p_high)
             submit(("noplan", key), closed_no_plan, work / "noplan" / key, key)
-        for key in parts:
+        for key in parts + meshes:
             for p, s in cases:
                 submit(("forward", key, case_id(p, s)), forward_build, work / "forward" / key / case_id(p, s), key,
                        p, s, None, True)
                 submit(("mismatch-build", key, case_id(p, s)), forward_build,
                        work / "mismatch" / key / case_id(p, s), key, p, s, mismatch, False)
-        total = len(jobs) + len(parts) * len(cases)  # + the mismatch predictions
+        total = len(jobs) + len(parts + meshes) * len(cases)  # + the mismatch predictions
         pending_predict: list[tuple] = []
         calib: dict | None = None
 
@@ -528,36 +544,38 @@ def render(res: dict) -> str:
 
     glance_at = len(out)
     glance = []  # [acceptance, met / total, worst case]
-    counts = {"fwd": [0, 0], "mm": [0, 0]}
-    worst = {"fwd": (None, None), "fwd_max": (None, None), "mm": (None, None)}
+    meshes = res.get("meshes", [])
+    counts = {"fwd": [0, 0], "mm": [0, 0], "fwd_mesh": [0, 0], "mm_mesh": [0, 0]}
+    worst = {k: (None, None) for k in ("fwd", "fwd_max", "mm", "fwd_mesh", "fwd_mesh_max", "mm_mesh")}
 
     def keep_worst(slot, value, where):
         if value is not None and (worst[slot][0] is None or value > worst[slot][0]):
             worst[slot] = (value, where)
 
-    def fwd_rows(section, which, limit_mape, limit_max, count_key):
+    def fwd_rows(section, which, limit_mape, limit_max, count_key, keys=parts):
         rows = []
-        for key in parts:
+        max_key = "fwd_mesh_max" if count_key == "fwd_mesh" else "fwd_max"
+        for key in keys:
             for p, s in cases:
                 cid = case_id(p, s)
                 r = res[section].get(key, {}).get(cid, {})
                 sc = r.get(which)
-                label = PARTS[key][3]
+                name = label(key)
                 case_text = f"{p:g} W, {s:g} s" + (" (the fit's build)" if section == "forward" and key == "totem"
                                                    and (p, s) == CALIBRATION_CASE else "")
                 if not sc:
-                    rows.append([label, case_text, "failed", "", "", "", "", ""] + ([""] if section == "mismatch" else []))
+                    rows.append([name, case_text, "failed", "", "", "", "", ""] + ([""] if section == "mismatch" else []))
                     continue
                 ok = sc["mape_pct"] is not None and sc["mape_pct"] <= limit_mape
                 if limit_max is not None:
                     ok = ok and sc["max_err_k"] <= limit_max
                 counts[count_key][0] += ok
                 counts[count_key][1] += 1
-                keep_worst(count_key, sc["mape_pct"], f"{label}, {p:g} W / {s:g} s")
+                keep_worst(count_key, sc["mape_pct"], f"{name}, {p:g} W / {s:g} s")
                 if limit_max is not None:
-                    keep_worst("fwd_max", sc["max_err_k"], f"{label}, {p:g} W / {s:g} s")
+                    keep_worst(max_key, sc["max_err_k"], f"{name}, {p:g} W / {s:g} s")
                 n_text = f"{sc['n']} ({sc['unread']} unread)" if sc.get("unread") else sc["n"]
-                row = [label, case_text, n_text, _fmt(sc["mape_pct"]), _fmt(sc["max_err_k"], 1),
+                row = [name, case_text, n_text, _fmt(sc["mape_pct"]), _fmt(sc["max_err_k"], 1),
                        _fmt(sc["bias_k"], 1, True), verdict(sc["mape_pct"], limit_mape, "pp")]
                 if limit_max is not None:
                     row.append(verdict(sc["max_err_k"], limit_max, "K", nd=1))
@@ -582,6 +600,21 @@ def render(res: dict) -> str:
     out.append("")
     glance.append(["1. forward MAPE <= 2 % and max error <= 30 K (shipped model)", f"{counts['fwd'][0]} / {counts['fwd'][1]}",
                    _worst_text(worst["fwd"], FWD_MAPE_PCT, "%") + "; " + _worst_text(worst["fwd_max"], FWD_MAX_K, "K", 1)])
+    if meshes:
+        out.append("#### Real-world meshes")
+        out.append("")
+        out.append("The same builds and scores on public meshes nobody chose for this model (`../shared/meshes`, "
+                   "sources in its README), sliced without supports; not in the issue's list, so not counted in "
+                   "its acceptance, held to the same limits.")
+        out.append("")
+        rows = fwd_rows("forward", "default", FWD_MAPE_PCT, FWD_MAX_K, "fwd_mesh", meshes)
+        out += _table(["part", "case", "N", "MAPE [%]", "max err [K]", "bias [K]", "MAPE <= 2 %", "max <= 30 K"], rows)
+        out.append("")
+        out.append(f"Both met on {counts['fwd_mesh'][0]} of {counts['fwd_mesh'][1]} mesh/case pairs.")
+        out.append("")
+        glance.append(["1. (real-world meshes, not the issue's) the same", f"{counts['fwd_mesh'][0]} / {counts['fwd_mesh'][1]}",
+                       _worst_text(worst["fwd_mesh"], FWD_MAPE_PCT, "%") + "; "
+                       + _worst_text(worst["fwd_mesh_max"], FWD_MAX_K, "K", 1)])
 
     out.append("### 2. The plan executed open loop")
     out.append("")
@@ -705,7 +738,7 @@ def render(res: dict) -> str:
     out.append("")
     same = {k: d for k, d in res.get("closed_diff", {}).items() if d["max_dpower_w"] < 0.01 and d["max_didt_s"] < 1e-3}
     if same:
-        out.append(f"Note: on {', '.join(PARTS[k][3] for k in same)} the two closed-loop builds have the same power "
+        out.append(f"Note: on {', '.join(label(k) for k in same)} the two closed-loop builds have the same power "
                    "(to 0.01 W) and dwell (to 1 ms) on every layer, and ILTs within "
                    f"{max(d['max_dilt_k'] for d in same.values()):.2g} K: the plan changed neither, so 'no fewer' and "
                    "'no more' hold without the plan doing anything.")
@@ -743,6 +776,17 @@ def render(res: dict) -> str:
     out.append("")
     glance.append(["4. other machine, recalibrated: forward MAPE <= 3 %", f"{counts['mm'][0]} / {counts['mm'][1]}",
                    _worst_text(worst["mm"], MISMATCH_MAPE_PCT, "%")])
+    if meshes:
+        out.append("#### Real-world meshes")
+        out.append("")
+        rows = fwd_rows("mismatch", "recalibrated", MISMATCH_MAPE_PCT, None, "mm_mesh", meshes)
+        out += _table(["part", "case", "N", "MAPE [%]", "max err [K]", "bias [K]", "MAPE <= 3 %",
+                       "shipped model MAPE [%]"], rows)
+        out.append("")
+        out.append(f"Met on {counts['mm_mesh'][0]} of {counts['mm_mesh'][1]} mesh/case pairs.")
+        out.append("")
+        glance.append(["4. (real-world meshes, not the issue's) the same", f"{counts['mm_mesh'][0]} / {counts['mm_mesh'][1]}",
+                       _worst_text(worst["mm_mesh"], MISMATCH_MAPE_PCT, "%")])
 
     out.append("### 5. Control study")
     out.append("")

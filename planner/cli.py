@@ -552,13 +552,22 @@ def layout_cmd(
         console.print(table)
         console.print(f"plate: {summary['build_time_h']:.3f} h predicted (one after another: "
                       f"{summary['sequential_build_time_h']:.3f} h), dwell {summary['total_idt_min']:.1f} min, "
-                      f"scan order {','.join(summary['order'])}; {summary['evaluated']} candidates evaluated "
+                      f"scan order {','.join(summary['order'])}{_orders_compared(summary['orders'])}; "
+                      f"{summary['evaluated']} candidates evaluated "
                       f"({summary['where']}), {summary['cached']} cached, {summary['seconds']:.1f} s")
         if summary["plan_status"] == "misses":
             console.print(f"warning: {_layout_misses(summary)}", style="yellow")
         console.print(f"workspace ready: {summary['layers_csv']}; next: planner optimize --work {work} "
                       f"--order {','.join(summary['order'])}")
     _emit(as_json, summary)
+
+
+def _orders_compared(orders: list[dict]) -> str:
+    """' (of N scan orders ranked by the switched rule on the model, K planned)', or '' for one."""
+    if len(orders) < 2:
+        return ""
+    planned = sum(o["planned"] for o in orders)
+    return f" (of {len(orders)} scan orders ranked by the switched rule on the model, {planned} planned)"
 
 
 @app.command("fit")

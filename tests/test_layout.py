@@ -153,6 +153,44 @@ def serial(tmp_path_factory):
     return tmp, parts, work, json.loads(res.output.splitlines()[-1])
 
 
+def test_the_scan_order_that_lets_the_hot_part_cool_longest_ranks_first(tmp_path):
+    """A solid block (it needs dwell to reach 300 C) and a thin ring on one plate: scanned first,
+    the block cools while the ring is exposed, so under the switched rule the plate needs less
+    dwell and builds sooner than with the block last, and the layout ranks that order first.
+    With three parts every order is compared, the heuristic ones listed first."""
+    from dataclasses import replace
+
+    from planner.artefacts.layers import LayerTable
+    from planner.config import load_config
+    from planner.layout import stage
+    from planner.ocp.stage import options_from_config, rule_table
+    from planner.thermal.modelfile import load_model
+
+    block, ring = tmp_path / "block.stl", tmp_path / "ring.stl"
+    trimesh.creation.box((12.0, 12.0, 4.0)).apply_translation((-25, 0, 2)).export(block)
+    trimesh.creation.annulus(r_min=14.0, r_max=15.0, height=4.0).apply_translation((20, 0, 2)).export(ring)
+    work = _workspace(tmp_path / "w")
+    res = runner.invoke(app, ["slice", str(block), str(ring), "--work", str(work)])
+    assert res.exit_code == 0, res.output
+    table = LayerTable.from_csv(work / "layers.csv")
+    cfg, _ = load_config(work)
+    model = load_model(work)
+    opts = options_from_config(cfg, {"": 573.15})
+    first = rule_table(table, model, cfg, replace(opts, order=("block", "ring")))
+    last = rule_table(table, model, cfg, replace(opts, order=("ring", "block")))
+    assert first["total_idt_min"] > 1.0
+    assert first["total_idt_min"] < last["total_idt_min"] and first["build_time_h"] < last["build_time_h"]
+    ranked, rule = stage._ranked_orders([("ring", "block"), ("block", "ring")], table, cfg, model, opts)
+    assert ranked == [("block", "ring"), ("ring", "block")] and rule == [first, last]
+
+    chosen = {"pin": 0, "slab": 0, "peg": 0}
+    rows = [{"part": p, "candidate": 0, "total_idt_min": d} for p, d in (("pin", 3.0), ("slab", 0.0), ("peg", 1.0))]
+    orders = stage._orders(["slab", "peg", "pin"], rows, chosen)
+    # most dwell first, then last (here also as given), then the other permutations
+    assert orders[:2] == [("pin", "peg", "slab"), ("slab", "peg", "pin")]
+    assert len(orders) == len(set(orders)) == 6
+
+
 def _rows(work):
     with open(work / "layout.csv", newline="") as fh:
         return list(csv.DictReader(fh))
@@ -191,7 +229,11 @@ def test_every_candidate_is_ranked_and_the_chosen_plate_is_laid_out(serial):
     assert res.exit_code == 0, res.output
     plan = json.loads(res.output.splitlines()[-1])
     assert np.isclose(plan["build_time_h"], s["build_time_h"], rtol=1e-3)
-    assert s["build_time_h"] == min(o["build_time_h"] for o in s["orders"])
+    assert s["build_time_h"] == min(o["build_time_h"] for o in s["orders"] if o["planned"])
+    # both scan orders are ranked by the switched rule on the model, both planned
+    assert sorted(tuple(o["order"]) for o in s["orders"]) == [("box", "cup"), ("cup", "box")]
+    rule = [o["rule_build_time_h"] for o in s["orders"]]
+    assert rule == sorted(rule) and all(o["planned"] for o in s["orders"])
 
 
 @pytest.mark.slow
@@ -226,7 +268,7 @@ def test_a_rerun_evaluates_nothing_and_writes_the_same_layout(serial):
     again = json.loads(res.output.splitlines()[-1])
     assert again["cached"] == 8 and again["evaluated"] == 0
     # the plate's plans in each scan order are cached too
-    assert len(list((work / "layout-cache").glob("plate-*.json"))) == len(s["orders"]) >= 2
+    assert len(list((work / "layout-cache").glob("plate-*.json"))) == sum(o["planned"] for o in s["orders"]) == 2
     assert (work / "layout.csv").read_bytes() == before
 
 

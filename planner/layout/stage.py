@@ -9,8 +9,10 @@ sliced workspace out (docs/layout.md).
 2. Ranking: per part by the predicted build time alone (exposure + recoat + planned dwell), then
    the support volume; the Pareto front of the two is marked.
 3. The plate: each part's first-ranked candidate placed (:mod:`planner.layout.placement`; if
-   they do not fit, each part's smallest footprint), sliced together and planned in a few scan
-   orders (the parts that dwell most alone first, last, and as given), the shortest build kept.
+   they do not fit, each part's smallest footprint) and sliced together. Its scan orders (every
+   permutation of up to MAX_PERMUTED_PARTS parts; else the parts that dwell most alone first,
+   last, and as given) are ranked by Algorithm 1's switched rule run on the model, the first
+   ORDERS_PLANNED of them planned by the NLP, and the shortest planned build kept.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from planner.config import Config
 from planner.errors import PlannerError
 from planner.layout.candidate import FIGURES, CandidateSpec, evaluate
 from planner.layout.orientations import Orientation, candidate_orientations, read_rotations
-from planner.ocp.stage import OptimizeOptions, plan_table
+from planner.ocp.stage import OptimizeOptions, plan_table, rule_table
 from planner.tasks import Executor, Task, TaskFailure
 from planner.thermal.modelfile import ModelFile
 from planner.workspace import Workspace, csv_text, sha256_bytes, shown_path, sidecar, write_artefact, write_text_atomic
@@ -36,6 +38,11 @@ LAYOUT_CSV = "layout.csv"
 CACHE_DIR = "layout-cache"
 STL_DIR = "layout"
 EXIT_TASK_FAILED = 5
+# Scan orders: every permutation is ranked by the switched rule on the model while there are at
+# most this many parts (5! = 120 simulations of a few hundredths of a second); the NLP plans the
+# first ORDERS_PLANNED of the ranking (one round on the default 2-worker cluster).
+MAX_PERMUTED_PARTS = 5
+ORDERS_PLANNED = 2
 COLUMNS = ("part", "candidate", "origin", "up_x", "up_y", "up_z", "status", "rank", "pareto", "chosen",
            *FIGURES, "message")
 
@@ -127,15 +134,17 @@ def _layout(paths, workspace, cfg, config_source, model, opts, lopts, progress, 
         chosen = _choose(ids, table, files, cfg.machine.plate_size_mm)
         places, chosen = _placed(ids, table, chosen, cfg, lopts)
         parts = _plate_parts(ids, specs, chosen, places, files, lopts, cfg)
-        orders = _orders(ids, table, chosen)
-        plate_results = _plan_orders(workspace, parts, orders, cfg, model, opts, executor, progress)
-    best = min(range(len(orders)), key=lambda k: (plate_results[k]["build_time_h"], k))
+        plate_table = _plate_table(parts, cfg)
+        orders, rule = _ranked_orders(_orders(ids, table, chosen), plate_table, cfg, model, opts)
+        planned = _plan_orders(workspace, plate_table, orders[:ORDERS_PLANNED], cfg, model, opts, executor, progress)
+        plate_results = planned + [None] * (len(orders) - len(planned))
+    best = min(range(len(planned)), key=lambda k: (planned[k]["build_time_h"], k))
     for row in table:
         row["chosen"] = row["candidate"] == chosen[row["part"]] if row["status"] == "ok" else False
 
     watch.check(watch.kept)
     written = _write(workspace, cfg, config_source, model, opts, lopts, ids, specs, table, chosen, places, parts,
-                     orders, plate_results, best, files, executor.describe(), len(specs) - len(todo),
+                     orders, rule, plate_results, best, files, executor.describe(), len(specs) - len(todo),
                      time.perf_counter() - t_start, notify)
     watch.check("layout.csv, layout.json, the turned STLs and layers.csv written whole before it")
     return written
@@ -259,12 +268,26 @@ def _plate_parts(ids, specs, chosen, places, files, lopts: LayoutOptions, cfg: C
 
 
 def _orders(ids, table, chosen) -> list[tuple[str, ...]]:
-    """Scan orders to try: the parts that dwell most alone first, then last, then as given."""
+    """Scan orders to compare: the parts that dwell most alone first, then last, then as given,
+    then (up to MAX_PERMUTED_PARTS parts) every other permutation."""
+    import itertools
+
     if len(ids) == 1:
         return [tuple(ids)]
     dwell = {p: _row(table, p, chosen[p])["total_idt_min"] for p in ids}
     first = tuple(sorted(ids, key=lambda p: (-dwell[p], ids.index(p))))
-    return list(dict.fromkeys([first, first[::-1], tuple(ids)]))
+    every = itertools.permutations(ids) if len(ids) <= MAX_PERMUTED_PARTS else ()
+    return list(dict.fromkeys([first, first[::-1], tuple(ids), *every]))
+
+
+def _ranked_orders(orders, table, cfg, model, opts) -> tuple[list[tuple[str, ...]], list[dict]]:
+    """The scan orders by the switched rule's build time on the model (ties: as listed), and
+    the rule's figures of each (:func:`planner.ocp.stage.rule_table`)."""
+    if len(orders) == 1:
+        return orders, [rule_table(table, model, cfg, replace(opts, order=orders[0]))]
+    rule = [rule_table(table, model, cfg, replace(opts, order=o)) for o in orders]
+    ranking = sorted(range(len(orders)), key=lambda k: (rule[k]["build_time_h"], k))
+    return [orders[k] for k in ranking], [rule[k] for k in ranking]
 
 
 def plan_order(table, model: ModelFile, cfg: Config, opts: OptimizeOptions) -> dict:
@@ -281,12 +304,15 @@ def _plate_key(table, model: ModelFile, cfg: Config, opts: OptimizeOptions) -> s
     return hashlib.sha256(body.encode()).hexdigest()
 
 
-def _plan_orders(workspace, parts, orders, cfg, model, opts, executor: Executor, progress) -> list[dict]:
+def _plate_table(parts, cfg: Config):
+    """The layer table of the placed parts sliced together."""
     from planner.slicing.slicer import slice_plate
 
-    plate = [v[0] for v in parts.values()]
     supports = {pid: v[3] for pid, v in parts.items() if v[3] is not None}
-    table = slice_plate(plate, cfg, supports).table
+    return slice_plate([v[0] for v in parts.values()], cfg, supports).table
+
+
+def _plan_orders(workspace, table, orders, cfg, model, opts, executor: Executor, progress) -> list[dict]:
     cache = workspace.path(CACHE_DIR)
     keys = [_plate_key(table, model, cfg, replace(opts, order=o)) for o in orders]
     out = [_cached(cache / f"plate-{k}.json") for k in keys]
@@ -308,7 +334,7 @@ def _plan_orders(workspace, parts, orders, cfg, model, opts, executor: Executor,
 
 
 def _write(workspace, cfg, config_source, model, opts, lopts, ids, specs, table, chosen, places, parts, orders,
-           plate_results, best, files, where, cached, seconds, notify) -> dict:
+           rule, plate_results, best, files, where, cached, seconds, notify) -> dict:
     import trimesh
 
     from planner.slicing.stage import PartSpec, run_slice
@@ -363,8 +389,12 @@ def _write(workspace, cfg, config_source, model, opts, lopts, ids, specs, table,
         "total_idt_min": plate["total_idt_min"], "energy_kj": plate["energy_kj"],
         "layers_outside_1pct": plate["layers_outside_1pct"], "plan_status": plate["plan_status"],
         "sequential_build_time_h": float(sum(p["build_time_alone_h"] for p in layout_parts)),
-        "orders": [{"order": list(o), "build_time_h": r["build_time_h"], "total_idt_min": r.get("total_idt_min"),
-                    **({"failed": r["failed"]} if "failed" in r else {})} for o, r in zip(orders, plate_results)],
+        "orders": [{"order": list(o), "planned": r is not None,
+                    "build_time_h": None if r is None else r["build_time_h"],
+                    "total_idt_min": None if r is None else r.get("total_idt_min"),
+                    "rule_build_time_h": q["build_time_h"], "rule_total_idt_min": q["total_idt_min"],
+                    **({"failed": r["failed"]} if r is not None and "failed" in r else {})}
+                   for o, r, q in zip(orders, plate_results, rule)],
         "parts": layout_parts, "layers_csv": sliced["layers_csv"], "seconds": seconds,
     }
     meta = sidecar("layout", units, columns={c: units[c] for c in COLUMNS}, config_source=config_source,

@@ -351,6 +351,24 @@ def plan_table(table: LayerTable, model: ModelFile, cfg: Config, opts: OptimizeO
     return out
 
 
+def rule_table(table: LayerTable, model: ModelFile, cfg: Config, opts: OptimizeOptions) -> dict:
+    """Algorithm 1's switched rule run on the planning model for the plate in the options' order
+    (no NLP): ``build_time_h`` [h] and ``total_idt_min`` [min] as :func:`plan_table` gives them
+    for a plan. A few hundredths of a second for a plate of 1000 layers, so many scan orders can
+    be compared on it."""
+    plate, data = checked_plate(table, model, cfg, opts)
+    if model.family == "stack":
+        ref = stack_plate(table, plate, data, model, cfg).switched(bounds_of(cfg, opts))
+        power, idt, ilt = ref.power_w.T, ref.idt_s, np.where(plate.active, ref.ilt_k.T, data.ilt0_k[0])
+    else:
+        rule = switched_rule(data.coefficients(model.constants), plate.active, data.ilt0_k, data.t_ref_k,
+                             opts.buffer_layers, cfg.process.power_min_w, cfg.process.power_max_w,
+                             cfg.process.power_nominal_w, opts.max_idt_s, opts.idt_only, opts.power_only)
+        power, idt, ilt = rule.power_w, rule.idt_s, rule.ilt_k
+    m = _metrics(plate, data, cfg, power, idt, ilt)
+    return {"build_time_h": m["build_time_h"], "total_idt_min": m["total_idt_min"]}
+
+
 def options_from_config(cfg: Config, t_ref_k: dict[str, float] | None = None, **changes) -> OptimizeOptions:
     """The options `planner optimize` runs with when given no flag (``t_ref_k`` and ``changes``
     replace fields)."""
