@@ -43,6 +43,11 @@ class RunContext:
     power_min_w: float
     power_max_w: float
     loops: dict[str, list[list[np.ndarray]]]  # per part, per layer: section loops [mm] (ROIs)
+    # What the planning model counts of the machine's time (planner.runtime.timing): each part's
+    # supports' scan per layer [s], the recoat [s] and the pause before a power change [s].
+    support_exposure_s: dict[str, np.ndarray] | None = None
+    recoat_s: float = float("nan")
+    controller_pause_s: float = float("nan")
 
 
 class Reader:

@@ -58,6 +58,9 @@ def _context(table: LayerTable, cfg: Config, t_ref_k: dict[str, float], loops) -
         power_min_w=cfg.process.power_min_w,
         power_max_w=cfg.process.power_max_w,
         loops=loops,
+        support_exposure_s={p: table.of_part(p).support_exposure_s for p in parts},
+        recoat_s=cfg.machine.recoat_s,
+        controller_pause_s=cfg.machine.controller_pause_s,
     )
 
 
@@ -565,6 +568,25 @@ def _say_unreadable(journal: Journal, reader: Reader, first: int, notify) -> Non
             notify(f"warning: {msg}")
 
 
+def _say_timing(journal: Journal, ctx: RunContext, first: int, notify):
+    """A journal warning (and a line) for each of this session's machine times (recoat, laser
+    time, power-change pause) that the config, and so the planning model, does not match;
+    returns the medians (planner.runtime.timing), None for too few layers."""
+    from planner.runtime.timing import machine_timing, table_laser_s, timing_warnings
+
+    layers = journal.layers()
+    if ctx.support_exposure_s is None or len(layers.get("layer", [])) == 0:
+        return None
+    laser = table_laser_s(ctx.exposure_s, ctx.support_exposure_s, max(ctx.n_layers.values()))
+    timing = machine_timing(layers, laser, first)
+    if timing is None:
+        return None
+    for msg in timing_warnings(timing, ctx.recoat_s, ctx.controller_pause_s):
+        journal.event(journal.last_layer(), None, "warning", msg)
+        notify(f"warning: {msg}")
+    return timing
+
+
 def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, first: int, pending, opts: RunOptions,
            progress, notify, loss: CameraLoss | None = None) -> dict:
     stop_after = None if opts.max_layers is None else opts.max_layers
@@ -599,6 +621,7 @@ def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, f
         finally:
             machine.stop()
     _say_unreadable(journal, reader, first, notify)
+    timing = _say_timing(journal, ctx, first, notify)
     metrics = run_metrics(journal)
     for part, pm in metrics["parts"].items():
         if pm.get("max_ilt_k") is None and journal.last_layer() > 0:
@@ -615,6 +638,9 @@ def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, f
             notify(f"note: MPC: the feedback law heated {n} of the {heating} heating layers of part {part}: the "
                    f"model's one-step error was above --mpc-max-offset {meta['mpc'].get('mpc_max_offset_k')} K there")
     extra = {"mpc_law_layers": {p: n for p, (n, _) in law.items()}} if law else {}
+    if timing is not None:
+        extra["machine_timing"] = {"layers": timing.layers, "recoat_s": timing.recoat_s,
+                                   "laser_time_ratio": timing.laser_ratio, "power_change_pause_s": timing.pause_s}
     if not finished and stop.signum is not None:
         extra["stopped_by"] = signal.Signals(stop.signum).name
     return {"run": meta["run"], "journal": str(journal.path), "mode": meta["mode"], "finished": finished,

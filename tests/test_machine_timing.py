@@ -1,0 +1,90 @@
+"""The machine's own times against what the planning model counts (planner.runtime.timing)."""
+
+import numpy as np
+import pytest
+
+from planner.config import Config
+from planner.runtime.journal import Journal
+from planner.runtime.stage import RunOptions, start_run
+from planner.runtime.timing import MIN_LAYERS, machine_timing, table_laser_s, timing_warnings
+
+
+def _layers(t_laser, recoat, dwell, pause, changed, first_layer=1):
+    """Journal columns of layers built back to back: laser, recoat, dwell, then the pause before
+    the next layer where its power changes."""
+    n = len(t_laser)
+    cols = {k: np.zeros(n) for k in ("t_start_s", "t_exposed_s", "t_recoated_s", "t_end_s")}
+    t = 0.0
+    for i in range(n):
+        t += pause if changed[i] else 0.0
+        cols["t_start_s"][i] = t
+        t += t_laser[i]
+        cols["t_exposed_s"][i] = t
+        t += recoat[i]
+        cols["t_recoated_s"][i] = t
+        t += dwell[i]
+        cols["t_end_s"][i] = t
+    cols["layer"] = np.arange(first_layer, first_layer + n)
+    cols["power_changed"] = np.asarray(changed, int)
+    return cols
+
+
+def test_the_medians_are_the_machines_times():
+    table = np.array([2.0, 2.0, 4.0, 4.0, 0.05, 3.0, 3.0])  # one layer too short to time
+    laser = table * 1.2
+    laser[4] = 1.0
+    recoat = np.array([8.0, 8.0, 8.1, 7.9, 8.0, 30.0, 8.0])  # one slow recoat: the median holds
+    changed = [False, True, False, True, False, True, False]
+    cols = _layers(laser, recoat, np.full(7, 5.0), 3.0, changed)
+    t = machine_timing(cols, table)
+    assert t.layers == 7 and t.recoat_s == 8.0 and t.pause_s == pytest.approx(3.0) and t.pause_layers == 3
+    assert t.laser_ratio == pytest.approx(1.2)  # the 0.05 s layer (ratio 20) left out
+    lines = timing_warnings(t, recoat_s=10.5, controller_pause_s=2.0)
+    assert len(lines) == 3
+    assert lines[0].startswith("the machine's recoat took 8.00 s (median of 7 layers) where machine.recoat_s is 10.5 s")
+    assert "x1.200 the layer table's laser time" in lines[1]
+    assert lines[2].startswith("the machine paused 3.00 s before a layer whose power changed (median of 3 layers)")
+    # the config's own times, within the tolerances: nothing to say
+    assert timing_warnings(t, recoat_s=8.2, controller_pause_s=3.2) == [lines[1]]
+
+
+def test_a_resumed_session_times_only_its_own_layers():
+    cols = _layers(np.full(12, 2.0), np.r_[np.full(6, 10.5), np.full(6, 8.0)], np.full(12, 1.0), 2.0,
+                   [True] * 12)
+    t = machine_timing(cols, np.full(12, 2.0), first=7)
+    assert t.layers == 6 and t.recoat_s == 8.0 and t.pause_layers == 5  # layer 7's gap spans the sessions
+    assert machine_timing(cols, np.full(12, 2.0), first=12 - MIN_LAYERS + 2) is None
+
+
+def test_the_table_laser_time_is_every_parts_exposure_and_supports():
+    got = table_laser_s({"a": np.array([1.0, 2.0, 3.0]), "b": np.array([0.5])}, {"a": np.array([0.1, 0.0, 0.0])}, 3)
+    assert np.allclose(got, [1.6, 2.0, 3.0])
+
+
+def test_a_machine_that_recoats_faster_than_the_config_says_so(tmp_path, examples_dir):
+    """Through the protocol, the reference server with its own config (recoat 7.5 s): the run's
+    summary has the machine's medians and the journal and terminal a warning naming the key."""
+    import shlex
+    import sys
+
+    from typer.testing import CliRunner
+
+    from planner.cli import app
+    from planner.workspace import Workspace
+
+    res = CliRunner().invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    machine_cfg = tmp_path / "machine.toml"
+    machine_cfg.write_text("[machine]\nrecoat_s = 7.5\n")
+    argv = [sys.executable, "-m", "planner.cli", "machine", "virtual", "--stdio", "--work", str(tmp_path),
+            "--config", str(machine_cfg)]
+    lines = []
+    s = start_run(Workspace(tmp_path), Config(), "defaults",
+                  RunOptions("static-idt", static_idt_s=1.0, run_id="fast", max_layers=12,
+                             machine="exec:" + shlex.join(argv)), notify=lines.append)
+    assert s["machine_timing"]["recoat_s"] == pytest.approx(7.5)
+    assert s["machine_timing"]["laser_time_ratio"] == pytest.approx(1.0)
+    expected = "warning: the machine's recoat took 7.50 s (median of 12 layers) where machine.recoat_s is 10.5 s"
+    assert any(line.startswith(expected) for line in lines), lines
+    with Journal(tmp_path / "runs" / "fast" / "journal.sqlite") as j:
+        assert any("machine.recoat_s" in e[3] for e in j.dump()["events"])
