@@ -5,7 +5,7 @@ import pytest
 
 from planner.config import Config
 from planner.runtime.journal import Journal
-from planner.runtime.stage import RunOptions, start_run
+from planner.runtime.stage import RunOptions, resume_run, start_run
 from planner.runtime.timing import MIN_LAYERS, machine_timing, table_laser_s, timing_warnings
 
 
@@ -86,5 +86,59 @@ def test_a_machine_that_recoats_faster_than_the_config_says_so(tmp_path, example
     assert s["machine_timing"]["laser_time_ratio"] == pytest.approx(1.0)
     expected = "warning: the machine's recoat took 7.50 s (median of 12 layers) where machine.recoat_s is 10.5 s"
     assert any(line.startswith(expected) for line in lines), lines
+    # a session that stops says it; the journal gets it once the run finishes, over all its layers
     with Journal(tmp_path / "runs" / "fast" / "journal.sqlite") as j:
-        assert any("machine.recoat_s" in e[3] for e in j.dump()["events"])
+        assert not any("machine.recoat_s" in e[3] for e in j.dump()["events"])
+    lines.clear()
+    s = resume_run(Workspace(tmp_path), Config(), "fast", notify=lines.append, config_source="defaults")
+    assert s["finished"] and s["machine_timing"]["layers"] == 333
+    with Journal(tmp_path / "runs" / "fast" / "journal.sqlite") as j:
+        said = [e for e in j.dump()["events"] if "machine.recoat_s" in e[3]]
+    assert len(said) == 1 and "(median of 333 layers)" in said[0][3]
+
+
+@pytest.mark.parametrize("virtual, warned", [({}, False),
+                                             ({"absorptivity": 0.464, "powder_diffusivity_m2_per_s": 9e-07}, True)])
+def test_a_build_the_planning_model_mispredicts_says_so_in_numbers(tmp_path, examples_dir, virtual, warned):
+    """The shipped model predicts the pyramid's static build on the nominal virtual machine within
+    ~1 %; on one with another powder and absorptivity (docs/model-transfer.md, table 4) it is
+    several % off. The run's summary scores the model's forward prediction of the build itself
+    (after the buffer, with the build's own power and dwell), the same as `planner predict`
+    against the exported log, and warns above 2 %."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from planner.cli import app
+
+    runner = CliRunner()
+    if virtual:
+        (tmp_path / "config.toml").write_text("[virtual]\n" + "".join(f"{k} = {v!r}\n" for k, v in virtual.items()))
+    res = runner.invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["run", "--static-idt", "15", "--work", str(tmp_path), "--id", "s"])
+    assert res.exit_code == 0, res.output
+    text = " ".join(res.output.split())
+    with Journal(tmp_path / "runs" / "s" / "journal.sqlite") as j:
+        events = [e[3] for e in j.dump()["events"] if "planning model" in e[3]]
+    assert bool(events) == warned and ("warning: the planning model" in text) == warned
+    # the same score from the exported log and `planner predict`
+    res = runner.invoke(app, ["export", "s", "--work", str(tmp_path), "--json"])
+    log = json.loads(res.output.splitlines()[-1])["build_log"]
+    res = runner.invoke(app, ["predict", "--power", "150", "--idt", "15", "--t-ref", "620C", "--work", str(tmp_path),
+                              "--json"])
+    assert res.exit_code == 0, res.output
+    pred = json.loads(res.output.splitlines()[-1])["prediction_csv"]
+    import csv
+
+    with open(log) as fh:
+        measured = {(r["part"], int(r["layer"])): float(r["ilt_k"]) for r in csv.DictReader(fh) if r["ilt_k"]}
+    with open(pred) as fh:
+        predicted = {(r["part"], int(r["layer"])): float(r["ilt_k"]) for r in csv.DictReader(fh)}
+    keys = [k for k in measured if k[1] > 100]
+    mape = 100 * np.mean([abs(predicted[k] - measured[k]) / measured[k] for k in keys])
+    if warned:
+        assert f"predicts part inverted_pyramid's ILT in this build {mape:.1f} % off" in text
+        assert mape > 2.0
+    else:
+        assert mape < 2.0

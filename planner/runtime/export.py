@@ -90,26 +90,41 @@ def _ids(base: Path) -> list[str]:
     return sorted(p.name for p in base.iterdir() if (p / "journal.sqlite").is_file())
 
 
-def build_log_text(journal: Journal) -> str:
-    from planner.workspace import csv_text
-
+def build_log_columns(journal: Journal) -> dict[str, list]:
+    """The run's build log (docs/build-log.md) as columns, one row per part and layer."""
     pl = journal.part_layers()
     layers = journal.layers()
     if len(pl.get("layer", [])) == 0:
         raise PlannerError(f"{journal.path}: the run has no finished layer yet")
     idt_of_layer = dict(zip(layers["layer"].astype(int).tolist(), layers["idt_s"].tolist()))
     layer = pl["layer"].astype(int)
-    cols = {
+    return {
         "part": [str(p) for p in pl["part"]],
         "layer": layer.tolist(),
         "power_w": pl["power_w"].tolist(),
         "idt_s": [idt_of_layer[k] for k in layer.tolist()],
-        "ilt_k": pl["ilt_k"].tolist(),
+        "ilt_k": [float("nan") if v is None else float(v) for v in pl["ilt_k"].tolist()],
         "exposure_s": pl["exposure_s"].tolist(),
-        "pre_idt_k": pl["pre_idt_k"].tolist(),
+        "pre_idt_k": [float("nan") if v is None else float(v) for v in pl["pre_idt_k"].tolist()],
         "mode": [str(m) for m in pl["mode"]],
     }
-    text = csv_text(cols, {"power_w": ".4f", "idt_s": ".4f", "ilt_k": ".4f", "exposure_s": ".6f", "pre_idt_k": ".4f"})
+
+
+def build_log(journal: Journal):
+    """The run's build log as a :class:`planner.artefacts.buildlog.BuildLog` (what `planner fit`
+    reads from the exported file)."""
+    from planner.artefacts.buildlog import BuildLog
+
+    c = build_log_columns(journal)
+    return BuildLog.from_arrays(c["part"], c["layer"], c["power_w"], c["idt_s"], c["ilt_k"], c["exposure_s"],
+                                c["pre_idt_k"], c["mode"], source=f"the journal of run {journal.meta().get('run')}")
+
+
+def build_log_text(journal: Journal) -> str:
+    from planner.workspace import csv_text
+
+    text = csv_text(build_log_columns(journal),
+                    {"power_w": ".4f", "idt_s": ".4f", "ilt_k": ".4f", "exposure_s": ".6f", "pre_idt_k": ".4f"})
     return text.replace(",nan", ",")  # unmeasured temperatures stay empty
 
 

@@ -23,7 +23,7 @@ from planner.runtime.options import PLAN_MODES, MpcOptions, RunOptions
 from planner.runtime.policy import Policy
 from planner.runtime.blind import CameraLoss, CameraLost
 from planner.runtime.run import GracefulStop, Reader, RunContext, StopRequested, run_layers
-from planner.workspace import Workspace, sha256_file
+from planner.workspace import Workspace, sha256_file, shown_path
 
 def _loops(workspace: Workspace, cfg: Config) -> dict[str, list[list[np.ndarray]]]:
     from planner.slicing.stage import reslice_from_sidecar
@@ -211,8 +211,9 @@ def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOp
                 first, _ = _snap_and_read(machine, reader, 1, LayerRecord(0, "", 0.0), 0, ctx.snapshot_s)
             except MachineError as exc:
                 _machine_failed(machine, journal, run_id, exc)
-            return _drive(machine, policy, journal, ctx, reader, 1, first, opts, progress, notify,
-                          _camera_loss(opts, cfg, policy))
+            summary = _drive(machine, policy, journal, ctx, reader, 1, first, opts, progress, notify,
+                             _camera_loss(opts, cfg, policy))
+            return _checked(summary, journal, ctx, table, workspace, cfg, 1, notify)
         finally:
             machine.stop()
             journal.close()
@@ -487,7 +488,8 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
         notify(f"resuming run {meta['run']} after layer {last}")
         journal.event(last, machine.now_s(), "info", f"resumed after layer {last}")
         reader = Reader(ctx, cfg.camera)
-        return _drive(machine, policy, journal, ctx, reader, last + 1, pending, opts, progress, notify, loss)
+        summary = _drive(machine, policy, journal, ctx, reader, last + 1, pending, opts, progress, notify, loss)
+        return _checked(summary, journal, ctx, table, workspace, cfg, last + 1, notify)
     finally:
         if "machine" in locals():
             machine.stop()
@@ -568,23 +570,78 @@ def _say_unreadable(journal: Journal, reader: Reader, first: int, notify) -> Non
             notify(f"warning: {msg}")
 
 
-def _say_timing(journal: Journal, ctx: RunContext, first: int, notify):
-    """A journal warning (and a line) for each of this session's machine times (recoat, laser
-    time, power-change pause) that the config, and so the planning model, does not match;
-    returns the medians (planner.runtime.timing), None for too few layers."""
+def _checked(summary: dict, journal: Journal, ctx: RunContext, table: LayerTable, workspace: Workspace, cfg: Config,
+             first: int, notify) -> dict:
+    """The run's summary with what the machine showed of the planning model's assumptions: its
+    own times (recoat, laser time, power-change pause) against the config's, and the model's
+    forward prediction of the build against its camera. Each one that is off is a warning: in the
+    journal (over the whole run) when the run finished, on the terminal (over this session's
+    layers for the times) when it stopped, so that a resumed run journals what an uninterrupted
+    one does."""
     from planner.runtime.timing import machine_timing, table_laser_s, timing_warnings
 
-    layers = journal.layers()
-    if ctx.support_exposure_s is None or len(layers.get("layer", [])) == 0:
-        return None
-    laser = table_laser_s(ctx.exposure_s, ctx.support_exposure_s, max(ctx.n_layers.values()))
-    timing = machine_timing(layers, laser, first)
-    if timing is None:
-        return None
-    for msg in timing_warnings(timing, ctx.recoat_s, ctx.controller_pause_s):
-        journal.event(journal.last_layer(), None, "warning", msg)
+    finished = summary["finished"]
+
+    def say(msg: str) -> None:
+        if finished:
+            journal.event(journal.last_layer(), None, "warning", msg)
         notify(f"warning: {msg}")
-    return timing
+
+    laser = table_laser_s(ctx.exposure_s, ctx.support_exposure_s or {}, max(ctx.n_layers.values()))
+    timing = machine_timing(journal.layers(), laser, 1 if finished else first)
+    if timing is not None:
+        for msg in timing_warnings(timing, ctx.recoat_s, ctx.controller_pause_s):
+            say(msg)
+        summary["machine_timing"] = {"layers": timing.layers, "recoat_s": timing.recoat_s,
+                                     "laser_time_ratio": timing.laser_ratio, "power_change_pause_s": timing.pause_s}
+    if finished:
+        check = _model_check(journal, table, workspace, cfg)
+        if check is not None:
+            summary["model_check"] = check
+            for msg in _model_warnings(check):
+                say(msg)
+    return summary
+
+
+# The planning model's forward prediction of a finished build, after its buffer, farther than this
+# from the camera (MAPE, kelvin) is worth a warning: the model was fitted on another machine, and
+# its plans will miss the 1 % band here (issue 14's limit on the machine it was fitted on;
+# docs/model-transfer.md has what it reaches there).
+MODEL_CHECK_MAPE_PCT = 2.0
+
+
+def _model_check(journal: Journal, table: LayerTable, workspace: Workspace, cfg: Config) -> dict | None:
+    """The workspace's planning model (what `planner optimize` plans with) predicting this build
+    from its first layer with the build's own power and dwell, scored after the buffer layers:
+    {"model", "after_layer", "parts": {part: {layers, mape_pct, max_error_k, bias_k}}}; None
+    for a lumped model or a build without readings after its buffer."""
+    from planner.runtime.export import build_log
+    from planner.thermal.modelfile import load_model
+    from planner.thermal.stackfit import forward_errors
+
+    model = load_model(workspace.root)
+    if model.family != "stack" or model.stack is None:
+        return None
+    buffer = journal.meta().get("buffer_layers")
+    after = int(buffer if buffer is not None else cfg.controller.buffer_layers)
+    parts = forward_errors(build_log(journal), table, model.stack, model.constants, cfg.machine.controller_pause_s,
+                           after)
+    parts = {p: e for p, e in parts.items() if e["layers"] > 0}
+    if not parts:
+        return None
+    return {"model": shown_path(model.source, workspace.root), "after_layer": after, "parts": parts}
+
+
+def _model_warnings(check: dict) -> list[str]:
+    out = []
+    for part, e in check["parts"].items():
+        if e["mape_pct"] > MODEL_CHECK_MAPE_PCT:
+            out.append(f"the planning model ({check['model']}) predicts part {part}'s ILT in this build "
+                       f"{e['mape_pct']:.1f} % off (MAPE over its {e['layers']} layers after layer {check['after_layer']}, "
+                       f"max {e['max_error_k']:.0f} K, mean {e['bias_k']:+.0f} K; with the build's own power and dwell): "
+                       "plans from it will miss T_ref on this machine; fit one on this machine's calibration build "
+                       "(planner export, planner fit; docs/calibration.md)")
+    return out
 
 
 def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, first: int, pending, opts: RunOptions,
@@ -621,7 +678,6 @@ def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, f
         finally:
             machine.stop()
     _say_unreadable(journal, reader, first, notify)
-    timing = _say_timing(journal, ctx, first, notify)
     metrics = run_metrics(journal)
     for part, pm in metrics["parts"].items():
         if pm.get("max_ilt_k") is None and journal.last_layer() > 0:
@@ -638,9 +694,6 @@ def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, f
             notify(f"note: MPC: the feedback law heated {n} of the {heating} heating layers of part {part}: the "
                    f"model's one-step error was above --mpc-max-offset {meta['mpc'].get('mpc_max_offset_k')} K there")
     extra = {"mpc_law_layers": {p: n for p, (n, _) in law.items()}} if law else {}
-    if timing is not None:
-        extra["machine_timing"] = {"layers": timing.layers, "recoat_s": timing.recoat_s,
-                                   "laser_time_ratio": timing.laser_ratio, "power_change_pause_s": timing.pause_s}
     if not finished and stop.signum is not None:
         extra["stopped_by"] = signal.Signals(stop.signum).name
     return {"run": meta["run"], "journal": str(journal.path), "mode": meta["mode"], "finished": finished,

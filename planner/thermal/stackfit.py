@@ -267,11 +267,31 @@ def log_stats(label: str, run: PartRun, pred: np.ndarray, layers=None) -> LogSta
     inside = run.in_range(layers)
 
     def mape(m):
-        m = m & ok
-        return float(100.0 * np.mean(np.abs(pred[m] - run.ilt_k[m]) / run.ilt_k[m])) if m.any() else math.nan
+        return _errors(run, pred, m)["mape_pct"]
 
-    err = pred[ok] - run.ilt_k[ok]
-    return LogStats(label, run.log, run.part, len(run.layer), int(ok.sum()), mape(np.ones_like(ok)), mape(inside),
+    e = _errors(run, pred, np.ones_like(ok))
+    return LogStats(label, run.log, run.part, len(run.layer), int(ok.sum()), e["mape_pct"], mape(inside),
                     mape(~inside) if layers is not None else math.nan,
-                    mape(run.layer >= layers[0]) if layers is not None else math.nan,
-                    float(np.max(np.abs(err))) if err.size else math.nan, float(np.mean(err)) if err.size else math.nan)
+                    mape(run.layer >= layers[0]) if layers is not None else math.nan, e["max_error_k"], e["bias_k"])
+
+
+def _errors(run: PartRun, pred: np.ndarray, mask: np.ndarray) -> dict:
+    """A prediction's errors against the readings on the layers of ``mask`` that were read:
+    their count, MAPE [%], largest |error| [K] and mean error (bias) [K], NaN without any."""
+    m = mask & np.isfinite(run.ilt_k) & np.isfinite(pred)
+    err = pred[m] - run.ilt_k[m]
+    if not err.size:
+        return {"layers": 0, "mape_pct": math.nan, "max_error_k": math.nan, "bias_k": math.nan}
+    return {"layers": int(m.sum()), "mape_pct": float(100.0 * np.mean(np.abs(err) / run.ilt_k[m])),
+            "max_error_k": float(np.max(np.abs(err))), "bias_k": float(np.mean(err))}
+
+
+def forward_errors(log: BuildLog, table, model: st.StackModel, mat: ThermalConstants, pause_s: float,
+                   after_layer: int) -> dict[str, dict]:
+    """How far the model's forward prediction of a build (each part from its first layer, with
+    the build's own power and dwell) is from its camera, per part, over the layers after
+    ``after_layer``: {part: {layers, mape_pct, max_error_k, bias_k}} (:func:`_errors`)."""
+    out = {}
+    for run in part_runs(log, table, mat, pause_s=pause_s):
+        out[run.part] = _errors(run, forward(run, model, mat).ilt_k[:, 0], run.layer > after_layer)
+    return out
