@@ -142,3 +142,55 @@ def test_a_build_the_planning_model_mispredicts_says_so_in_numbers(tmp_path, exa
         assert mape > 2.0
     else:
         assert mape < 2.0
+
+
+def test_a_camera_that_does_not_see_the_part_where_the_planner_looks_says_so(tmp_path, examples_dir):
+    """The machine's camera aimed 40 mm off where the planner's config says (a bridge that got
+    the geometry wrong): the pyramid's region of interest reads powder, which looks like a cold
+    part. The run says the part reads no warmer than the bed; with the geometry right it reads
+    hundreds of kelvin above it."""
+    import shlex
+    import sys
+
+    from typer.testing import CliRunner
+
+    from planner.cli import app
+    from planner.workspace import Workspace
+
+    res = CliRunner().invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    for aim, warned in ((40.0, True), (0.0, False)):
+        machine_cfg = tmp_path / "machine.toml"
+        machine_cfg.write_text(f"[camera]\naim_x_mm = {aim}\n")
+        argv = [sys.executable, "-m", "planner.cli", "machine", "virtual", "--stdio", "--work", str(tmp_path),
+                "--config", str(machine_cfg)]
+        lines = []
+        s = start_run(Workspace(tmp_path), Config(), "defaults",
+                      RunOptions("static-idt", static_idt_s=1.0, run_id=f"aim{aim:g}", max_layers=115,
+                                 machine="exec:" + shlex.join(argv)), notify=lines.append)
+        above = s["camera_above_bed_k"]["inverted_pyramid"]
+        said = [ln for ln in lines if "reads no warmer than the powder bed" in ln]
+        if warned:
+            assert abs(above) < 20.0 and len(said) == 1, (above, lines)
+            assert "over 15 layers after layer 100" in said[0] and "camera.homography" in said[0]
+        else:
+            assert above > 200.0 and not said, (above, lines)
+
+
+def test_the_bed_level_is_the_median_outside_the_parts_boxes():
+    from planner.runtime import camera as cam
+
+    p = cam.CameraParams()
+    calib = cam.calibration(p, "powder")
+    frame = np.full((p.height_px, p.width_px), 500.0, dtype=np.float32)
+    frame[:, 201:] = 700.0  # a hot part over 60 % of the frame, inside its box
+    frame[:8, :100] = np.nan  # NaN and out-of-range pixels are not the bed
+    frame[8:300, :4] = p.range_max_k
+
+    class Box:
+        box = (0, p.height_px, 201, p.width_px)
+
+    assert cam.bed_level_k(frame, [Box()], calib, p) == pytest.approx(float(calib.true_k(500.0)))
+    # counted, the part's pixels would be the median
+    assert cam.bed_level_k(frame, [], calib, p) == pytest.approx(float(calib.true_k(700.0)))
+    assert cam.bed_level_k(None, [Box()], calib, p) is None

@@ -61,6 +61,9 @@ class Reader:
         self.calib = cam.calibration(params, "powder")
         self._layer = -1
         self._rois: tuple = ()
+        # Per part, (layer, ILT - the bed's level [K]) of the layer's first reading this session.
+        self.above_bed: dict[str, list[tuple[int, float]]] = {p: [] for p in ctx.parts}
+        self._bed_layer = -1
 
     def rois(self, layer: int):
         """(ROIs that can be read, {part: why not} for the others) of the layer's sections."""
@@ -82,6 +85,13 @@ class Reader:
                            request_time_s=request_s, dropped_why=snap.dropped_why) if rois else {}
         for p, why in unreadable.items():
             out[p] = cam.Reading(p, None, 0, 0, fault=cam.FEW_PIXELS, reason=why)
+        if layer != self._bed_layer and any(r.ok for r in out.values()):
+            bed = cam.bed_level_k(snap.frame, rois, self.calib, self.params)
+            if bed is not None:
+                self._bed_layer = layer
+                for p, r in out.items():
+                    if r.ok:
+                        self.above_bed[p].append((layer, r.ilt_k - bed))
         return out
 
 

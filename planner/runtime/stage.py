@@ -213,7 +213,7 @@ def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOp
                 _machine_failed(machine, journal, run_id, exc)
             summary = _drive(machine, policy, journal, ctx, reader, 1, first, opts, progress, notify,
                              _camera_loss(opts, cfg, policy))
-            return _checked(summary, journal, ctx, table, workspace, cfg, 1, notify)
+            return _checked(summary, journal, ctx, table, workspace, cfg, 1, notify, reader)
         finally:
             machine.stop()
             journal.close()
@@ -489,7 +489,7 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
         journal.event(last, machine.now_s(), "info", f"resumed after layer {last}")
         reader = Reader(ctx, cfg.camera)
         summary = _drive(machine, policy, journal, ctx, reader, last + 1, pending, opts, progress, notify, loss)
-        return _checked(summary, journal, ctx, table, workspace, cfg, last + 1, notify)
+        return _checked(summary, journal, ctx, table, workspace, cfg, last + 1, notify, reader)
     finally:
         if "machine" in locals():
             machine.stop()
@@ -571,7 +571,7 @@ def _say_unreadable(journal: Journal, reader: Reader, first: int, notify) -> Non
 
 
 def _checked(summary: dict, journal: Journal, ctx: RunContext, table: LayerTable, workspace: Workspace, cfg: Config,
-             first: int, notify) -> dict:
+             first: int, notify, reader: Reader | None = None) -> dict:
     """The run's summary with what the machine showed of the planning model's assumptions: its
     own times (recoat, laser time, power-change pause) against the config's, and the model's
     forward prediction of the build against its camera. Each one that is off is a warning: in the
@@ -594,13 +594,43 @@ def _checked(summary: dict, journal: Journal, ctx: RunContext, table: LayerTable
             say(msg)
         summary["machine_timing"] = {"layers": timing.layers, "recoat_s": timing.recoat_s,
                                      "laser_time_ratio": timing.laser_ratio, "power_change_pause_s": timing.pause_s}
+    buffer = journal.meta().get("buffer_layers")
+    after = int(buffer if buffer is not None else cfg.controller.buffer_layers)
+    above = _above_bed(reader, after) if reader is not None else {}
+    if above:
+        summary["camera_above_bed_k"] = {p: a["median_k"] for p, a in above.items()}
+        for part, a in above.items():
+            if a["median_k"] < CAMERA_ABOVE_BED_MIN_K:
+                say(f"camera: part {part} reads no warmer than the powder bed around it (its ILT {a['median_k']:+.0f} K "
+                    f"from the bed's median, over {a['layers']} layers after layer {after}{'' if finished or first == 1 else ' of this session'}): "
+                    "its region of interest may not be on the part; check the camera's geometry "
+                    "(camera.homography or camera.fov_half_mm, docs/camera.md) against a frame")
     if finished:
-        check = _model_check(journal, table, workspace, cfg)
+        check = _model_check(journal, table, workspace, cfg, after)
         if check is not None:
             summary["model_check"] = check
             for msg in _model_warnings(check):
                 say(msg)
     return summary
+
+
+# A part being built reads warmer through the fresh powder than the bed beside it; one whose ILT
+# stays within this of the bed's [K] (median over the layers after the buffer) is read from
+# somewhere else: a camera geometry that puts its region of interest off the part.
+CAMERA_ABOVE_BED_MIN_K = 20.0
+# Layers after the buffer a part needs before its median is judged.
+CAMERA_ABOVE_BED_LAYERS = 10
+
+
+def _above_bed(reader: Reader, after: int) -> dict[str, dict]:
+    """Per part with at least CAMERA_ABOVE_BED_LAYERS readings after layer ``after`` this
+    session: {"median_k": median ILT - bed level [K], "layers": how many}."""
+    out = {}
+    for part, rows in reader.above_bed.items():
+        d = [v for k, v in rows if k > after]
+        if len(d) >= CAMERA_ABOVE_BED_LAYERS:
+            out[part] = {"median_k": float(np.median(d)), "layers": len(d)}
+    return out
 
 
 # The planning model's forward prediction of a finished build, after its buffer, farther than this
@@ -610,7 +640,7 @@ def _checked(summary: dict, journal: Journal, ctx: RunContext, table: LayerTable
 MODEL_CHECK_MAPE_PCT = 2.0
 
 
-def _model_check(journal: Journal, table: LayerTable, workspace: Workspace, cfg: Config) -> dict | None:
+def _model_check(journal: Journal, table: LayerTable, workspace: Workspace, cfg: Config, after: int) -> dict | None:
     """The workspace's planning model (what `planner optimize` plans with) predicting this build
     from its first layer with the build's own power and dwell, scored after the buffer layers:
     {"model", "after_layer", "parts": {part: {layers, mape_pct, max_error_k, bias_k}}}; None
@@ -622,8 +652,6 @@ def _model_check(journal: Journal, table: LayerTable, workspace: Workspace, cfg:
     model = load_model(workspace.root)
     if model.family != "stack" or model.stack is None:
         return None
-    buffer = journal.meta().get("buffer_layers")
-    after = int(buffer if buffer is not None else cfg.controller.buffer_layers)
     parts = forward_errors(build_log(journal), table, model.stack, model.constants, cfg.machine.controller_pause_s,
                            after)
     parts = {p: e for p, e in parts.items() if e["layers"] > 0}
