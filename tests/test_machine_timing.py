@@ -164,17 +164,21 @@ def test_a_camera_that_does_not_see_the_part_where_the_planner_looks_says_so(tmp
         machine_cfg.write_text(f"[camera]\naim_x_mm = {aim}\n")
         argv = [sys.executable, "-m", "planner.cli", "machine", "virtual", "--stdio", "--work", str(tmp_path),
                 "--config", str(machine_cfg)]
-        lines = []
+        shown = []
         s = start_run(Workspace(tmp_path), Config(), "defaults",
                       RunOptions("static-idt", static_idt_s=1.0, run_id=f"aim{aim:g}", max_layers=115,
-                                 machine="exec:" + shlex.join(argv)), notify=lines.append)
+                                 machine="exec:" + shlex.join(argv)), progress=shown.append)
         above = s["camera_above_bed_k"]["inverted_pyramid"]
-        said = [ln for ln in lines if "reads no warmer than the powder bed" in ln]
+        with Journal(tmp_path / "runs" / f"aim{aim:g}" / "journal.sqlite") as j:
+            said = [e for e in j.dump()["events"] if "reads no warmer than the powder bed" in e[3]]
         if warned:
-            assert abs(above) < 20.0 and len(said) == 1, (above, lines)
-            assert "over 15 layers after layer 100" in said[0] and "camera.homography" in said[0]
+            # said once, in the layer its 10th reading after the buffer came (on the terminal too)
+            assert abs(above) < 20.0 and len(said) == 1, (above, said)
+            assert said[0][0] == 110 and "over 10 layers after layer 100" in said[0][3]
+            assert "camera.homography" in said[0][3]
+            assert any(said[0][3] in w for info in shown for w in info.get("warnings", ()))
         else:
-            assert above > 200.0 and not said, (above, lines)
+            assert above > 200.0 and not said, (above, said)
 
 
 def test_the_bed_level_is_the_median_outside_the_parts_boxes():

@@ -29,6 +29,11 @@ from planner.runtime.machines.base import LayerInterrupted, Snapshot
 from planner.runtime.policy import COOLING, MIXED, Decision, Policy
 
 MAX_READ_RETRIES = 3
+# A part being built reads warmer through the fresh powder than the bed beside it; one whose ILT
+# stays within ABOVE_BED_MIN_K [K] of the bed's (median over ABOVE_BED_LAYERS layers after the
+# buffer) is read from somewhere else: a camera geometry that puts its region of interest off it.
+ABOVE_BED_MIN_K = 20.0
+ABOVE_BED_LAYERS = 10
 
 
 @dataclass(frozen=True)
@@ -48,6 +53,7 @@ class RunContext:
     support_exposure_s: dict[str, np.ndarray] | None = None
     recoat_s: float = float("nan")
     controller_pause_s: float = float("nan")
+    buffer_layers: int = 0  # the layers before control (the camera's check on the ROIs starts after them)
 
 
 class Reader:
@@ -64,6 +70,7 @@ class Reader:
         # Per part, (layer, ILT - the bed's level [K]) of the layer's first reading this session.
         self.above_bed: dict[str, list[tuple[int, float]]] = {p: [] for p in ctx.parts}
         self._bed_layer = -1
+        self._off_part_said: set[str] = set()
 
     def rois(self, layer: int):
         """(ROIs that can be read, {part: why not} for the others) of the layer's sections."""
@@ -78,6 +85,31 @@ class Reader:
             self._rois = (tuple(rois), unreadable)
             self._layer = layer
         return self._rois
+
+    def above_bed_k(self, after: int) -> dict[str, tuple[float, int]]:
+        """Per part with at least ABOVE_BED_LAYERS readings after layer ``after`` this session:
+        (median of its ILT - the bed's level [K], how many)."""
+        out = {}
+        for part, rows in self.above_bed.items():
+            d = [v for k, v in rows if k > after]
+            if len(d) >= ABOVE_BED_LAYERS:
+                out[part] = (float(np.median(d)), len(d))
+        return out
+
+    def off_part(self) -> list[str]:
+        """A warning for each part that, once it has ABOVE_BED_LAYERS readings after the buffer
+        this session, reads no warmer than the bed (once a part and session)."""
+        out = []
+        for part, (median, n) in self.above_bed_k(self.ctx.buffer_layers).items():
+            if part not in self._off_part_said:
+                self._off_part_said.add(part)
+                if median < ABOVE_BED_MIN_K:
+                    out.append(f"camera: part {part} reads no warmer than the powder bed around it (its ILT "
+                               f"{median:+.0f} K from the bed's median, over {n} layers after layer "
+                               f"{self.ctx.buffer_layers}): its region of interest may not be on the part, and the "
+                               "controller acts on powder; check the camera's geometry (camera.homography or "
+                               "camera.fov_half_mm, docs/camera.md) against a frame")
+        return out
 
     def read(self, snap: Snapshot, layer: int, request_s: float) -> dict[str, cam.Reading]:
         rois, unreadable = self.rois(max(layer, 1))
@@ -187,6 +219,8 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
         if dwell.cut:
             rec.warn(machine.now_s(), f"dwell cut short by a stop request after {machine.now_s() - dwell.start_s:.1f} s")
         _record(machine, policy, ctx, k, rec, decision, active, power, ilt, pre, dwell)
+        for msg in reader.off_part():
+            rec.warn(rec.t_end_s, msg)
         ilt = {p: dwell.last.get(p) for p in ctx.parts}
         lost = loss.after_layer(k, rec, [p for p in active if p not in reader.rois(k)[1]])
         journal.commit_layer(rec, machine.state(), {"policy": policy.state(), "pending_ilt": ilt, **loss.state()})

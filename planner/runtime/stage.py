@@ -178,7 +178,7 @@ def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOp
             loops = _loops(workspace, cfg)
             _check_sliced(layers_path, table, loops)
             t_ref = _t_ref(opts, cfg, table.parts)
-            ctx = _context(table, cfg, t_ref, loops)
+            ctx = replace(_context(table, cfg, t_ref, loops), buffer_layers=_buffer_layers(opts, cfg))
             _check_buffer(opts, cfg, ctx)
             policy = _policy(opts, cfg, workspace, table, ctx)
             run_id, path = _claim_run(held, workspace, opts, notify)
@@ -217,6 +217,11 @@ def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOp
         finally:
             machine.stop()
             journal.close()
+
+
+def _buffer_layers(opts: RunOptions, cfg: Config) -> int:
+    """The run's buffer layers: --buffer-layers, else controller.buffer_layers."""
+    return int(opts.buffer_layers if opts.buffer_layers is not None else cfg.controller.buffer_layers)
 
 
 def _check_buffer(opts: RunOptions, cfg: Config, ctx: RunContext) -> None:
@@ -457,7 +462,8 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
                               t_ref_k=meta["t_ref_k"], buffer_layers=meta.get("buffer_layers"), machine=meta["machine"],
                               run_id=meta["run"], faults=meta.get("faults"), max_layers=max_layers, mpc=ran_mpc,
                               mpc_options=mpc)
-            ctx = _context(table, cfg, {p: float(v) for p, v in meta["t_ref_k"].items()}, loops)
+            ctx = replace(_context(table, cfg, {p: float(v) for p, v in meta["t_ref_k"].items()}, loops),
+                          buffer_layers=_buffer_layers(opts, cfg))
             policy = _policy(opts, cfg, workspace, table, ctx)
         machine = make_machine(opts, cfg, table, loops)
         last, mstate, cstate = journal.last_state()
@@ -574,10 +580,11 @@ def _checked(summary: dict, journal: Journal, ctx: RunContext, table: LayerTable
              first: int, notify, reader: Reader | None = None) -> dict:
     """The run's summary with what the machine showed of the planning model's assumptions: its
     own times (recoat, laser time, power-change pause) against the config's, and the model's
-    forward prediction of the build against its camera. Each one that is off is a warning: in the
-    journal (over the whole run) when the run finished, on the terminal (over this session's
-    layers for the times) when it stopped, so that a resumed run journals what an uninterrupted
-    one does."""
+    forward prediction of the build against its camera; and how much warmer than the bed each
+    part read (the run loop warns as it goes where a part reads like powder). Each one that is
+    off is a warning: in the journal (over the whole run) when the run finished, on the terminal
+    (over this session's layers for the times) when it stopped, so that a resumed run journals
+    what an uninterrupted one does."""
     from planner.runtime.timing import machine_timing, table_laser_s, timing_warnings
 
     finished = summary["finished"]
@@ -594,17 +601,10 @@ def _checked(summary: dict, journal: Journal, ctx: RunContext, table: LayerTable
             say(msg)
         summary["machine_timing"] = {"layers": timing.layers, "recoat_s": timing.recoat_s,
                                      "laser_time_ratio": timing.laser_ratio, "power_change_pause_s": timing.pause_s}
-    buffer = journal.meta().get("buffer_layers")
-    after = int(buffer if buffer is not None else cfg.controller.buffer_layers)
-    above = _above_bed(reader, after) if reader is not None else {}
+    after = ctx.buffer_layers
+    above = reader.above_bed_k(after) if reader is not None else {}
     if above:
-        summary["camera_above_bed_k"] = {p: a["median_k"] for p, a in above.items()}
-        for part, a in above.items():
-            if a["median_k"] < CAMERA_ABOVE_BED_MIN_K:
-                say(f"camera: part {part} reads no warmer than the powder bed around it (its ILT {a['median_k']:+.0f} K "
-                    f"from the bed's median, over {a['layers']} layers after layer {after}{'' if finished or first == 1 else ' of this session'}): "
-                    "its region of interest may not be on the part; check the camera's geometry "
-                    "(camera.homography or camera.fov_half_mm, docs/camera.md) against a frame")
+        summary["camera_above_bed_k"] = {p: median for p, (median, _) in above.items()}
     if finished:
         check = _model_check(journal, table, workspace, cfg, after)
         if check is not None:
@@ -612,25 +612,6 @@ def _checked(summary: dict, journal: Journal, ctx: RunContext, table: LayerTable
             for msg in _model_warnings(check):
                 say(msg)
     return summary
-
-
-# A part being built reads warmer through the fresh powder than the bed beside it; one whose ILT
-# stays within this of the bed's [K] (median over the layers after the buffer) is read from
-# somewhere else: a camera geometry that puts its region of interest off the part.
-CAMERA_ABOVE_BED_MIN_K = 20.0
-# Layers after the buffer a part needs before its median is judged.
-CAMERA_ABOVE_BED_LAYERS = 10
-
-
-def _above_bed(reader: Reader, after: int) -> dict[str, dict]:
-    """Per part with at least CAMERA_ABOVE_BED_LAYERS readings after layer ``after`` this
-    session: {"median_k": median ILT - bed level [K], "layers": how many}."""
-    out = {}
-    for part, rows in reader.above_bed.items():
-        d = [v for k, v in rows if k > after]
-        if len(d) >= CAMERA_ABOVE_BED_LAYERS:
-            out[part] = {"median_k": float(np.median(d)), "layers": len(d)}
-    return out
 
 
 # The planning model's forward prediction of a finished build, after its buffer, farther than this
