@@ -24,6 +24,7 @@ ROWS: dict[str, tuple[str, str]] = {
     "energy_kj": ("energy", "kJ"),
     "build_time_h": ("build time", "h"),
     "max_ilt_k": ("max ILT", "°C"),
+    "model_mape_pct": ("planning model's forward MAPE after the buffer", "%"),
 }
 PAPER_ROWS = ("layers_within_1pct", "rise_time_layers", "heating_layers", "cooling_layers", "total_idt_min")
 
@@ -57,8 +58,16 @@ def metrics_columns(runs: list[Run]) -> list[dict]:
                 "energy_kj": pm["energy_kj"],
                 "build_time_h": m["build_time_h"],
                 "max_ilt_k": pm["max_ilt_k"],
+                "model_mape_pct": _model_mape(run, part),
             })
     return cols
+
+
+def _model_mape(run: Run, part: str) -> float | None:
+    """The workspace's planning model predicting the finished build (the journal's
+    ``checks.model_check``, planner.runtime.stage): its MAPE [%] on the part, None without."""
+    check = (run.meta.get("checks") or {}).get("model_check") or {}
+    return ((check.get("parts") or {}).get(part) or {}).get("mape_pct")
 
 
 def _cell(key: str, value) -> str:
@@ -70,7 +79,7 @@ def _cell(key: str, value) -> str:
         return f"{value:.2f}"
     if key == "energy_kj":
         return f"{value:.1f}"
-    if key == "build_time_h":
+    if key in ("build_time_h", "model_mape_pct"):
         return f"{value:.2f}"
     return str(int(value))
 
@@ -106,7 +115,10 @@ def markdown(cols: list[dict], title: str = "Run metrics") -> str:
               "layer's exposure); rise time: the first such layer; heating/cooling-mode layers: layers the "
               "switched controller spent in each mode; total IDT and build time: the plate's (every part of "
               "a run shares them); energy: laser energy on the part and its supports. Numbers from "
-              "`run_metrics` of each run's journal (metrics.json holds them unrounded, temperatures in K).",
+              "`run_metrics` of each run's journal (metrics.json holds them unrounded, temperatures in K). "
+              "Planning model's forward MAPE: the workspace's model predicting the finished build from its "
+              "first layer with the build's own power and dwell, against its camera after the buffer (above "
+              "2 % the run warned that plans from the model will miss T_ref on this machine).",
               ""]
     return "\n".join(lines)
 

@@ -611,6 +611,7 @@ def _checked(summary: dict, journal: Journal, ctx: RunContext, table: LayerTable
             summary["model_check"] = check
             for msg in _model_warnings(check):
                 say(msg)
+        journal.set_meta(checks={"model_check": check, "machine_timing": summary.get("machine_timing")})
     return summary
 
 
