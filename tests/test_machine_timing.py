@@ -181,20 +181,35 @@ def test_a_camera_that_does_not_see_the_part_where_the_planner_looks_says_so(tmp
             assert above > 200.0 and not said, (above, said)
 
 
-def test_the_bed_level_is_the_median_outside_the_parts_boxes():
+def test_the_powder_beside_a_part_is_its_ring_less_the_other_parts():
+    """The ring is every pixel whose chessboard distance from the part's pixels is in
+    (gap, gap + width] (scipy's distance transform, an independent construction); the powder's
+    level is the median of its in-range pixels that lie in no other part's box."""
+    from scipy.ndimage import distance_transform_cdt
+
     from planner.runtime import camera as cam
+    from planner.runtime.camera.roi import RING_GAP_PX, RING_WIDTH_PX
 
     p = cam.CameraParams()
     calib = cam.calibration(p, "powder")
+    square = np.array([[100.0, 100.0], [160.0, 100.0], [160.0, 140.0], [100.0, 140.0]])
+    roi = cam.roi_from_pixels("a", square, p)
+    other = cam.roi_from_pixels("b", square + [66.0, 0.0], p)  # its box overlaps a's ring on the right
+    inside = np.zeros((p.height_px, p.width_px), dtype=bool)
+    inside[100:140, 101:161] = True  # the pixel centres (u, v) = (column, row) the fill counts inside
+    d = distance_transform_cdt(~inside, metric="chessboard")
+    gap = p.edge_blur_px + p.roi_margin_px + RING_GAP_PX
+    expected = np.flatnonzero(((d > gap) & (d <= gap + RING_WIDTH_PX)).ravel())
+    assert np.array_equal(roi.ring_index, expected)
+
     frame = np.full((p.height_px, p.width_px), 500.0, dtype=np.float32)
-    frame[:, 201:] = 700.0  # a hot part over 60 % of the frame, inside its box
-    frame[:8, :100] = np.nan  # NaN and out-of-range pixels are not the bed
-    frame[8:300, :4] = p.range_max_k
-
-    class Box:
-        box = (0, p.height_px, 201, p.width_px)
-
-    assert cam.bed_level_k(frame, [Box()], calib, p) == pytest.approx(float(calib.true_k(500.0)))
-    # counted, the part's pixels would be the median
-    assert cam.bed_level_k(frame, [], calib, p) == pytest.approx(float(calib.true_k(700.0)))
-    assert cam.bed_level_k(None, [Box()], calib, p) is None
+    frame[inside] = 700.0
+    r0, r1, c0, c1 = other.box
+    frame[r0:r1, c0:c1] = 760.0  # the other part, hotter still
+    frame[:94, :] = np.nan  # the ring's top rows: not counted
+    beside = cam.powder_beside_k(frame, roi, [other], calib, p)
+    assert beside == pytest.approx(float(calib.true_k(500.0)))
+    # counted, the other part's pixels (the ring's right side, 3 of its 4 sides left) would not be
+    # the median, but they would be in it
+    assert cam.powder_beside_k(frame, roi, [], calib, p) >= beside
+    assert cam.powder_beside_k(None, roi, [other], calib, p) is None

@@ -118,12 +118,15 @@ class Reader:
         for p, why in unreadable.items():
             out[p] = cam.Reading(p, None, 0, 0, fault=cam.FEW_PIXELS, reason=why)
         if layer != self._bed_layer and any(r.ok for r in out.values()):
-            bed = cam.bed_level_k(snap.frame, rois, self.calib, self.params)
-            if bed is not None:
-                self._bed_layer = layer
-                for p, r in out.items():
-                    if r.ok:
-                        self.above_bed[p].append((layer, r.ilt_k - bed))
+            self._bed_layer = layer
+            for roi in rois:
+                r = out[roi.part]
+                # A finished part is read at its last section, under the powder of the layers since.
+                building = layer <= self.ctx.n_layers[roi.part]
+                beside = cam.powder_beside_k(snap.frame, roi, [o for o in rois if o is not roi], self.calib,
+                                             self.params) if r.ok and building else None
+                if beside is not None:
+                    self.above_bed[roi.part].append((layer, r.ilt_k - beside))
         return out
 
 

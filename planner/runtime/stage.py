@@ -45,7 +45,7 @@ def _check_sliced(layers_path: Path, table: LayerTable, loops: dict) -> None:
                                "table was edited after `planner slice`; rerun it")
 
 
-def _context(table: LayerTable, cfg: Config, t_ref_k: dict[str, float], loops) -> RunContext:
+def _context(table: LayerTable, cfg: Config, t_ref_k: dict[str, float], loops, buffer_layers: int = 0) -> RunContext:
     parts = table.parts
     return RunContext(
         parts=parts,
@@ -61,6 +61,7 @@ def _context(table: LayerTable, cfg: Config, t_ref_k: dict[str, float], loops) -
         support_exposure_s={p: table.of_part(p).support_exposure_s for p in parts},
         recoat_s=cfg.machine.recoat_s,
         controller_pause_s=cfg.machine.controller_pause_s,
+        buffer_layers=buffer_layers,
     )
 
 
@@ -178,7 +179,7 @@ def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOp
             loops = _loops(workspace, cfg)
             _check_sliced(layers_path, table, loops)
             t_ref = _t_ref(opts, cfg, table.parts)
-            ctx = replace(_context(table, cfg, t_ref, loops), buffer_layers=_buffer_layers(opts, cfg))
+            ctx = _context(table, cfg, t_ref, loops, _buffer_layers(opts, cfg))
             _check_buffer(opts, cfg, ctx)
             policy = _policy(opts, cfg, workspace, table, ctx)
             run_id, path = _claim_run(held, workspace, opts, notify)
@@ -462,8 +463,7 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
                               t_ref_k=meta["t_ref_k"], buffer_layers=meta.get("buffer_layers"), machine=meta["machine"],
                               run_id=meta["run"], faults=meta.get("faults"), max_layers=max_layers, mpc=ran_mpc,
                               mpc_options=mpc)
-            ctx = replace(_context(table, cfg, {p: float(v) for p, v in meta["t_ref_k"].items()}, loops),
-                          buffer_layers=_buffer_layers(opts, cfg))
+            ctx = _context(table, cfg, {p: float(v) for p, v in meta["t_ref_k"].items()}, loops, _buffer_layers(opts, cfg))
             policy = _policy(opts, cfg, workspace, table, ctx)
         machine = make_machine(opts, cfg, table, loops)
         last, mstate, cstate = journal.last_state()
@@ -494,8 +494,8 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
         notify(f"resuming run {meta['run']} after layer {last}")
         journal.event(last, machine.now_s(), "info", f"resumed after layer {last}")
         reader = Reader(ctx, cfg.camera)
-        summary = _drive(machine, policy, journal, ctx, reader, last + 1, pending, opts, progress, notify, loss)
-        return _checked(summary, journal, ctx, table, workspace, cfg, last + 1, notify, reader)
+        return _checked(_drive(machine, policy, journal, ctx, reader, last + 1, pending, opts, progress, notify, loss),
+                        journal, ctx, table, workspace, cfg, last + 1, notify, reader)
     finally:
         if "machine" in locals():
             machine.stop()

@@ -16,7 +16,7 @@ from planner.runtime.camera.radiometry import (
 )
 from planner.runtime.camera.reading import (
     BAD_FRAME, CONSTANT, DEAD, DROPPED, FAULTS, FEW_PIXELS, IMPLAUSIBLE, LATE, NONFINITE, SATURATED, Reading,
-    bed_level_k, read_ilt, read_roi,
+    powder_beside_k, read_ilt, read_roi,
 )
 from planner.runtime.camera.roi import (
     Roi, RoiError, rasterize, roi_from_pixels, roi_from_section, rois_from_sections, shoelace_area,
@@ -25,8 +25,8 @@ from planner.runtime.camera.roi import (
 __all__ = [
     "BAD_FRAME", "CALIBRATION_POINTS_K", "CONSTANT", "DEAD", "DROPPED", "FAULTS", "FEW_PIXELS", "IMPLAUSIBLE",
     "LATE", "NONFINITE", "SATURATED", "Calibration", "CameraParams", "Homography", "Reading", "Roi", "RoiError",
-    "band_radiant_k", "bed_level_k", "calibration", "camera_homography", "fit_calibration", "load_frame", "mm_to_px",
-    "pinhole_homography", "planck_calibration", "px_to_mm", "rasterize", "read_ilt", "read_roi", "roi_from_pixels",
+    "band_radiant_k", "calibration", "camera_homography", "fit_calibration", "load_frame", "mm_to_px",
+    "pinhole_homography", "planck_calibration", "powder_beside_k", "px_to_mm", "rasterize", "read_ilt", "read_roi", "roi_from_pixels",
     "roi_from_section", "rois_from_sections", "save_frame", "shoelace_area",
 ]
 

@@ -161,29 +161,27 @@ def read_ilt(frame, rois: Sequence[Roi], calib: Calibration, *, params: CameraPa
     return out
 
 
-def bed_level_k(frame, rois: Sequence[Roi], calib: Calibration, params: CameraParams = CameraParams()) -> float | None:
-    """The powder bed's temperature in a frame [K]: the calibrated median of its finite pixels
-    inside the camera's range and outside every ROI's box (the part with its blur), on every
-    BED_STRIDE_PX-th row and column; None for no frame, or none left. What a part's ILT is
-    compared with to tell that its ROI is on the part: through the fresh powder a part being
-    built reads warmer than the bed beside it."""
-    if not isinstance(frame, np.ndarray) or frame.shape != (params.height_px, params.width_px):
+def powder_beside_k(frame, roi: Roi, others: Sequence[Roi], calib: Calibration,
+                    params: CameraParams = CameraParams()) -> float | None:
+    """The powder's temperature beside a part in a frame [K]: the calibrated median of the finite,
+    in-range pixels of its ROI's ring (:attr:`Roi.ring_index`) that lie in no other part's box;
+    None for no frame or no such pixel. What the part's ILT is compared with to tell that its ROI
+    is on the part: heated from below, a part being built reads warmer through the fresh powder
+    than the powder beside it."""
+    if roi.ring_index is None or not isinstance(frame, np.ndarray) or frame.shape != (params.height_px, params.width_px):
         return None
-    step = BED_STRIDE_PX
-    sub = frame[::step, ::step]
-    outside = np.ones(sub.shape, dtype=bool)
-    for roi in rois:
-        r0, r1, c0, c1 = roi.box
-        outside[-(-r0 // step):-(-r1 // step), -(-c0 // step):-(-c1 // step)] = False
-    v = sub[outside]
+    idx = roi.ring_index
+    if others:
+        rows, cols = np.divmod(idx, params.width_px)
+        keep = np.ones(idx.size, dtype=bool)
+        for o in others:
+            r0, r1, c0, c1 = o.box
+            keep &= ~((rows >= r0) & (rows < r1) & (cols >= c0) & (cols < c1))
+        idx = idx[keep]
+    v = frame.reshape(-1)[idx].astype(np.float64)
     tol = params.range_tolerance_k
     v = v[np.isfinite(v) & (v > params.range_min_k + tol) & (v < params.range_max_k - tol)]
     if not v.size:
         return None
     k = (v.size - 1) // 2
     return float(calib.true_k(float(np.partition(v, k)[k])))
-
-
-# The bed's level is a median over many pixels: every 4th row and column leaves thousands of them
-# in any frame a run reads, at a small part of the full frame's cost.
-BED_STRIDE_PX = 4

@@ -41,6 +41,9 @@ class Roi:
     weight: np.ndarray
     width_px: int
     height_px: int
+    # (m,) flat indices of the powder beside the part: RING_GAP_PX + blur + margin to that + RING_WIDTH_PX
+    # pixels (Chebyshev) outside its region, inside the frame; what its reading is compared with.
+    ring_index: np.ndarray | None = None
 
     @property
     def n_pixels(self) -> int:
@@ -156,7 +159,27 @@ def roi_from_pixels(part: str, loops_px, params: CameraParams = CameraParams()) 
     weight = (_box_count(inside, blur) / np.float32((2 * blur + 1) ** 2)).astype(np.float32)
     index.setflags(write=False)
     weight.setflags(write=False)
-    return Roi(part, index, footprint, area_px2, (r0, r1, c0, c1), weight, w_px, h_px)
+    ring = _ring(loops, blur + margin + RING_GAP_PX, RING_WIDTH_PX, vmin, vmax, umin, umax, w_px, h_px)
+    return Roi(part, index, footprint, area_px2, (r0, r1, c0, c1), weight, w_px, h_px, ring)
+
+
+# The ring of powder a reading is compared with: from this many pixels beyond the blur and the
+# ROI's margin, this many wide (Chebyshev distance from the part's pixels).
+RING_GAP_PX, RING_WIDTH_PX = 2, 3
+
+
+def _ring(loops, gap: int, width: int, vmin, vmax, umin, umax, w_px: int, h_px: int) -> np.ndarray:
+    """Flat indices of the pixels more than ``gap`` and at most ``gap + width`` pixels
+    (Chebyshev) from the region's pixel centres, clipped to the frame."""
+    reach = gap + width
+    r0, r1 = max(0, math.ceil(vmin) - reach), min(h_px, math.floor(vmax) + 1 + reach)
+    c0, c1 = max(0, math.ceil(umin) - reach), min(w_px, math.floor(umax) + 1 + reach)
+    inside = rasterize(loops, (r0, r1, c0, c1))
+    ring = (_box_count(inside, reach) > 0) & ~(_box_count(inside, gap) > 0)
+    rows, cols = np.nonzero(ring)
+    out = np.sort((rows + r0) * w_px + (cols + c0)).astype(np.int64)
+    out.setflags(write=False)
+    return out
 
 
 def roi_from_section(part: str, loops_mm, hom: Homography, params: CameraParams = CameraParams()) -> Roi:
