@@ -54,6 +54,45 @@ def test_a_resumed_session_times_only_its_own_layers():
     t = machine_timing(cols, np.full(12, 2.0), first=7)
     assert t.layers == 6 and t.recoat_s == 8.0 and t.pause_layers == 5  # layer 7's gap spans the sessions
     assert machine_timing(cols, np.full(12, 2.0), first=12 - MIN_LAYERS + 2) is None
+    # over the whole run, the gap across the resume (hours of a machine's clock) is not a pause
+    cols["t_start_s"][6:] += 3600.0
+    cols["t_exposed_s"][6:] += 3600.0
+    cols["t_recoated_s"][6:] += 3600.0
+    cols["t_end_s"][6:] += 3600.0
+    t = machine_timing(cols, np.full(12, 2.0), resumed_after=[6])
+    assert t.pause_s == pytest.approx(2.0) and t.pause_layers == 10
+
+
+def test_the_pause_is_timed_where_the_power_changed_whatever_the_machine_reported():
+    """A machine that does not pause (and reports none) is still compared with the config's
+    pause, on the layers whose power the journal shows changed."""
+    changed = np.array([False, True, False, True, False, True, False])
+    cols = _layers(np.full(7, 2.0), np.full(7, 10.5), np.full(7, 5.0), 0.0, changed)
+    cols["power_changed"][:] = 0
+    assert machine_timing(cols, np.full(7, 2.0)).pause_s is None  # by the machine's own report: never
+    t = machine_timing(cols, np.full(7, 2.0), changed=changed)
+    assert t.pause_s == pytest.approx(0.0) and t.pause_layers == 3
+    assert timing_warnings(t, 10.5, 2.0)[0].startswith("the machine paused 0.00 s before a layer whose power changed")
+
+
+def test_a_check_that_cannot_run_does_not_lose_the_build(tmp_path, examples_dir):
+    """A model.json that cannot be read fails the end-of-run model check, not the run: the build
+    finishes (exit 0, journaled finished with its checks) and one warning says the check did not run."""
+    from typer.testing import CliRunner
+
+    from planner.cli import app
+
+    runner = CliRunner()
+    res = runner.invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    (tmp_path / "model.json").write_text("{ not json")
+    res = runner.invoke(app, ["run", "--static-idt", "1", "--work", str(tmp_path), "--id", "s"])
+    assert res.exit_code == 0, res.output
+    assert "warning: the planning model's check of this build did not run (" in " ".join(res.output.split())
+    with Journal(tmp_path / "runs" / "s" / "journal.sqlite") as j:
+        meta = j.meta()
+        assert meta["finished"] and meta["checks"]["model_check"] is None
+        assert sum("check of this build did not run" in e[3] for e in j.dump()["events"]) == 1
 
 
 def test_the_table_laser_time_is_every_parts_exposure_and_supports():
@@ -159,6 +198,7 @@ def test_a_camera_that_does_not_see_the_part_where_the_planner_looks_says_so(tmp
 
     res = CliRunner().invoke(app, ["slice", str(examples_dir / "inverted_pyramid.stl"), "--work", str(tmp_path)])
     assert res.exit_code == 0, res.output
+    (tmp_path / "off.toml").write_text("[camera]\naim_x_mm = 40.0\n")
     for aim, warned in ((40.0, True), (0.0, False)):
         machine_cfg = tmp_path / "machine.toml"
         machine_cfg.write_text(f"[camera]\naim_x_mm = {aim}\n")
@@ -179,6 +219,16 @@ def test_a_camera_that_does_not_see_the_part_where_the_planner_looks_says_so(tmp
             assert any(said[0][3] in w for info in shown for w in info.get("warnings", ()))
         else:
             assert above > 200.0 and not said, (above, said)
+    # stopped before the check and resumed: the journal says it where the uninterrupted run did
+    start_run(Workspace(tmp_path), Config(), "defaults",
+              RunOptions("static-idt", static_idt_s=1.0, run_id="cut", max_layers=105,
+                         machine="exec:" + shlex.join(argv[:-1] + [str(tmp_path / "off.toml")])))
+    resume_run(Workspace(tmp_path), Config(), "cut", max_layers=115, config_source="defaults")
+    with Journal(tmp_path / "runs" / "cut" / "journal.sqlite") as j:
+        cut = [e[:1] + e[2:] for e in j.dump()["events"] if "reads no warmer" in e[3]]
+    with Journal(tmp_path / "runs" / "aim40" / "journal.sqlite") as j:
+        whole = [e[:1] + e[2:] for e in j.dump()["events"] if "reads no warmer" in e[3]]
+    assert cut == whole and len(cut) == 1
 
 
 def test_the_powder_beside_a_part_is_its_ring_less_the_other_parts():

@@ -390,7 +390,7 @@ def _write(workspace, cfg, config_source, model, opts, lopts, ids, specs, table,
         "layers_outside_1pct": plate["layers_outside_1pct"], "plan_status": plate["plan_status"],
         "sequential_build_time_h": float(sum(p["build_time_alone_h"] for p in layout_parts)),
         "orders": [{"order": list(o), "planned": r is not None,
-                    "build_time_h": None if r is None else r["build_time_h"],
+                    "build_time_h": None if r is None or "failed" in r else r["build_time_h"],
                     "total_idt_min": None if r is None else r.get("total_idt_min"),
                     "rule_build_time_h": q["build_time_h"], "rule_total_idt_min": q["total_idt_min"],
                     **({"failed": r["failed"]} if r is not None and "failed" in r else {})}

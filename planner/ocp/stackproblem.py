@@ -743,6 +743,13 @@ def _start(plate: StackPlate, bounds: Bounds, swept: bool, start_power_w, start_
     return plate.simulate(power, idt_s=np.asarray(start_idt_s, float)), power
 
 
+def rule_start(plate: StackPlate, bounds: Bounds):
+    """The schedule :func:`plan_stack` starts from when given none, on the exact model: (its
+    trajectory, its powers (P, N) [W]); Algorithm 1's switched rule, or with the power fixed
+    the cooling mode at nominal power."""
+    return _start(plate, bounds, not bounds.fix_power, None, None)
+
+
 def plan_stack(plate: StackPlate, bounds: Bounds, weights: Weights, time_limit_s=None, max_outer: int = 6,
                tol_k: float = 1.0, start_power_w=None, start_idt_s=None, max_iter: int = 300) -> dict:
     """Plan a plate with the stack model: the NLP along a reference trajectory, re-taken along its

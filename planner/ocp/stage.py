@@ -353,13 +353,15 @@ def plan_table(table: LayerTable, model: ModelFile, cfg: Config, opts: OptimizeO
 
 def rule_table(table: LayerTable, model: ModelFile, cfg: Config, opts: OptimizeOptions) -> dict:
     """Algorithm 1's switched rule run on the planning model for the plate in the options' order
-    (no NLP): ``build_time_h`` [h] and ``total_idt_min`` [min] as :func:`plan_table` gives them
-    for a plan. A few hundredths of a second for a plate of 1000 layers, so many scan orders can
+    (no NLP; with ``idt_only`` the cooling mode at nominal power, as the plan starts from):
+    ``build_time_h`` [h] and ``total_idt_min`` [min] as :func:`plan_table` gives them for a plan. A few hundredths of a second for a plate of 1000 layers, so many scan orders can
     be compared on it."""
     plate, data = checked_plate(table, model, cfg, opts)
     if model.family == "stack":
-        ref = stack_plate(table, plate, data, model, cfg).switched(bounds_of(cfg, opts))
-        power, idt, ilt = ref.power_w.T, ref.idt_s, np.where(plate.active, ref.ilt_k.T, data.ilt0_k[0])
+        from planner.ocp.stackproblem import rule_start
+
+        ref, power = rule_start(stack_plate(table, plate, data, model, cfg), bounds_of(cfg, opts))
+        idt, ilt = ref.idt_s, np.where(plate.active, ref.ilt_k.T, data.ilt0_k[0])
     else:
         rule = switched_rule(data.coefficients(model.constants), plate.active, data.ilt0_k, data.t_ref_k,
                              opts.buffer_layers, cfg.process.power_min_w, cfg.process.power_max_w,

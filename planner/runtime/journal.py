@@ -207,6 +207,16 @@ class Journal:
             # Only the latest state is needed to resume; older ones would grow the file.
             self.db.execute("DELETE FROM state WHERE layer < ?", (rec.layer,))
 
+    def finish(self, warnings: list[str], **items) -> None:
+        """The end of a session in one transaction: ``warnings`` as events at the last layer, and
+        the meta ``items`` (``finished``, ``metrics``, ``checks``): a kill leaves all or none."""
+        last = self.last_layer()
+        with self._tx():
+            for message in warnings:
+                self.db.execute("INSERT INTO events VALUES (?, ?, ?, ?)", (last, None, "warning", message))
+            for key, value in items.items():
+                self.db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, json.dumps(value, default=_json_default)))
+
     def event(self, layer: int | None, time_s: float | None, level: str, message: str) -> None:
         with self._tx():
             self.db.execute("INSERT INTO events VALUES (?, ?, ?, ?)", (layer, time_s, level, message))
@@ -300,6 +310,12 @@ class Journal:
     @_reads
     def events(self) -> list[tuple]:
         return list(self.db.execute("SELECT layer, time_s, level, message FROM events ORDER BY rowid"))
+
+    @_reads
+    def resumed_after(self) -> list[int]:
+        """The layers after which the run was resumed (its sessions' boundaries)."""
+        rows = self.db.execute("SELECT message FROM events WHERE level = 'info' AND message LIKE 'resumed after layer %'")
+        return sorted({int(m.rsplit(" ", 1)[1]) for (m,) in rows if m.rsplit(" ", 1)[1].isdigit()})
 
     @_reads
     def dump(self) -> dict:

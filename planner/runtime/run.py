@@ -60,17 +60,22 @@ class Reader:
     """ILT of every part from a snapshot: ROIs of the current top sections, the powder
     calibration (frames are taken after recoating, through powder)."""
 
-    def __init__(self, ctx: RunContext, params: cam.CameraParams):
+    def __init__(self, ctx: RunContext, params: cam.CameraParams, state: dict | None = None):
         self.ctx = ctx
         self.params = params
         self.homography = cam.camera_homography(params)
         self.calib = cam.calibration(params, "powder")
         self._layer = -1
         self._rois: tuple = ()
-        # Per part, (layer, ILT - the bed's level [K]) of the layer's first reading this session.
+        # Per part, (layer, ILT - the powder beside it [K]) of the layer's first reading this session;
+        # and what the off-part check decides on, kept with the run's state so that a resumed run
+        # decides as an uninterrupted one: the first ABOVE_BED_LAYERS of them after the buffer, and
+        # the parts already judged.
         self.above_bed: dict[str, list[tuple[int, float]]] = {p: [] for p in ctx.parts}
         self._bed_layer = -1
+        self._first_after: dict[str, list[float]] = {p: [] for p in ctx.parts}
         self._off_part_said: set[str] = set()
+        self.restore(state)
 
     def rois(self, layer: int):
         """(ROIs that can be read, {part: why not} for the others) of the layer's sections."""
@@ -96,13 +101,23 @@ class Reader:
                 out[part] = (float(np.median(d)), len(d))
         return out
 
+    def state(self) -> dict:
+        """What the off-part check has decided on so far (JSON), for :meth:`restore`."""
+        return {"first_after": self._first_after, "said": sorted(self._off_part_said)}
+
+    def restore(self, state: dict | None) -> None:
+        if state:
+            self._first_after.update({p: list(v) for p, v in state["first_after"].items()})
+            self._off_part_said = set(state["said"])
+
     def off_part(self) -> list[str]:
-        """A warning for each part that, once it has ABOVE_BED_LAYERS readings after the buffer
-        this session, reads no warmer than the bed (once a part and session)."""
+        """A warning for each part that, once it has ABOVE_BED_LAYERS readings after the buffer,
+        reads no warmer than the powder beside it (each part judged once a run)."""
         out = []
-        for part, (median, n) in self.above_bed_k(self.ctx.buffer_layers).items():
-            if part not in self._off_part_said:
+        for part, values in self._first_after.items():
+            if part not in self._off_part_said and len(values) >= ABOVE_BED_LAYERS:
                 self._off_part_said.add(part)
+                median, n = float(np.median(values)), len(values)
                 if median < ABOVE_BED_MIN_K:
                     out.append(f"camera: part {part} reads no warmer than the powder bed around it (its ILT "
                                f"{median:+.0f} K from the bed's median, over {n} layers after layer "
@@ -121,12 +136,16 @@ class Reader:
             self._bed_layer = layer
             for roi in rois:
                 r = out[roi.part]
-                # A finished part is read at its last section, under the powder of the layers since.
-                building = layer <= self.ctx.n_layers[roi.part]
+                # A finished part is read at its last section, under the powder of the layers since;
+                # layer 1's reading is of the bare plate.
+                building = 1 < layer <= self.ctx.n_layers[roi.part]
                 beside = cam.powder_beside_k(snap.frame, roi, [o for o in rois if o is not roi], self.calib,
                                              self.params) if r.ok and building else None
                 if beside is not None:
                     self.above_bed[roi.part].append((layer, r.ilt_k - beside))
+                    first = self._first_after[roi.part]
+                    if layer > self.ctx.buffer_layers and len(first) < ABOVE_BED_LAYERS:
+                        first.append(r.ilt_k - beside)
         return out
 
 
@@ -226,7 +245,8 @@ def run_layers(machine, policy: Policy, journal: Journal, ctx: RunContext, reade
             rec.warn(rec.t_end_s, msg)
         ilt = {p: dwell.last.get(p) for p in ctx.parts}
         lost = loss.after_layer(k, rec, [p for p in active if p not in reader.rois(k)[1]])
-        journal.commit_layer(rec, machine.state(), {"policy": policy.state(), "pending_ilt": ilt, **loss.state()})
+        journal.commit_layer(rec, machine.state(), {"policy": policy.state(), "pending_ilt": ilt, **loss.state(),
+                                                    "camera_check": reader.state()})
         progress({"layer": k, "layers": n_plate, "parts": rec.parts, "idt_s": rec.idt_s, "time_s": rec.t_end_s,
                   "mode": rec.mode, "warnings": [m for _, lvl, m in rec.events if lvl == "warning"]})
         if lost:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import signal
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -212,9 +212,8 @@ def start_run(workspace: Workspace, cfg: Config, config_source: str, opts: RunOp
                 first, _ = _snap_and_read(machine, reader, 1, LayerRecord(0, "", 0.0), 0, ctx.snapshot_s)
             except MachineError as exc:
                 _machine_failed(machine, journal, run_id, exc)
-            summary = _drive(machine, policy, journal, ctx, reader, 1, first, opts, progress, notify,
-                             _camera_loss(opts, cfg, policy))
-            return _checked(summary, journal, ctx, table, workspace, cfg, 1, notify, reader)
+            return _drive(machine, policy, journal, ctx, reader, 1, first, opts, progress, notify,
+                          _camera_loss(opts, cfg, policy), _Checks(ctx, table, workspace, cfg, 1))
         finally:
             machine.stop()
             journal.close()
@@ -493,9 +492,9 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
             _machine_failed(machine, journal, meta["run"], exc)
         notify(f"resuming run {meta['run']} after layer {last}")
         journal.event(last, machine.now_s(), "info", f"resumed after layer {last}")
-        reader = Reader(ctx, cfg.camera)
-        return _checked(_drive(machine, policy, journal, ctx, reader, last + 1, pending, opts, progress, notify, loss),
-                        journal, ctx, table, workspace, cfg, last + 1, notify, reader)
+        reader = Reader(ctx, cfg.camera, (cstate or {}).get("camera_check"))
+        return _drive(machine, policy, journal, ctx, reader, last + 1, pending, opts, progress, notify, loss,
+                      _Checks(ctx, table, workspace, cfg, last + 1))
     finally:
         if "machine" in locals():
             machine.stop()
@@ -576,43 +575,65 @@ def _say_unreadable(journal: Journal, reader: Reader, first: int, notify) -> Non
             notify(f"warning: {msg}")
 
 
-def _checked(summary: dict, journal: Journal, ctx: RunContext, table: LayerTable, workspace: Workspace, cfg: Config,
-             first: int, notify, reader: Reader | None = None) -> dict:
-    """The run's summary with what the machine showed of the planning model's assumptions: its
-    own times (recoat, laser time, power-change pause) against the config's, and the model's
-    forward prediction of the build against its camera; and how much warmer than the bed each
-    part read (the run loop warns as it goes where a part reads like powder). Each one that is
-    off is a warning: in the journal (over the whole run) when the run finished, on the terminal
-    (over this session's layers for the times) when it stopped, so that a resumed run journals
-    what an uninterrupted one does."""
-    from planner.runtime.timing import machine_timing, table_laser_s, timing_warnings
+@dataclass
+class _Checks:
+    """What a session's end checks of the planning model's assumptions on this machine: its own
+    times (recoat, laser time, power-change pause) against the config's, the model's forward
+    prediction of the build against its camera, and how much warmer than the powder beside it
+    each part read (the run loop warns as it goes where a part reads like powder)."""
 
-    finished = summary["finished"]
+    ctx: RunContext
+    table: LayerTable
+    workspace: Workspace
+    cfg: Config
+    first: int
 
-    def say(msg: str) -> None:
-        if finished:
-            journal.event(journal.last_layer(), None, "warning", msg)
-        notify(f"warning: {msg}")
+    def __call__(self, journal: Journal, reader: Reader, finished: bool) -> tuple[dict, list[str], dict | None]:
+        """(summary keys, warnings, the journal's ``checks`` meta or None). A finished run is checked
+        over all its layers and its warnings journaled with the finish; a stopped session's times
+        over its own layers, its warnings only shown."""
+        from planner.runtime.timing import machine_timing, table_laser_s, timing_warnings
 
-    laser = table_laser_s(ctx.exposure_s, ctx.support_exposure_s or {}, max(ctx.n_layers.values()))
-    timing = machine_timing(journal.layers(), laser, 1 if finished else first)
-    if timing is not None:
-        for msg in timing_warnings(timing, ctx.recoat_s, ctx.controller_pause_s):
-            say(msg)
-        summary["machine_timing"] = {"layers": timing.layers, "recoat_s": timing.recoat_s,
-                                     "laser_time_ratio": timing.laser_ratio, "power_change_pause_s": timing.pause_s}
-    after = ctx.buffer_layers
-    above = reader.above_bed_k(after) if reader is not None else {}
-    if above:
-        summary["camera_above_bed_k"] = {p: median for p, (median, _) in above.items()}
-    if finished:
-        check = _model_check(journal, table, workspace, cfg, after)
+        ctx, summary, warnings = self.ctx, {}, []
+        laser = table_laser_s(ctx.exposure_s, ctx.support_exposure_s or {}, max(ctx.n_layers.values()))
+        timing = machine_timing(journal.layers(), laser, 1 if finished else self.first,
+                                _power_changed(journal), journal.resumed_after())
+        if timing is not None:
+            warnings += timing_warnings(timing, ctx.recoat_s, ctx.controller_pause_s)
+            summary["machine_timing"] = {"layers": timing.layers, "recoat_s": timing.recoat_s,
+                                         "laser_time_ratio": timing.laser_ratio, "power_change_pause_s": timing.pause_s}
+        above = reader.above_bed_k(ctx.buffer_layers)
+        if above:
+            summary["camera_above_bed_k"] = {p: median for p, (median, _) in above.items()}
+        if not finished:
+            return summary, warnings, None
+        try:
+            check = _model_check(journal, self.table, self.workspace, self.cfg, ctx.buffer_layers)
+        except Exception as exc:  # noqa: BLE001 - a check that fails must not lose a finished build
+            check = None
+            warnings.append(f"the planning model's check of this build did not run ({getattr(exc, 'message', exc)})")
         if check is not None:
             summary["model_check"] = check
-            for msg in _model_warnings(check):
-                say(msg)
-        journal.set_meta(checks={"model_check": check, "machine_timing": summary.get("machine_timing")})
-    return summary
+            warnings += _model_warnings(check)
+        return summary, warnings, {"model_check": check, "machine_timing": summary.get("machine_timing")}
+
+
+def _power_changed(journal: Journal) -> np.ndarray:
+    """(n_layers,) bool per journaled plate layer: some part's power differs from its layer
+    before's (what the planning model counts a pause for; the machine's own report aside)."""
+    layers = journal.layers()["layer"].astype(int)
+    pl = journal.part_layers()
+    changed = np.zeros(len(layers), dtype=bool)
+    if len(layers) == 0:
+        return changed
+    pos = {int(k): i for i, k in enumerate(layers)}
+    for part in dict.fromkeys(pl["part"].tolist()):
+        mine = pl["part"] == part
+        k, p = pl["layer"][mine].astype(int), pl["power_w"][mine].astype(float)
+        step = np.flatnonzero((np.diff(k) == 1) & (np.abs(np.diff(p)) > 1e-9)) + 1
+        for i in step:
+            changed[pos[int(k[i])]] = True
+    return changed
 
 
 # The planning model's forward prediction of a finished build, after its buffer, farther than this
@@ -655,7 +676,7 @@ def _model_warnings(check: dict) -> list[str]:
 
 
 def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, first: int, pending, opts: RunOptions,
-           progress, notify, loss: CameraLoss | None = None) -> dict:
+           progress, notify, loss: CameraLoss | None = None, checks: _Checks | None = None) -> dict:
     stop_after = None if opts.max_layers is None else opts.max_layers
     with GracefulStop() as stop:
         def should_stop():
@@ -696,7 +717,11 @@ def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, f
                    "usable pixels): the controller had nothing to act on")
             journal.event(journal.last_layer(), None, "warning", msg)
             notify(f"warning: {msg}")
-    journal.set_meta(finished=finished, metrics=metrics)
+    found, said, checked = checks(journal, reader, finished) if checks is not None else ({}, [], None)
+    for msg in said:
+        notify(f"warning: {msg}")
+    journal.finish(said if finished else [], finished=finished, metrics=metrics,
+                   **({"checks": checked} if checked is not None else {}))
     meta = journal.meta()
     law = mpc_law_layers(journal) if (meta.get("mpc") or {}).get("mpc") else {}
     for part, (n, heating) in law.items():
@@ -707,5 +732,5 @@ def _drive(machine, policy, journal: Journal, ctx: RunContext, reader: Reader, f
     if not finished and stop.signum is not None:
         extra["stopped_by"] = signal.Signals(stop.signum).name
     return {"run": meta["run"], "journal": str(journal.path), "mode": meta["mode"], "finished": finished,
-            "last_layer": journal.last_layer(), **metrics, **extra}
+            "last_layer": journal.last_layer(), **metrics, **extra, **found}
 

@@ -52,10 +52,13 @@ def table_laser_s(exposure_s: dict[str, np.ndarray], support_exposure_s: dict[st
     return total
 
 
-def machine_timing(layers: dict[str, np.ndarray], laser_s: np.ndarray, first: int = 1) -> MachineTiming | None:
+def machine_timing(layers: dict[str, np.ndarray], laser_s: np.ndarray, first: int = 1, changed=None,
+                   resumed_after=()) -> MachineTiming | None:
     """The machine's timing over the journal's plate layers from ``first`` (``layers``: the
     journal's ``layers`` table as columns), against the layer table's laser time ``laser_s``
-    (n_plate_layers,) [s]; None with fewer than MIN_LAYERS layers."""
+    (n_plate_layers,) [s]; None with fewer than MIN_LAYERS layers. ``changed`` (n,) bool: the
+    layers whose power changed (default: the journal's ``power_changed``, the machine's report);
+    ``resumed_after``: layers after which a session ended, whose gap to the next is not a pause."""
     k = np.asarray(layers["layer"], int)
     t0, t1, t2, t3 = (np.asarray(layers[c], float) for c in ("t_start_s", "t_exposed_s", "t_recoated_s", "t_end_s"))
     mine = (k >= first) & np.isfinite(t0) & np.isfinite(t1) & np.isfinite(t2)
@@ -67,9 +70,10 @@ def machine_timing(layers: dict[str, np.ndarray], laser_s: np.ndarray, first: in
     # The gap before layer k: from layer k - 1's end to layer k's start, both of this session.
     gap = np.full(len(k), np.nan)
     gap[1:] = t0[1:] - t3[:-1]
-    gap[1:][(k[1:] != k[:-1] + 1) | (k[:-1] < first)] = np.nan
-    changed = np.asarray(layers["power_changed"], bool) & mine & np.isfinite(gap)
-    steady = ~np.asarray(layers["power_changed"], bool) & mine & np.isfinite(gap)
+    gap[1:][(k[1:] != k[:-1] + 1) | (k[:-1] < first) | np.isin(k[:-1], list(resumed_after))] = np.nan
+    power_changed = np.asarray(layers["power_changed"] if changed is None else changed, bool)
+    changed = power_changed & mine & np.isfinite(gap)
+    steady = ~power_changed & mine & np.isfinite(gap)
     pause = None
     if changed.any():
         pause = float(np.median(gap[changed]) - (np.median(gap[steady]) if steady.any() else 0.0))
