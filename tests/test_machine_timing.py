@@ -257,9 +257,36 @@ def test_the_powder_beside_a_part_is_its_ring_less_the_other_parts():
     r0, r1, c0, c1 = other.box
     frame[r0:r1, c0:c1] = 760.0  # the other part, hotter still
     frame[:94, :] = np.nan  # the ring's top rows: not counted
-    beside = cam.powder_beside_k(frame, roi, [other], calib, p)
+    beside = cam.powder_beside_k(frame, roi, [other.box], calib, p)
     assert beside == pytest.approx(float(calib.true_k(500.0)))
     # counted, the other part's pixels (the ring's right side, 3 of its 4 sides left) would not be
     # the median, but they would be in it
     assert cam.powder_beside_k(frame, roi, [], calib, p) >= beside
-    assert cam.powder_beside_k(None, roi, [other], calib, p) is None
+    assert cam.powder_beside_k(None, roi, [other.box], calib, p) is None
+
+
+def test_a_neighbour_too_small_to_read_is_left_out_of_the_powder_beside_a_part():
+    """Part b's section is too small for an ROI but sits in part a's ring: the Reader still knows
+    b's box from its section, and the powder beside a is read without b's hot pixels."""
+    from planner.runtime import camera as cam
+    from planner.runtime import run as rl
+
+    p = cam.CameraParams()
+    square = np.array([[-10.0, -10.0], [10.0, -10.0], [10.0, 10.0], [-10.0, 10.0]])
+    tiny = np.array([[11.2, -0.2], [11.6, -0.2], [11.6, 0.2], [11.2, 0.2]])  # 0.4 mm, beside a's edge
+    ctx = rl.RunContext(["a", "b"], {"a": 3, "b": 3}, {"a": np.ones(3), "b": np.ones(3)},
+                        {"a": np.zeros(3), "b": np.zeros(3)}, {"a": 900.0, "b": 900.0}, 0.8, 60.0, 140.0, 200.0,
+                        {"a": [[square]] * 3, "b": [[tiny]] * 3})
+    reader = rl.Reader(ctx, p)
+    rois, unreadable = reader.rois(2)
+    assert [r.part for r in rois] == ["a"] and "b" in unreadable
+    r0, r1, c0, c1 = reader._boxes["b"]
+    uv = cam.mm_to_px(reader.homography, tiny)
+    assert (r0 <= uv[:, 1].min()) and (uv[:, 1].max() < r1) and (c0 <= uv[:, 0].min()) and (uv[:, 0].max() < c1)
+    a = rois[0]
+    calib = cam.calibration(p, "powder")
+    frame = np.full((p.height_px, p.width_px), 500.0, dtype=np.float32)
+    frame[r0:r1, c0:c1] = 760.0
+    ring_rows, ring_cols = np.divmod(a.ring_index, p.width_px)
+    assert ((ring_rows >= r0) & (ring_rows < r1) & (ring_cols >= c0) & (ring_cols < c1)).any()  # b is in a's ring
+    assert cam.powder_beside_k(frame, a, [reader._boxes["b"]], calib, p) == pytest.approx(float(calib.true_k(500.0)))

@@ -67,6 +67,7 @@ class Reader:
         self.calib = cam.calibration(params, "powder")
         self._layer = -1
         self._rois: tuple = ()
+        self._boxes: dict[str, tuple[int, int, int, int]] = {}  # every part's box in the frame, read or not
         # Per part, (layer, ILT - the powder beside it [K]) of the layer's first reading this session;
         # and what the off-part check decides on, kept with the run's state so that a resumed run
         # decides as an uninterrupted one: the first ABOVE_BED_LAYERS of them after the buffer, and
@@ -80,16 +81,32 @@ class Reader:
     def rois(self, layer: int):
         """(ROIs that can be read, {part: why not} for the others) of the layer's sections."""
         if layer != self._layer:
-            rois, unreadable = [], {}
+            rois, unreadable, boxes = [], {}, {}
             for p in self.ctx.parts:
                 loops = self.ctx.loops[p][min(layer, len(self.ctx.loops[p])) - 1]
                 try:
                     rois.append(cam.roi_from_section(p, loops, self.homography, self.params))
+                    boxes[p] = rois[-1].box
                 except cam.RoiError as exc:
                     unreadable[p] = exc.message
+                    boxes[p] = self._box(loops)
             self._rois = (tuple(rois), unreadable)
+            self._boxes = {p: b for p, b in boxes.items() if b is not None}
             self._layer = layer
         return self._rois
+
+    def _box(self, loops) -> tuple[int, int, int, int] | None:
+        """Rows and columns (r0, r1, c0, c1) a section too small to read covers in the frame,
+        grown by the optics' blur; None where it maps to no pixel."""
+        try:
+            px = np.concatenate([cam.mm_to_px(self.homography, np.asarray(a, float)) for a in loops])
+        except ValueError:
+            return None
+        if not np.isfinite(px).all():
+            return None
+        (umin, vmin), (umax, vmax), b = px.min(axis=0), px.max(axis=0), self.params.edge_blur_px + 1
+        return (max(0, int(np.floor(vmin)) - b), max(0, int(np.ceil(vmax)) + 1 + b),
+                max(0, int(np.floor(umin)) - b), max(0, int(np.ceil(umax)) + 1 + b))
 
     def above_bed_k(self, after: int) -> dict[str, tuple[float, int]]:
         """Per part with at least ABOVE_BED_LAYERS readings after layer ``after`` this session:
@@ -139,8 +156,8 @@ class Reader:
                 # A finished part is read at its last section, under the powder of the layers since;
                 # layer 1's reading is of the bare plate.
                 building = 1 < layer <= self.ctx.n_layers[roi.part]
-                beside = cam.powder_beside_k(snap.frame, roi, [o for o in rois if o is not roi], self.calib,
-                                             self.params) if r.ok and building else None
+                others = [b for p, b in self._boxes.items() if p != roi.part]
+                beside = cam.powder_beside_k(snap.frame, roi, others, self.calib, self.params) if r.ok and building else None
                 if beside is not None:
                     self.above_bed[roi.part].append((layer, r.ilt_k - beside))
                     first = self._first_after[roi.part]

@@ -161,11 +161,12 @@ def read_ilt(frame, rois: Sequence[Roi], calib: Calibration, *, params: CameraPa
     return out
 
 
-def powder_beside_k(frame, roi: Roi, others: Sequence[Roi], calib: Calibration,
+def powder_beside_k(frame, roi: Roi, others: Sequence[tuple[int, int, int, int]], calib: Calibration,
                     params: CameraParams = CameraParams()) -> float | None:
     """The powder's temperature beside a part in a frame [K]: the calibrated median of the finite,
-    in-range pixels of its ROI's ring (:attr:`Roi.ring_index`) that lie in no other part's box;
-    None for no frame or no such pixel. What the part's ILT is compared with to tell that its ROI
+    in-range pixels of its ROI's ring (:attr:`Roi.ring_index`) that lie in none of the other
+    parts' boxes ``others`` ((r0, r1, c0, c1) rows and columns, as :attr:`Roi.box`); None for no
+    frame or no such pixel. What the part's ILT is compared with to tell that its ROI
     is on the part: heated from below, a part being built reads warmer through the fresh powder
     than the powder beside it."""
     if roi.ring_index is None or not isinstance(frame, np.ndarray) or frame.shape != (params.height_px, params.width_px):
@@ -174,8 +175,7 @@ def powder_beside_k(frame, roi: Roi, others: Sequence[Roi], calib: Calibration,
     if others:
         rows, cols = np.divmod(idx, params.width_px)
         keep = np.ones(idx.size, dtype=bool)
-        for o in others:
-            r0, r1, c0, c1 = o.box
+        for r0, r1, c0, c1 in others:
             keep &= ~((rows >= r0) & (rows < r1) & (cols >= c0) & (cols < c1))
         idx = idx[keep]
     v = frame.reshape(-1)[idx].astype(np.float64)
