@@ -283,8 +283,6 @@ def _orders(ids, table, chosen) -> list[tuple[str, ...]]:
 def _ranked_orders(orders, table, cfg, model, opts) -> tuple[list[tuple[str, ...]], list[dict]]:
     """The scan orders by the switched rule's build time on the model (ties: as listed), and
     the rule's figures of each (:func:`planner.ocp.stage.rule_table`)."""
-    if len(orders) == 1:
-        return orders, [rule_table(table, model, cfg, replace(opts, order=orders[0]))]
     rule = [rule_table(table, model, cfg, replace(opts, order=o)) for o in orders]
     ranking = sorted(range(len(orders)), key=lambda k: (rule[k]["build_time_h"], k))
     return [orders[k] for k in ranking], [rule[k] for k in ranking]

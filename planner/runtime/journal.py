@@ -46,6 +46,9 @@ CREATE TABLE IF NOT EXISTS policy_layers (layer INTEGER PRIMARY KEY, record TEXT
 """
 
 
+RESUMED_AFTER = "resumed after layer"  # the info event :meth:`Journal.resumed` writes
+
+
 @dataclass
 class LayerRecord:
     """What one plate layer adds to the journal; filled by the run loop, committed at once."""
@@ -217,6 +220,10 @@ class Journal:
             for key, value in items.items():
                 self.db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, json.dumps(value, default=_json_default)))
 
+    def resumed(self, layer: int, time_s: float) -> None:
+        """Mark that the run resumes after ``layer`` (an info event; :meth:`resumed_after`)."""
+        self.event(layer, time_s, "info", f"{RESUMED_AFTER} {layer}")
+
     def event(self, layer: int | None, time_s: float | None, level: str, message: str) -> None:
         with self._tx():
             self.db.execute("INSERT INTO events VALUES (?, ?, ?, ?)", (layer, time_s, level, message))
@@ -314,8 +321,9 @@ class Journal:
     @_reads
     def resumed_after(self) -> list[int]:
         """The layers after which the run was resumed (its sessions' boundaries)."""
-        rows = self.db.execute("SELECT message FROM events WHERE level = 'info' AND message LIKE 'resumed after layer %'")
-        return sorted({int(m.rsplit(" ", 1)[1]) for (m,) in rows if m.rsplit(" ", 1)[1].isdigit()})
+        rows = self.db.execute("SELECT layer FROM events WHERE level = 'info' AND message = ? || ' ' || layer",
+                               (RESUMED_AFTER,))
+        return sorted({int(k) for (k,) in rows})
 
     @_reads
     def dump(self) -> dict:

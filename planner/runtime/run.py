@@ -29,8 +29,8 @@ from planner.runtime.machines.base import LayerInterrupted, Snapshot
 from planner.runtime.policy import COOLING, MIXED, Decision, Policy
 
 MAX_READ_RETRIES = 3
-# A part being built reads warmer through the fresh powder than the bed beside it; one whose ILT
-# stays within ABOVE_BED_MIN_K [K] of the bed's (median over ABOVE_BED_LAYERS layers after the
+# A part being built reads warmer through the fresh powder than the powder beside it; one whose ILT
+# is within ABOVE_BED_MIN_K [K] of it (median over its first ABOVE_BED_LAYERS layers after the
 # buffer) is read from somewhere else: a camera geometry that puts its region of interest off it.
 ABOVE_BED_MIN_K = 20.0
 ABOVE_BED_LAYERS = 10
@@ -68,11 +68,9 @@ class Reader:
         self._layer = -1
         self._rois: tuple = ()
         self._boxes: dict[str, tuple[int, int, int, int]] = {}  # every part's box in the frame, read or not
-        # Per part, (layer, ILT - the powder beside it [K]) of the layer's first reading this session;
-        # and what the off-part check decides on, kept with the run's state so that a resumed run
-        # decides as an uninterrupted one: the first ABOVE_BED_LAYERS of them after the buffer, and
-        # the parts already judged.
-        self.above_bed: dict[str, list[tuple[int, float]]] = {p: [] for p in ctx.parts}
+        # What the off-part check decides on, kept with the run's state so that a resumed run
+        # decides as an uninterrupted one: per part, ILT - the powder beside it [K] of the first
+        # reading of each of its first ABOVE_BED_LAYERS layers after the buffer, and the parts judged.
         self._bed_layer = -1
         self._first_after: dict[str, list[float]] = {p: [] for p in ctx.parts}
         self._off_part_said: set[str] = set()
@@ -108,15 +106,10 @@ class Reader:
         return (max(0, int(np.floor(vmin)) - b), max(0, int(np.ceil(vmax)) + 1 + b),
                 max(0, int(np.floor(umin)) - b), max(0, int(np.ceil(umax)) + 1 + b))
 
-    def above_bed_k(self, after: int) -> dict[str, tuple[float, int]]:
-        """Per part with at least ABOVE_BED_LAYERS readings after layer ``after`` this session:
-        (median of its ILT - the bed's level [K], how many)."""
-        out = {}
-        for part, rows in self.above_bed.items():
-            d = [v for k, v in rows if k > after]
-            if len(d) >= ABOVE_BED_LAYERS:
-                out[part] = (float(np.median(d)), len(d))
-        return out
+    def above_bed_k(self) -> dict[str, float]:
+        """Per part with its ABOVE_BED_LAYERS readings after the buffer: their median ILT less
+        the powder beside it [K] (what :meth:`off_part` judges)."""
+        return {p: float(np.median(v)) for p, v in self._first_after.items() if len(v) >= ABOVE_BED_LAYERS}
 
     def state(self) -> dict:
         """What the off-part check has decided on so far (JSON), for :meth:`restore`."""
@@ -131,13 +124,12 @@ class Reader:
         """A warning for each part that, once it has ABOVE_BED_LAYERS readings after the buffer,
         reads no warmer than the powder beside it (each part judged once a run)."""
         out = []
-        for part, values in self._first_after.items():
-            if part not in self._off_part_said and len(values) >= ABOVE_BED_LAYERS:
+        for part, median in self.above_bed_k().items():
+            if part not in self._off_part_said:
                 self._off_part_said.add(part)
-                median, n = float(np.median(values)), len(values)
                 if median < ABOVE_BED_MIN_K:
                     out.append(f"camera: part {part} reads no warmer than the powder bed around it (its ILT "
-                               f"{median:+.0f} K from the bed's median, over {n} layers after layer "
+                               f"{median:+.0f} K from the powder beside it, median over {ABOVE_BED_LAYERS} layers after layer "
                                f"{self.ctx.buffer_layers}): its region of interest may not be on the part, and the "
                                "controller acts on powder; check the camera's geometry (camera.homography or "
                                "camera.fov_half_mm, docs/camera.md) against a frame")
@@ -158,11 +150,9 @@ class Reader:
                 building = 1 < layer <= self.ctx.n_layers[roi.part]
                 others = [b for p, b in self._boxes.items() if p != roi.part]
                 beside = cam.powder_beside_k(snap.frame, roi, others, self.calib, self.params) if r.ok and building else None
-                if beside is not None:
-                    self.above_bed[roi.part].append((layer, r.ilt_k - beside))
-                    first = self._first_after[roi.part]
-                    if layer > self.ctx.buffer_layers and len(first) < ABOVE_BED_LAYERS:
-                        first.append(r.ilt_k - beside)
+                first = self._first_after[roi.part]
+                if beside is not None and layer > self.ctx.buffer_layers and len(first) < ABOVE_BED_LAYERS:
+                    first.append(r.ilt_k - beside)
         return out
 
 

@@ -232,7 +232,7 @@ def _check_buffer(opts: RunOptions, cfg: Config, ctx: RunContext) -> None:
         return
     n = max(ctx.n_layers.values())
     given = opts.buffer_layers is not None
-    b = opts.buffer_layers if given else cfg.controller.buffer_layers
+    b = _buffer_layers(opts, cfg)
     if b >= n - 1:
         what = f"--buffer-layers {b}" if given else f"controller.buffer_layers = {b}"
         raise PlannerError(f"{what}: the plate has only {n} layers; nothing left to control (give --buffer-layers "
@@ -491,7 +491,7 @@ def resume_run(workspace: Workspace, cfg_default: Config, run: str | None, progr
         except MachineError as exc:
             _machine_failed(machine, journal, meta["run"], exc)
         notify(f"resuming run {meta['run']} after layer {last}")
-        journal.event(last, machine.now_s(), "info", f"resumed after layer {last}")
+        journal.resumed(last, machine.now_s())
         reader = Reader(ctx, cfg.camera, (cstate or {}).get("camera_check"))
         return _drive(machine, policy, journal, ctx, reader, last + 1, pending, opts, progress, notify, loss,
                       _Checks(ctx, table, workspace, cfg, last + 1))
@@ -602,9 +602,9 @@ class _Checks:
             warnings += timing_warnings(timing, ctx.recoat_s, ctx.controller_pause_s)
             summary["machine_timing"] = {"layers": timing.layers, "recoat_s": timing.recoat_s,
                                          "laser_time_ratio": timing.laser_ratio, "power_change_pause_s": timing.pause_s}
-        above = reader.above_bed_k(ctx.buffer_layers)
+        above = reader.above_bed_k()
         if above:
-            summary["camera_above_bed_k"] = {p: median for p, (median, _) in above.items()}
+            summary["camera_above_bed_k"] = above
         if not finished:
             return summary, warnings, None
         try:
@@ -619,21 +619,22 @@ class _Checks:
 
 
 def _power_changed(journal: Journal) -> np.ndarray:
-    """(n_layers,) bool per journaled plate layer: some part's power differs from its layer
-    before's (what the planning model counts a pause for; the machine's own report aside)."""
+    """(n_layers,) bool per journaled plate layer: where the planning model counts a pause, some
+    part's power differing from its layer before's (:func:`planner.thermal.stack.power_change_pauses`),
+    whatever the machine reported."""
+    from planner.thermal.stack import power_change_pauses
+
     layers = journal.layers()["layer"].astype(int)
     pl = journal.part_layers()
-    changed = np.zeros(len(layers), dtype=bool)
-    if len(layers) == 0:
-        return changed
-    pos = {int(k): i for i, k in enumerate(layers)}
-    for part in dict.fromkeys(pl["part"].tolist()):
+    parts = list(dict.fromkeys(pl["part"].tolist()))
+    row = {int(k): i for i, k in enumerate(layers)}
+    power = np.zeros((len(layers), len(parts)))
+    active = np.zeros(power.shape, dtype=bool)
+    for j, part in enumerate(parts):
         mine = pl["part"] == part
-        k, p = pl["layer"][mine].astype(int), pl["power_w"][mine].astype(float)
-        step = np.flatnonzero((np.diff(k) == 1) & (np.abs(np.diff(p)) > 1e-9)) + 1
-        for i in step:
-            changed[pos[int(k[i])]] = True
-    return changed
+        idx = [row[int(k)] for k in pl["layer"][mine]]
+        power[idx, j], active[idx, j] = pl["power_w"][mine].astype(float), True
+    return power_change_pauses(power, 1.0, active) > 0
 
 
 # The planning model's forward prediction of a finished build, after its buffer, farther than this
